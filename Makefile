@@ -1,0 +1,44 @@
+# Two commands do everything on a fresh machine:
+#   make demo   set up, then run the whole pipeline on a small default
+#   make test   set up, then run the test suite
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+STAMP  := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup system-deps demo test typecheck lint clean
+
+$(STAMP): pyproject.toml
+	$(MAKE) system-deps
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# torch==2.13.0 first: it is the CPU wheel on local disk; a bare torch would pull CUDA.
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[libero,dev,bench,notebooks]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# Mesa for MuJoCo offscreen rendering on CPU (EGL through llvmpipe, OSMesa as fallback).
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL_mesa; then \
+		apt-get update -q && apt-get install -y -q --no-install-recommends \
+			libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglfw3; \
+	fi
+
+demo: $(STAMP)
+	$(VENV)/bin/knonik demo --out runs/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+typecheck: $(STAMP)
+	$(PY) -m mypy
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check knonik_torchrl tests benchmarks
+
+clean:
+	rm -rf runs .pytest_cache .mypy_cache

@@ -1,0 +1,64 @@
+"""Exceptions raised by knonik-torchrl.
+
+Every exception derives from :class:`KnonikError` and from the built-in exception a
+caller would already catch for that kind of failure, so ``except ValueError`` keeps
+working for code that does not know this library.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "KnonikError",
+    "CorruptEpisodeError",
+    "EpisodeNotFoundError",
+    "UnknownCodecError",
+    "UnsupportedFormatVersionError",
+    "SchemaMismatchError",
+    "InvalidEpisodeError",
+    "CodecError",
+    "ReadOnlyDatasetError",
+    "SimulatorUnavailableError",
+]
+
+
+class KnonikError(Exception):
+    """Base class of every error raised by knonik-torchrl."""
+
+
+class CorruptEpisodeError(KnonikError, ValueError):
+    """A file is truncated, fails its checksum, or is not a Knonik file at all."""
+
+
+class EpisodeNotFoundError(KnonikError, FileNotFoundError):
+    """An episode file, dataset directory or manifest is missing."""
+
+
+class UnknownCodecError(KnonikError, KeyError):
+    """A codec name is not in the registry (or a preset name is unknown)."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable.
+        return str(self.args[0]) if self.args else ""
+
+
+class UnsupportedFormatVersionError(KnonikError, ValueError):
+    """A file was written by a format version this library cannot read."""
+
+
+class SchemaMismatchError(KnonikError, ValueError):
+    """An episode's keys, dtypes or per-step shapes differ from the dataset schema."""
+
+
+class InvalidEpisodeError(KnonikError, ValueError):
+    """Arrays handed to a writer cannot form an episode (empty, ragged, bad dtype)."""
+
+
+class CodecError(KnonikError, RuntimeError):
+    """A codec failed to encode or decode, or a lossless codec did not round-trip."""
+
+
+class ReadOnlyDatasetError(KnonikError, PermissionError):
+    """A write was attempted on a dataset or storage opened read-only."""
+
+
+class SimulatorUnavailableError(KnonikError, ImportError):
+    """The LIBERO simulator or offscreen rendering is not available on this machine."""

@@ -1,0 +1,174 @@
+"""Exactly invertible codecs for numeric arrays: raw bytes, byte shuffle, delta, zstd."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+import zstandard
+
+from knonik_torchrl.errors import CodecError
+from knonik_torchrl.format.codecs.base import Codec, register_codec
+from knonik_torchrl.format.spec import ArraySpec
+
+__all__ = ["Bytes", "Shuffle", "Delta", "Zstd"]
+
+
+def _columns_first(array: np.ndarray, order: str) -> np.ndarray:
+    """``order="F"`` stores each per-step feature as one contiguous time series."""
+    if order == "F" and array.ndim > 1:
+        return np.ascontiguousarray(array.reshape(array.shape[0], -1).T)
+    return np.ascontiguousarray(array)
+
+
+def _from_columns(flat: np.ndarray, spec: ArraySpec, order: str) -> np.ndarray:
+    if order == "F" and len(spec.shape) > 1:
+        t = spec.shape[0]
+        return np.ascontiguousarray(flat.reshape(-1, t).T).reshape(spec.shape)
+    return flat.reshape(spec.shape)
+
+
+def _check_size(data: bytes | memoryview, spec: ArraySpec, name: str) -> None:
+    if len(data) != spec.nbytes:
+        raise CodecError(
+            f"codec {name!r}: got {len(data)} bytes, expected {spec.nbytes} for {spec}"
+        )
+
+
+def _check_order(order: str, name: str) -> None:
+    if order not in ("C", "F"):
+        raise CodecError(f"codec {name!r}: order must be 'C' or 'F', got {order!r}")
+
+
+@register_codec
+@dataclass(frozen=True)
+class Bytes(Codec):
+    """Array -> its little-endian bytes (``order="F"``: feature-major, time innermost).
+
+    Examples:
+        >>> x = np.arange(6, dtype=np.int16).reshape(3, 2)
+        >>> Bytes(order="F").encode(x)
+        b'\\x00\\x00\\x02\\x00\\x04\\x00\\x01\\x00\\x03\\x00\\x05\\x00'
+    """
+
+    name: ClassVar[str] = "bytes"
+    kind: ClassVar[str] = "array_to_bytes"
+    order: str = "C"
+
+    def __post_init__(self) -> None:
+        _check_order(self.order, self.name)
+
+    def encode(self, data: np.ndarray) -> bytes:
+        return _columns_first(data, self.order).tobytes()
+
+    def decode(self, data: bytes, spec: ArraySpec) -> np.ndarray:
+        _check_size(data, spec, self.name)
+        flat = np.frombuffer(data, dtype=spec.np_dtype.newbyteorder("<"))
+        return _from_columns(flat, spec, self.order).astype(spec.np_dtype, copy=False)
+
+
+@register_codec
+@dataclass(frozen=True)
+class Shuffle(Codec):
+    """Byte shuffle: byte 0 of every element, then byte 1, ... (what Blosc/HDF5 call shuffle).
+
+    Floats that change slowly share sign/exponent bytes, which zstd then finds.
+
+    Examples:
+        >>> Shuffle().encode(np.array([1, 2], dtype=np.uint16))
+        b'\\x01\\x02\\x00\\x00'
+    """
+
+    name: ClassVar[str] = "shuffle"
+    kind: ClassVar[str] = "array_to_bytes"
+    order: str = "C"
+
+    def __post_init__(self) -> None:
+        _check_order(self.order, self.name)
+
+    def encode(self, data: np.ndarray) -> bytes:
+        flat = _columns_first(data, self.order).reshape(-1)
+        size = flat.dtype.itemsize
+        return np.ascontiguousarray(flat.view(np.uint8).reshape(-1, size).T).tobytes()
+
+    def decode(self, data: bytes, spec: ArraySpec) -> np.ndarray:
+        _check_size(data, spec, self.name)
+        size = spec.np_dtype.itemsize
+        planes = np.frombuffer(data, dtype=np.uint8).reshape(size, -1)
+        flat = np.ascontiguousarray(planes.T).view(spec.np_dtype.newbyteorder("<")).reshape(-1)
+        return _from_columns(flat, spec, self.order).astype(spec.np_dtype, copy=False)
+
+
+_UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+
+
+@register_codec
+@dataclass(frozen=True)
+class Delta(Codec):
+    """Delta of the raw bit patterns along time (modular ``sub`` or ``xor``); exact for floats.
+
+    The first step is kept, each later step is replaced by its difference from the step
+    before, computed on the unsigned integer view so that decoding is exact.
+
+    Examples:
+        >>> x = np.array([10, 12, 15], dtype=np.int32)
+        >>> Delta().encode(x)
+        array([10,  2,  3], dtype=int32)
+        >>> Delta().decode(Delta().encode(x), ArraySpec.of(x))
+        array([10, 12, 15], dtype=int32)
+    """
+
+    name: ClassVar[str] = "delta"
+    kind: ClassVar[str] = "array_to_array"
+    op: str = "sub"
+
+    def __post_init__(self) -> None:
+        if self.op not in ("sub", "xor"):
+            raise CodecError(f"codec 'delta': op must be 'sub' or 'xor', got {self.op!r}")
+
+    def encode(self, data: np.ndarray) -> np.ndarray:
+        bits = np.ascontiguousarray(data).view(_UINT[data.dtype.itemsize])
+        out = bits.copy()
+        if self.op == "sub":
+            np.subtract(bits[1:], bits[:-1], out=out[1:])
+        else:
+            np.bitwise_xor(bits[1:], bits[:-1], out=out[1:])
+        return out.view(data.dtype)
+
+    def decode(self, data: np.ndarray, spec: ArraySpec) -> np.ndarray:
+        bits = np.ascontiguousarray(data).view(_UINT[data.dtype.itemsize])
+        if self.op == "sub":
+            out = np.cumsum(bits, axis=0, dtype=bits.dtype)
+        else:
+            out = np.bitwise_xor.accumulate(bits, axis=0)
+        return out.view(spec.np_dtype)
+
+
+@register_codec
+@dataclass(frozen=True)
+class Zstd(Codec):
+    """zstd compression of bytes (levels 1-22; 19+ for archives, decode speed is flat).
+
+    Examples:
+        >>> z = Zstd(level=3)
+        >>> z.decode(z.encode(b"abc" * 100), ArraySpec("uint8", (300,)))[:6]
+        b'abcabc'
+    """
+
+    name: ClassVar[str] = "zstd"
+    kind: ClassVar[str] = "bytes_to_bytes"
+    level: int = 19
+
+    def __post_init__(self) -> None:
+        if not -7 <= int(self.level) <= 22:
+            raise CodecError(f"codec 'zstd': level must be in [-7, 22], got {self.level}")
+
+    def encode(self, data: bytes) -> bytes:
+        return zstandard.ZstdCompressor(level=self.level).compress(data)
+
+    def decode(self, data: bytes, spec: ArraySpec) -> bytes:
+        try:
+            return zstandard.ZstdDecompressor().decompress(data)
+        except zstandard.ZstdError as exc:
+            raise CodecError(f"codec 'zstd': cannot decompress {len(data)} bytes: {exc}") from None

@@ -1,0 +1,176 @@
+"""Codec base class, codec chains and the codec registry (zarr-python v3 style).
+
+A codec is a frozen dataclass with ``encode`` / ``decode``; it serialises to
+``{"name": ..., "configuration": {...}}`` and is found again by name in one registry.
+There are three kinds: ``array_to_array`` (e.g. bit-pattern delta), ``array_to_bytes``
+(raw bytes, byte shuffle, video codecs) and ``bytes_to_bytes`` (zstd). A chain is zero
+or more array->array codecs, exactly one array->bytes codec, then bytes->bytes codecs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+
+from knonik_torchrl.errors import CodecError, UnknownCodecError
+from knonik_torchrl.format.spec import ArraySpec
+
+__all__ = [
+    "Codec",
+    "CodecChain",
+    "register_codec",
+    "get_codec",
+    "registered_codecs",
+    "chain_from_json",
+    "chain_to_json",
+    "encode_chain",
+    "decode_chain",
+    "check_chain",
+    "chain_is_lossless",
+]
+
+_REGISTRY: dict[str, type[Codec]] = {}
+
+
+class Codec:
+    """Base of every codec. Subclasses are ``@dataclass(frozen=True)`` and registered."""
+
+    name: ClassVar[str]
+    kind: ClassVar[str]  # "array_to_array" | "array_to_bytes" | "bytes_to_bytes"
+
+    @property
+    def lossless(self) -> bool:
+        """Whether ``decode(encode(x))`` is bit-exact for every input the codec accepts."""
+        return True
+
+    def accepts(self, spec: ArraySpec) -> str | None:
+        """``None`` if the codec can take an array of ``spec``, else the reason it cannot."""
+        return None
+
+    def encode(self, data: Any) -> Any:
+        raise NotImplementedError
+
+    def decode(self, data: Any, spec: ArraySpec) -> Any:
+        raise NotImplementedError
+
+    def to_json(self) -> dict[str, Any]:
+        config = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+        return {"name": self.name, "configuration": config}
+
+    @classmethod
+    def from_config(cls, configuration: Mapping[str, Any]) -> Codec:
+        return cls(**configuration)
+
+    def __str__(self) -> str:
+        config = ",".join(f"{k}={v}" for k, v in self.to_json()["configuration"].items())
+        return f"{self.name}({config})"
+
+
+CodecChain = tuple[Codec, ...]
+
+
+def register_codec(cls: type[Codec]) -> type[Codec]:
+    """Class decorator: make ``cls`` findable by its ``name`` (later wins)."""
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def registered_codecs() -> list[str]:
+    """Names of every registered codec, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_codec(spec: str | Mapping[str, Any] | Codec) -> Codec:
+    """A codec instance from a name, a ``{"name", "configuration"}`` dict or a codec.
+
+    Raises:
+        UnknownCodecError: the name is not registered.
+
+    Examples:
+        >>> get_codec({"name": "zstd", "configuration": {"level": 3}})
+        Zstd(level=3)
+    """
+    if isinstance(spec, Codec):
+        return spec
+    name, config = (
+        (spec, {}) if isinstance(spec, str) else (spec.get("name"), spec.get("configuration", {}))
+    )
+    try:
+        cls = _REGISTRY[str(name)]
+    except KeyError:
+        raise UnknownCodecError(
+            f"unknown codec {name!r}: expected one of {', '.join(registered_codecs())}; "
+            "register it with @register_codec before reading or writing"
+        ) from None
+    try:
+        return cls.from_config(config or {})
+    except TypeError as exc:
+        raise CodecError(f"codec {name!r}: invalid configuration {dict(config)}: {exc}") from None
+
+
+def chain_from_json(items: Iterable[Mapping[str, Any] | str | Codec]) -> CodecChain:
+    return tuple(get_codec(item) for item in items)
+
+
+def chain_to_json(chain: Sequence[Codec]) -> list[dict[str, Any]]:
+    return [codec.to_json() for codec in chain]
+
+
+def chain_is_lossless(chain: Sequence[Codec]) -> bool:
+    return all(codec.lossless for codec in chain)
+
+
+def check_chain(chain: Sequence[Codec]) -> None:
+    """Raise :class:`CodecError` unless ``chain`` is array->array*, array->bytes, bytes->bytes*."""
+    order = {"array_to_array": 0, "array_to_bytes": 1, "bytes_to_bytes": 2}
+    kinds = [order[c.kind] for c in chain]
+    if kinds.count(1) != 1 or kinds != sorted(kinds):
+        raise CodecError(
+            f"invalid codec chain {[str(c) for c in chain]}: expected array->array codecs, "
+            "then exactly one array->bytes codec, then bytes->bytes codecs"
+        )
+
+
+def _split(chain: Sequence[Codec]) -> tuple[list[Codec], Codec, list[Codec]]:
+    check_chain(chain)
+    i = next(i for i, c in enumerate(chain) if c.kind == "array_to_bytes")
+    return list(chain[:i]), chain[i], list(chain[i + 1 :])
+
+
+def encode_chain(chain: Sequence[Codec], array: np.ndarray) -> bytes:
+    """Encode ``array`` through ``chain`` into bytes."""
+    pre, a2b, post = _split(chain)
+    spec = ArraySpec.of(array)
+    for codec in [*pre, a2b]:
+        reason = codec.accepts(spec)
+        if reason is not None:
+            raise CodecError(f"codec {codec}: cannot encode {spec}: {reason}")
+    data: Any = array
+    for codec in pre:
+        data = codec.encode(data)
+    data = a2b.encode(data)
+    for codec in post:
+        data = codec.encode(data)
+    return bytes(data)
+
+
+def decode_chain(chain: Sequence[Codec], data: bytes, spec: ArraySpec) -> np.ndarray:
+    """Decode bytes produced by :func:`encode_chain` back into an array of ``spec``."""
+    pre, a2b, post = _split(chain)
+    out: Any = data
+    for codec in reversed(post):
+        out = codec.decode(out, spec)
+    array = a2b.decode(out, spec)
+    for codec in reversed(pre):
+        array = codec.decode(array, spec)
+    if array.shape != spec.shape or array.dtype != spec.np_dtype:
+        raise CodecError(
+            f"codec chain {[str(c) for c in chain]} decoded shape {array.shape} dtype "
+            f"{array.dtype}; expected shape {spec.shape} dtype {spec.dtype}"
+        )
+    if not array.flags.writeable:
+        array = array.copy()
+    return np.asarray(array)

@@ -1,0 +1,437 @@
+"""Video codecs over ``(T, H, W, 3)`` uint8 streams (and gray/16-bit planes for FFV1).
+
+Encoded with PyAV codec contexts directly, without a container: the blob is a small
+header (frame count, coded size, decoder extradata) followed by the raw packets and
+their sizes. Frames with odd sizes are padded to even by repeating the last row/column
+and cropped on decode. Encoders and decoders run with one thread per stream, so
+throughput scales with processes, and PyAV releases the GIL while coding.
+
+Lossless codecs: :class:`YCOCGX264` (reversible YCoCg-R colour transform into 10-bit
+4:4:4 planes + x264 qp 0), :class:`X264RGB` (x264 qp 0 on G,B,R planes) and
+:class:`FFV1`. Lossy: :class:`X264`, :class:`X265`, :class:`SVTAV1` with CRF and pixel
+format. ``x264`` in ``yuv444p`` at qp 0 is *not* exact for RGB input (the RGB->YUV
+conversion rounds), so those codecs report ``lossless = False`` whatever their settings.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any, ClassVar
+
+import numpy as np
+
+from knonik_torchrl.errors import CodecError
+from knonik_torchrl.format.codecs.base import Codec, register_codec
+from knonik_torchrl.format.spec import ArraySpec
+
+__all__ = [
+    "YCOCGX264",
+    "X264RGB",
+    "FFV1",
+    "X264",
+    "X265",
+    "SVTAV1",
+    "ycocg_r_forward",
+    "ycocg_r_inverse",
+]
+
+_HEADER = struct.Struct(
+    "<2sBBIHHII"
+)  # magic, version, flags, frames, width, height, extradata, packets
+_MAGIC = b"KV"
+
+
+def ycocg_r_forward(rgb: np.ndarray) -> np.ndarray:
+    """Reversible YCoCg-R: ``(..., 3)`` uint8 -> ``(3, ...)`` uint16 planes (Y, Co+256, Cg+256).
+
+    Examples:
+        >>> x = np.array([[0, 0, 0], [255, 0, 255], [12, 200, 90]], dtype=np.uint8)
+        >>> np.array_equal(ycocg_r_inverse(ycocg_r_forward(x)), x)
+        True
+    """
+    r, g, b = (rgb[..., i].astype(np.int16) for i in range(3))
+    co = r - b
+    t = b + (co >> 1)
+    cg = g - t
+    y = t + (cg >> 1)
+    return np.stack([y, co + 256, cg + 256]).astype(np.uint16)
+
+
+def ycocg_r_inverse(planes: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`ycocg_r_forward`: ``(3, ...)`` planes -> ``(..., 3)`` uint8."""
+    y, co, cg = (p.astype(np.int16) for p in planes)
+    co -= 256
+    cg -= 256
+    t = y - (cg >> 1)
+    g = cg + t
+    b = t - (co >> 1)
+    r = b + co
+    out = np.empty((*planes.shape[1:], 3), dtype=np.uint8)
+    out[..., 0], out[..., 1], out[..., 2] = r, g, b
+    return out
+
+
+def _av() -> Any:
+    try:
+        import av
+    except ImportError as exc:  # pragma: no cover - av is a dependency
+        raise CodecError(f"video codecs need PyAV (pip install av): {exc}") from None
+    return av
+
+
+def _pad_even(array: np.ndarray) -> np.ndarray:
+    h, w = array.shape[1], array.shape[2]
+    ph, pw = h % 2, w % 2
+    if not (ph or pw):
+        return array
+    pad = [(0, 0), (0, ph), (0, pw)] + [(0, 0)] * (array.ndim - 3)
+    return np.pad(array, pad, mode="edge")
+
+
+def _plane(
+    frame: Any, index: int, dtype: type, height: int, width: int, channels: int = 1
+) -> np.ndarray:
+    plane = frame.planes[index]
+    item = np.dtype(dtype).itemsize * channels
+    buf: np.ndarray = np.frombuffer(memoryview(plane), dtype=dtype)
+    buf = (
+        buf.reshape(height, plane.line_size // item, channels)
+        if channels > 1
+        else buf.reshape(height, plane.line_size // item)
+    )
+    return buf[:, :width]
+
+
+def _set_plane(frame: Any, index: int, data: np.ndarray) -> None:
+    plane = frame.planes[index]
+    height = data.shape[0]
+    row = data.reshape(height, -1).view(np.uint8)
+    if row.shape[1] != plane.line_size:
+        padded = np.zeros((height, plane.line_size), dtype=np.uint8)
+        padded[:, : row.shape[1]] = row
+        row = padded
+    plane.update(np.ascontiguousarray(row).tobytes())
+
+
+class _Video(Codec):
+    """Shared encode/decode loop; subclasses convert between arrays and frames."""
+
+    kind: ClassVar[str] = "array_to_bytes"
+    encoder: ClassVar[str]
+    decoder: ClassVar[str]
+    needs_size: ClassVar[bool] = False  # decoder must be told width/height (FFV1)
+
+    def accepts(self, spec: ArraySpec) -> str | None:
+        if spec.dtype != "uint8" or len(spec.shape) != 4 or spec.shape[3] != 3:
+            return f"expected (T, H, W, 3) uint8 frames, got {spec}"
+        return None
+
+    # -- hooks --------------------------------------------------------------
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        raise NotImplementedError
+
+    def options(self) -> dict[str, str]:
+        return {}
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        frames = []
+        for image in array:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frames.append(frame.reformat(format=pix_fmt))
+        return frames
+
+    def from_frames(
+        self, frames: list[Any], spec: ArraySpec, height: int, width: int
+    ) -> np.ndarray:
+        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
+        for i, frame in enumerate(frames):
+            out[i] = frame.to_ndarray(format="rgb24")
+        return out
+
+    # -- codec --------------------------------------------------------------
+    def encode(self, data: np.ndarray) -> bytes:
+        av = _av()
+        spec = ArraySpec.of(data)
+        padded = _pad_even(data)
+        height, width = padded.shape[1], padded.shape[2]
+        pix_fmt = self.pix_fmt(spec)
+        try:
+            cc = av.CodecContext.create(self.encoder, "w")
+            cc.width, cc.height, cc.pix_fmt = width, height, pix_fmt
+            cc.time_base = Fraction(1, 20)
+            cc.framerate = Fraction(20, 1)
+            cc.thread_count = 1
+            cc.options = self.options()
+            packets: list[bytes] = []
+            for i, frame in enumerate(self.to_frames(padded, pix_fmt)):
+                frame.pts = i
+                packets.extend(bytes(p) for p in cc.encode(frame))
+            packets.extend(bytes(p) for p in cc.encode(None))
+            extradata = bytes(cc.extradata or b"")
+        except (av.FFmpegError, ValueError) as exc:
+            raise CodecError(
+                f"codec {self.name!r} ({self.encoder}): cannot encode {spec}: {exc}"
+            ) from None
+        header = _HEADER.pack(_MAGIC, 1, 0, len(data), width, height, len(extradata), len(packets))
+        sizes = np.array([len(p) for p in packets], dtype="<u4").tobytes()
+        return b"".join([header, extradata, sizes, *packets])
+
+    def decode(self, data: bytes, spec: ArraySpec) -> np.ndarray:
+        av = _av()
+        view = memoryview(data)
+        try:
+            magic, version, _, frames, width, height, n_extra, n_packets = _HEADER.unpack_from(view)
+        except struct.error:
+            raise CodecError(
+                f"codec {self.name!r}: blob of {len(data)} bytes is too short"
+            ) from None
+        if magic != _MAGIC or version != 1:
+            raise CodecError(
+                f"codec {self.name!r}: not a video blob (magic {bytes(magic)!r}, version {version})"
+            )
+        pos = _HEADER.size
+        extradata = bytes(view[pos : pos + n_extra])
+        pos += n_extra
+        sizes = np.frombuffer(view[pos : pos + 4 * n_packets], dtype="<u4")
+        pos += 4 * n_packets
+        if len(sizes) != n_packets or pos + int(sizes.sum()) != len(view):
+            raise CodecError(
+                f"codec {self.name!r}: packet table does not match blob size {len(data)}"
+            )
+        try:
+            dc = av.CodecContext.create(self.decoder, "r")
+            dc.thread_count = 1
+            if self.needs_size:
+                dc.width, dc.height = width, height
+            if extradata:
+                dc.extradata = extradata
+            decoded: list[Any] = []
+            for size in sizes:
+                decoded.extend(dc.decode(av.Packet(bytes(view[pos : pos + int(size)]))))
+                pos += int(size)
+            decoded.extend(dc.decode(None))
+        except (av.FFmpegError, ValueError) as exc:
+            raise CodecError(
+                f"codec {self.name!r} ({self.decoder}): cannot decode: {exc}"
+            ) from None
+        if len(decoded) != frames:
+            raise CodecError(
+                f"codec {self.name!r}: decoded {len(decoded)} frames, expected {frames}"
+            )
+        out = self.from_frames(decoded, spec, height, width)
+        return np.ascontiguousarray(out[:, : spec.shape[1], : spec.shape[2]]).reshape(spec.shape)
+
+
+@register_codec
+@dataclass(frozen=True)
+class YCOCGX264(_Video):
+    """Bit-exact: YCoCg-R (Y 8-bit, Co/Cg 9-bit) in 10-bit 4:4:4 planes, x264 at qp 0."""
+
+    name: ClassVar[str] = "ycocg_x264"
+    encoder: ClassVar[str] = "libx264"
+    decoder: ClassVar[str] = "h264"
+    preset: str = "veryslow"
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return "yuv444p10le"
+
+    def options(self) -> dict[str, str]:
+        return {"qp": "0", "preset": self.preset}
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        planes = ycocg_r_forward(array)  # (3, T, H, W)
+        frames = []
+        for t in range(array.shape[0]):
+            frame = av.VideoFrame(array.shape[2], array.shape[1], pix_fmt)
+            for c in range(3):
+                _set_plane(frame, c, planes[c, t])
+            frames.append(frame)
+        return frames
+
+    def from_frames(
+        self, frames: list[Any], spec: ArraySpec, height: int, width: int
+    ) -> np.ndarray:
+        planes = np.empty((3, len(frames), height, width), dtype=np.uint16)
+        for t, frame in enumerate(frames):
+            for c in range(3):
+                planes[c, t] = _plane(frame, c, np.uint16, height, width)
+        return ycocg_r_inverse(planes)
+
+
+@register_codec
+@dataclass(frozen=True)
+class X264RGB(_Video):
+    """libx264rgb on G,B,R planes; bit-exact at ``qp=0`` (the default)."""
+
+    name: ClassVar[str] = "x264rgb"
+    encoder: ClassVar[str] = "libx264rgb"
+    decoder: ClassVar[str] = "h264"
+    qp: int = 0
+    preset: str = "veryslow"
+
+    @property
+    def lossless(self) -> bool:
+        return self.qp == 0
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return "rgb24"
+
+    def options(self) -> dict[str, str]:
+        return {"qp": str(self.qp), "preset": self.preset}
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        return [av.VideoFrame.from_ndarray(np.ascontiguousarray(a), format="rgb24") for a in array]
+
+    def from_frames(
+        self, frames: list[Any], spec: ArraySpec, height: int, width: int
+    ) -> np.ndarray:
+        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
+        for t, frame in enumerate(frames):
+            if frame.format.name != "gbrp":
+                out[t] = frame.to_ndarray(format="rgb24")
+                continue
+            for c, rgb in ((0, 1), (1, 2), (2, 0)):  # planes are G, B, R
+                out[t, :, :, rgb] = _plane(frame, c, np.uint8, height, width)
+        return out
+
+
+@register_codec
+@dataclass(frozen=True)
+class FFV1(_Video):
+    """FFV1 (intra, range coder): bit-exact RGB (as bgr0), gray8 and gray16 planes."""
+
+    name: ClassVar[str] = "ffv1"
+    encoder: ClassVar[str] = "ffv1"
+    decoder: ClassVar[str] = "ffv1"
+    needs_size: ClassVar[bool] = True
+    level: int = 3
+
+    def accepts(self, spec: ArraySpec) -> str | None:
+        shape = spec.shape
+        if spec.dtype == "uint8" and len(shape) == 4 and shape[3] == 3:
+            return None
+        if spec.dtype in ("uint8", "uint16") and (
+            len(shape) == 3 or (len(shape) == 4 and shape[3] == 1)
+        ):
+            return None
+        return f"expected (T, H, W, 3) uint8 or (T, H, W[, 1]) uint8/uint16, got {spec}"
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        if len(spec.shape) == 4 and spec.shape[3] == 3:
+            return "bgr0"
+        return "gray" if spec.dtype == "uint8" else "gray16le"
+
+    def options(self) -> dict[str, str]:
+        return {"level": str(self.level), "coder": "range_def", "context": "1", "slicecrc": "0"}
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        frames = []
+        for image in array:
+            if pix_fmt == "bgr0":
+                bgr0 = np.zeros((*image.shape[:2], 4), dtype=np.uint8)
+                bgr0[..., 0], bgr0[..., 1], bgr0[..., 2] = (
+                    image[..., 2],
+                    image[..., 1],
+                    image[..., 0],
+                )
+                frame = av.VideoFrame(image.shape[1], image.shape[0], "bgr0")
+                _set_plane(frame, 0, bgr0)
+            else:
+                frame = av.VideoFrame.from_ndarray(
+                    np.ascontiguousarray(image.reshape(image.shape[:2])), format=pix_fmt
+                )
+            frames.append(frame)
+        return frames
+
+    def from_frames(
+        self, frames: list[Any], spec: ArraySpec, height: int, width: int
+    ) -> np.ndarray:
+        if len(spec.shape) == 4 and spec.shape[3] == 3:
+            out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
+            for t, frame in enumerate(frames):
+                bgr0 = _plane(frame, 0, np.uint8, height, width, channels=4)
+                out[t] = bgr0[..., 2::-1]
+            return out
+        dtype = np.uint8 if spec.dtype == "uint8" else np.uint16
+        out = np.empty((len(frames), height, width), dtype=dtype)
+        for t, frame in enumerate(frames):
+            out[t] = _plane(frame, 0, dtype, height, width)
+        return out
+
+
+class _LossyVideo(_Video):
+    @property
+    def lossless(self) -> bool:
+        return False
+
+
+@register_codec
+@dataclass(frozen=True)
+class X264(_LossyVideo):
+    """Lossy H.264 (libx264) with ``crf`` and ``pix_fmt`` ``yuv444p`` or ``yuv420p``."""
+
+    name: ClassVar[str] = "x264"
+    encoder: ClassVar[str] = "libx264"
+    decoder: ClassVar[str] = "h264"
+    crf: float = 18.0
+    pix_fmt_name: str = "yuv444p"
+    preset: str = "slow"
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return self.pix_fmt_name
+
+    def options(self) -> dict[str, str]:
+        return {"crf": str(self.crf), "preset": self.preset}
+
+
+@register_codec
+@dataclass(frozen=True)
+class X265(_LossyVideo):
+    """Lossy HEVC (libx265) with ``crf`` and ``pix_fmt``."""
+
+    name: ClassVar[str] = "x265"
+    encoder: ClassVar[str] = "libx265"
+    decoder: ClassVar[str] = "hevc"
+    crf: float = 20.0
+    pix_fmt_name: str = "yuv444p"
+    preset: str = "slow"
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return self.pix_fmt_name
+
+    def options(self) -> dict[str, str]:
+        return {
+            "crf": str(self.crf),
+            "preset": self.preset,
+            "x265-params": "log-level=error:pools=1:frame-threads=1",
+        }
+
+
+@register_codec
+@dataclass(frozen=True)
+class SVTAV1(_LossyVideo):
+    """Lossy AV1 (libsvtav1 encoder, libdav1d decoder), 4:2:0; frames at least 64x64."""
+
+    name: ClassVar[str] = "svtav1"
+    encoder: ClassVar[str] = "libsvtav1"
+    decoder: ClassVar[str] = "libdav1d"
+    crf: int = 30
+    preset: int = 6
+
+    def accepts(self, spec: ArraySpec) -> str | None:
+        reason = super().accepts(spec)
+        if reason is None and min(spec.shape[1:3]) < 64:
+            return f"SVT-AV1 needs frames of at least 64x64, got {spec.shape[1]}x{spec.shape[2]}"
+        return reason
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return "yuv420p"
+
+    def options(self) -> dict[str, str]:
+        return {"crf": str(self.crf), "preset": str(self.preset), "svtav1-params": "lp=1"}

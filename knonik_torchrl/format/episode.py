@@ -1,0 +1,294 @@
+"""The ``.knk`` episode file: one file per episode, every array a checksummed blob.
+
+Layout (all integers little-endian)::
+
+    offset 0   8 bytes   magic b"\\x89KNK\\r\\n\\x1a\\n"
+           8   uint32    format version (FORMAT_VERSION)
+          12   uint32    header length in bytes
+          16   uint32    CRC-32 of the header bytes
+          20   uint32    reserved, 0
+          24   uint64    total file size in bytes
+          32   header    UTF-8 JSON, zero-padded to a multiple of 64
+     data_start          blobs, each starting on a 64-byte boundary (zero padding between)
+
+The JSON header holds ``format_version``, ``length`` (steps), ``preset``, ``metadata``
+and, per key, ``dtype``, ``shape``, ``codecs`` (the chain), ``offset`` (from
+``data_start``), ``nbytes``, ``raw_nbytes`` and ``checksum`` (BLAKE2b-128 of the blob).
+Every byte of the file is covered by a check: the preamble by its fields, the header by
+its CRC, each blob by its checksum and the padding by being zero.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from knonik_torchrl.errors import CodecError, CorruptEpisodeError, UnsupportedFormatVersionError
+from knonik_torchrl.format.codecs import CodecChain, chain_from_json, chain_to_json, decode_chain
+from knonik_torchrl.format.spec import ArraySpec
+
+__all__ = [
+    "MAGIC",
+    "FORMAT_VERSION",
+    "ALIGNMENT",
+    "EncodedArray",
+    "EncodedEpisode",
+    "EpisodeHeader",
+    "blob_checksum",
+    "parse_preamble",
+    "parse_header",
+    "decode_blob",
+]
+
+MAGIC = b"\x89KNK\r\n\x1a\n"
+FORMAT_VERSION = 1
+ALIGNMENT = 64
+_PREAMBLE = struct.Struct("<8sIIIIQ")
+PREAMBLE_SIZE = _PREAMBLE.size  # 32
+
+
+def _align(n: int) -> int:
+    return -(-n // ALIGNMENT) * ALIGNMENT
+
+
+def blob_checksum(data: bytes | memoryview) -> str:
+    """BLAKE2b-128 hex digest used for blobs and episode headers."""
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+@dataclass(frozen=True)
+class EncodedArray:
+    """One encoded array: its spec, codec chain and blob."""
+
+    spec: ArraySpec
+    chain: CodecChain
+    data: bytes
+
+    @property
+    def checksum(self) -> str:
+        return blob_checksum(self.data)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def dumps_json(obj: Any, *, indent: int | None = None) -> str:
+    """JSON with numpy scalars/arrays converted (metadata often holds them)."""
+    return json.dumps(obj, default=_json_default, indent=indent, sort_keys=False)
+
+
+@dataclass(frozen=True)
+class EncodedEpisode:
+    """The output of :func:`~knonik_torchrl.format.encode_episode`: pure data, picklable.
+
+    Hand it to :meth:`DatasetWriter.add_encoded` (for example from a worker process).
+    """
+
+    length: int
+    arrays: Mapping[str, EncodedArray]
+    preset: str
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(len(a.data) for a in self.arrays.values())
+
+    @property
+    def raw_nbytes(self) -> int:
+        return sum(a.spec.nbytes for a in self.arrays.values())
+
+    def header(self, metadata: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        offset = 0
+        arrays: dict[str, Any] = {}
+        for key, enc in self.arrays.items():
+            arrays[key] = {
+                **enc.spec.to_json(),
+                "codecs": chain_to_json(enc.chain),
+                "offset": offset,
+                "nbytes": len(enc.data),
+                "raw_nbytes": enc.spec.nbytes,
+                "checksum": enc.checksum,
+            }
+            offset = _align(offset + len(enc.data))
+        return {
+            "format_version": FORMAT_VERSION,
+            "length": self.length,
+            "preset": self.preset,
+            "checksum_algorithm": "blake2b-128",
+            "metadata": dict(self.metadata if metadata is None else metadata),
+            "arrays": arrays,
+        }
+
+    def to_bytes(self, metadata: Mapping[str, Any] | None = None) -> tuple[bytes, str]:
+        """Serialise to a ``.knk`` file; returns ``(file bytes, episode checksum)``."""
+        header = dumps_json(self.header(metadata)).encode("utf-8")
+        data_start = _align(PREAMBLE_SIZE + len(header))
+        parts: list[bytes] = [b"", header, b"\0" * (data_start - PREAMBLE_SIZE - len(header))]
+        size = data_start
+        for enc in self.arrays.values():
+            parts.append(enc.data)
+            pad = _align(len(enc.data)) - len(enc.data)
+            parts.append(b"\0" * pad)
+            size += len(enc.data) + pad
+        parts[0] = _PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header), zlib.crc32(header), 0, size)
+        return b"".join(parts), blob_checksum(header)
+
+
+@dataclass(frozen=True)
+class EpisodeHeader:
+    """A parsed episode header."""
+
+    file: str
+    length: int
+    data_start: int
+    file_size: int
+    header_nbytes: int
+    checksum: str
+    arrays: Mapping[str, Mapping[str, Any]]
+    metadata: Mapping[str, Any]
+    preset: str
+
+    def spec(self, key: str) -> ArraySpec:
+        return ArraySpec.from_json(self.arrays[key])
+
+    def chain(self, key: str) -> CodecChain:
+        return chain_from_json(self.arrays[key]["codecs"])
+
+
+def parse_preamble(file: str, data: bytes | memoryview, actual_size: int) -> tuple[int, int, int]:
+    """Check the 32-byte preamble; returns ``(header_length, header_crc, file_size)``."""
+    if len(data) < PREAMBLE_SIZE:
+        raise CorruptEpisodeError(
+            f"{file}: truncated: {actual_size} bytes, shorter than the {PREAMBLE_SIZE}-byte "
+            "preamble of a Knonik episode file"
+        )
+    magic, version, header_len, header_crc, reserved, size = _PREAMBLE.unpack_from(data)
+    if magic != MAGIC:
+        raise CorruptEpisodeError(
+            f"{file}: not a Knonik episode file: magic {bytes(magic)!r}, expected {MAGIC!r}"
+        )
+    if version != FORMAT_VERSION:
+        raise UnsupportedFormatVersionError(
+            f"{file}: episode format version {version} is not supported; this library reads "
+            f"version {FORMAT_VERSION}. Upgrade knonik-torchrl or re-convert the dataset."
+        )
+    if reserved != 0:
+        raise CorruptEpisodeError(
+            f"{file}: corrupt preamble: reserved field is {reserved}, expected 0"
+        )
+    if size != actual_size:
+        raise CorruptEpisodeError(
+            f"{file}: truncated or corrupt: file is {actual_size} bytes, the preamble expects {size}"  # noqa: E501
+        )
+    if PREAMBLE_SIZE + header_len > size:
+        raise CorruptEpisodeError(
+            f"{file}: corrupt preamble: header length {header_len} exceeds the file size {size}"
+        )
+    return header_len, header_crc, size
+
+
+def parse_header(
+    file: str, preamble_and_header: bytes | memoryview, actual_size: int
+) -> EpisodeHeader:
+    """Parse and check the preamble and JSON header (``preamble_and_header`` starts at 0)."""
+    header_len, header_crc, size = parse_preamble(file, preamble_and_header, actual_size)
+    raw = bytes(preamble_and_header[PREAMBLE_SIZE : PREAMBLE_SIZE + header_len])
+    if len(raw) != header_len:
+        raise CorruptEpisodeError(f"{file}: truncated header: {len(raw)} of {header_len} bytes")
+    if zlib.crc32(raw) != header_crc:
+        raise CorruptEpisodeError(
+            f"{file}: corrupt header: CRC-32 {zlib.crc32(raw):08x}, expected {header_crc:08x}"
+        )
+    try:
+        obj = json.loads(raw.decode("utf-8"))
+        arrays = obj["arrays"]
+        length = int(obj["length"])
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise CorruptEpisodeError(f"{file}: corrupt header JSON: {exc}") from None
+    if obj.get("format_version") != FORMAT_VERSION:
+        raise UnsupportedFormatVersionError(
+            f"{file}: header format version {obj.get('format_version')} is not supported; "
+            f"expected {FORMAT_VERSION}"
+        )
+    data_start = _align(PREAMBLE_SIZE + header_len)
+    for key, entry in arrays.items():
+        end = data_start + int(entry["offset"]) + int(entry["nbytes"])
+        if end > size:
+            raise CorruptEpisodeError(
+                f"{file}: key {key!r}: blob ends at byte {end}, past the end of the file ({size})"
+            )
+    return EpisodeHeader(
+        file=file,
+        length=length,
+        data_start=data_start,
+        file_size=size,
+        header_nbytes=header_len,
+        checksum=blob_checksum(raw),
+        arrays=arrays,
+        metadata=obj.get("metadata", {}),
+        preset=str(obj.get("preset", "")),
+    )
+
+
+def decode_blob(
+    header: EpisodeHeader, key: str, blob: bytes | memoryview, *, verify: bool = True
+) -> np.ndarray:
+    """Check a blob against its checksum and decode it.
+
+    Raises:
+        CorruptEpisodeError: the blob is short, fails its checksum or does not decode.
+        UnknownCodecError: the chain names a codec that is not registered.
+    """
+    entry = header.arrays[key]
+    if len(blob) != int(entry["nbytes"]):
+        raise CorruptEpisodeError(
+            f"{header.file}: key {key!r}: truncated blob: {len(blob)} of {entry['nbytes']} bytes"
+        )
+    if verify:
+        actual = blob_checksum(blob)
+        if actual != entry["checksum"]:
+            raise CorruptEpisodeError(
+                f"{header.file}: key {key!r}: checksum mismatch: blob hashes to {actual}, header "
+                f"expects {entry['checksum']}; the file is corrupt, restore or re-convert it"
+            )
+    chain = header.chain(key)
+    try:
+        return decode_chain(chain, bytes(blob), header.spec(key))
+    except CodecError as exc:
+        raise CorruptEpisodeError(f"{header.file}: key {key!r}: cannot decode: {exc}") from None
+
+
+def check_padding(header: EpisodeHeader, data: bytes | memoryview) -> None:
+    """Check that every byte outside the header and blobs is zero (whole-file reads)."""
+    view = memoryview(data)
+    spans: list[tuple[int, int]] = []
+    spans.append((PREAMBLE_SIZE + header.header_nbytes, header.data_start))
+    pos = header.data_start
+    for entry in sorted(header.arrays.values(), key=lambda e: int(e["offset"])):
+        start = header.data_start + int(entry["offset"])
+        spans.append((pos, start))
+        pos = start + int(entry["nbytes"])
+    spans.append((pos, header.file_size))
+    for lo, hi in spans:
+        if hi > lo and any(view[lo:hi]):
+            raise CorruptEpisodeError(
+                f"{header.file}: corrupt padding: non-zero bytes in [{lo}, {hi}) where zeros are expected"  # noqa: E501
+            )
+
+
+def file_keys(header: EpisodeHeader, keys: Sequence[str] | None) -> list[str]:
+    return list(header.arrays) if keys is None else list(keys)

@@ -1,0 +1,139 @@
+"""Array specifications and validation of the arrays handed to a writer."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from knonik_torchrl.errors import InvalidEpisodeError
+
+__all__ = ["ArraySpec", "SUPPORTED_DTYPES", "validate_arrays", "check_key", "stream_kind"]
+
+#: dtypes an episode may hold (stored little-endian).
+SUPPORTED_DTYPES = (
+    "bool",
+    "int8", "int16", "int32", "int64",
+    "uint8", "uint16", "uint32", "uint64",
+    "float16", "float32", "float64",
+)  # fmt: skip
+
+#: smallest height and width for an array to count as an image stream.
+MIN_IMAGE_SIZE = 16
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """dtype name and shape of an array (per step in a schema, whole in a codec call).
+
+    Examples:
+        >>> ArraySpec("uint8", (128, 128, 3))
+        ArraySpec(dtype='uint8', shape=(128, 128, 3))
+        >>> ArraySpec.of(np.zeros((4, 7))).to_json()
+        {'dtype': 'float64', 'shape': [4, 7]}
+    """
+
+    dtype: str
+    shape: tuple[int, ...]
+
+    @classmethod
+    def of(cls, array: np.ndarray) -> ArraySpec:
+        """The spec of ``array``."""
+        return cls(np.dtype(array.dtype).name, tuple(int(s) for s in array.shape))
+
+    @property
+    def np_dtype(self) -> np.dtype:
+        return np.dtype(self.dtype)
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64)) * self.np_dtype.itemsize
+
+    def to_json(self) -> dict:
+        return {"dtype": self.dtype, "shape": list(self.shape)}
+
+    @classmethod
+    def from_json(cls, obj: Mapping) -> ArraySpec:
+        return cls(str(obj["dtype"]), tuple(int(s) for s in obj["shape"]))
+
+
+def stream_kind(spec: ArraySpec) -> str:
+    """Classify a whole-episode array ``(T, ...)`` as ``rgb``, ``gray``, ``depth`` or ``array``.
+
+    Examples:
+        >>> stream_kind(ArraySpec("uint8", (10, 128, 128, 3)))
+        'rgb'
+        >>> stream_kind(ArraySpec("uint16", (10, 64, 64, 1)))
+        'depth'
+        >>> stream_kind(ArraySpec("float64", (10, 7)))
+        'array'
+    """
+    step = spec.shape[1:]
+    image_like = len(step) in (2, 3) and min(step[:2]) >= MIN_IMAGE_SIZE
+    if not image_like:
+        return "array"
+    channels = step[2] if len(step) == 3 else 1
+    if spec.dtype == "uint8" and channels == 3:
+        return "rgb"
+    if spec.dtype == "uint8" and channels == 1:
+        return "gray"
+    if spec.dtype == "uint16" and channels == 1:
+        return "depth"
+    return "array"
+
+
+def check_key(key: object) -> str:
+    """Check that ``key`` is a ``/``-separated path such as ``"obs/agentview_rgb"``."""
+    if not isinstance(key, str) or not key or any(part == "" for part in key.split("/")):
+        raise InvalidEpisodeError(
+            f"key {key!r}: expected a non-empty '/'-separated path such as "
+            "'obs/agentview_rgb' (no leading, trailing or doubled '/')"
+        )
+    return key
+
+
+def validate_arrays(arrays: Mapping[str, object]) -> dict[str, np.ndarray]:
+    """Check that ``arrays`` can form an episode and return them as little-endian arrays.
+
+    Raises:
+        InvalidEpisodeError: no arrays, a bad key, a scalar, an unsupported dtype,
+            zero steps, or arrays whose leading (time) dimensions differ.
+    """
+    if not isinstance(arrays, Mapping) or not arrays:
+        raise InvalidEpisodeError(
+            "episode has no arrays: expected a mapping of key -> np.ndarray with at least "
+            f"one entry, got {type(arrays).__name__} of length {len(arrays) if hasattr(arrays, '__len__') else '?'}"  # noqa: E501
+        )
+    out: dict[str, np.ndarray] = {}
+    for key, value in arrays.items():
+        check_key(key)
+        array = np.asarray(value)
+        name = array.dtype.name
+        if name not in SUPPORTED_DTYPES:
+            raise InvalidEpisodeError(
+                f"key {key!r}: unsupported dtype {array.dtype}; expected one of "
+                f"{', '.join(SUPPORTED_DTYPES)}. Convert the array first (e.g. .astype(np.float32))."  # noqa: E501
+            )
+        if array.ndim == 0:
+            raise InvalidEpisodeError(
+                f"key {key!r}: expected an array with a leading time dimension, got a scalar; "
+                "store per-episode values in metadata instead"
+            )
+        if array.dtype.byteorder == ">":
+            array = array.astype(array.dtype.newbyteorder("<"))
+        out[key] = np.ascontiguousarray(array)
+    lengths = {key: a.shape[0] for key, a in out.items()}
+    if len(set(lengths.values())) > 1:
+        first = next(iter(lengths))
+        other = next(k for k, n in lengths.items() if n != lengths[first])
+        raise InvalidEpisodeError(
+            f"ragged episode: key {other!r} has {lengths[other]} steps but key {first!r} has "
+            f"{lengths[first]}; every array must share the leading time dimension "
+            f"(lengths: {lengths})"
+        )
+    if next(iter(lengths.values())) == 0:
+        raise InvalidEpisodeError(
+            f"empty episode: every array has 0 steps (keys: {sorted(out)}); expected at least one"
+        )
+    return out

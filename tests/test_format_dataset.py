@@ -1,0 +1,380 @@
+"""Dataset / DatasetWriter / manifest / .knk episode files."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from knonik_torchrl.errors import (
+    CorruptEpisodeError,
+    EpisodeNotFoundError,
+    InvalidEpisodeError,
+    SchemaMismatchError,
+    UnknownCodecError,
+    UnsupportedFormatVersionError,
+)
+from knonik_torchrl.format import (
+    ArraySpec,
+    Dataset,
+    DatasetWriter,
+    Preset,
+    StreamPolicy,
+    encode_episode,
+)
+from knonik_torchrl.format.codecs import Bytes, Zstd
+from knonik_torchrl.format.episode import ALIGNMENT, MAGIC, PREAMBLE_SIZE
+
+FAST = Preset(
+    "test-fast", rgb=StreamPolicy(((Bytes(), Zstd(3)),)), array=StreamPolicy(((Bytes(), Zstd(3)),))
+)
+
+
+def _assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert list(a) == list(b)
+    for key in a:
+        assert a[key].dtype == b[key].dtype, key
+        assert a[key].shape == b[key].shape, key
+        assert a[key].tobytes() == b[key].tobytes(), key
+
+
+@pytest.fixture
+def small_dataset(tmp_path, episode_factory):
+    path = tmp_path / "ds"
+    episodes = [episode_factory(length=n, size=16, seed=n) for n in (6, 9)]
+    with DatasetWriter(path, preset=FAST) as w:
+        for i, ep in enumerate(episodes):
+            w.add_episode(ep, metadata={"task": "pick", "demo_id": i})
+    return path, episodes
+
+
+def test_round_trip_lossless(tmp_path, episode_factory):
+    ep = episode_factory(length=12, size=32)
+    with DatasetWriter(tmp_path / "ds", preset="lossless") as w:
+        assert w.add_episode(ep, metadata={"task": "t", "language_instruction": "pick"}) == 0
+    ds = Dataset(tmp_path / "ds")
+    _assert_same(ds.read_episode(0), ep)
+    assert ds.episode(0).metadata == {"task": "t", "language_instruction": "pick"}
+    assert ds.schema["obs/agentview_rgb"] == ArraySpec("uint8", (32, 32, 3))
+    assert ds.nbytes == os.path.getsize(ds.file(0))
+    assert ds.raw_nbytes == sum(a.nbytes for a in ep.values())
+    assert sum(ds.key_nbytes().values()) < ds.nbytes
+
+
+def test_summary_and_subset(small_dataset):
+    path, episodes = small_dataset
+    ds = Dataset(path)
+    assert len(ds) == 2 and ds.num_steps == 15
+    assert ds.episode_lengths.dtype == np.int64 and ds.episode_lengths.tolist() == [6, 9]
+    sub = ds.read_episode(1, keys=["actions", "obs/agentview_rgb"])
+    assert list(sub) == ["actions", "obs/agentview_rgb"]
+    np.testing.assert_array_equal(sub["actions"], episodes[1]["actions"])
+    assert ds.read_episode(-1)["states"].shape == (9, 110)
+    info = ds.episode(1)
+    assert (info.length, info.file) == (9, "episodes/episode_000001.knk")
+    assert info.metadata == {"task": "pick", "demo_id": 1}
+    assert ds.cache_token(0) != ds.cache_token(1)
+    assert ds.cache_token(0) == Dataset(path).cache_token(0)
+
+
+def test_file_layout_aligned(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    data = open(ds.file(0), "rb").read()
+    assert data[:8] == MAGIC
+    header = ds.read_header(0)
+    assert header.data_start % ALIGNMENT == 0
+    for entry in header.arrays.values():
+        assert (header.data_start + entry["offset"]) % ALIGNMENT == 0
+        assert {"dtype", "shape", "codecs", "offset", "nbytes", "checksum"} <= set(entry)
+
+
+def test_append_metadata_quarantine(small_dataset, episode_factory):
+    path, _ = small_dataset
+    with DatasetWriter(path, preset=None, append=True) as w:
+        assert w.add_episode(episode_factory(length=4, size=16)) == 2
+    ds = Dataset(path)
+    assert len(ds) == 3 and ds.preset == "test-fast"
+    ds.update_metadata(0, {"score": 0.5})
+    ds.set_quarantine([2, 0])
+    again = Dataset(path)
+    assert again.episode(0).metadata == {"task": "pick", "demo_id": 0, "score": 0.5}
+    assert again.quarantined == frozenset({0, 2})
+    manifest = json.loads((path / "manifest.json").read_text())
+    assert manifest["quarantine"] == [0, 2]
+    assert not [f for f in os.listdir(path) if f.endswith(".tmp")]
+
+
+def test_encode_episode_is_picklable(tmp_path, episode_factory):
+    enc = encode_episode(episode_factory(length=5, size=16), preset=FAST, metadata={"a": 1})
+    enc2 = pickle.loads(pickle.dumps(enc))
+    with DatasetWriter(tmp_path / "ds", preset=FAST) as w:
+        assert w.add_encoded(enc2, metadata={"b": 2}) == 0
+    ds = pickle.loads(pickle.dumps(Dataset(tmp_path / "ds")))
+    assert ds.episode(0).metadata == {"a": 1, "b": 2}
+    assert ds.read_episode(0)["actions"].shape == (5, 7)
+
+
+def test_existing_dataset_needs_append(small_dataset):
+    path, _ = small_dataset
+    with pytest.raises(FileExistsError, match=re.escape(f"{path}: already holds a Knonik dataset")):
+        DatasetWriter(path)
+
+
+@pytest.mark.parametrize(
+    ("arrays", "message"),
+    [
+        ({}, "episode has no arrays"),
+        (
+            {"a": np.zeros((3, 2)), "b": np.zeros((4,))},
+            "ragged episode: key 'b' has 4 steps but key 'a' has 3",
+        ),
+        ({"a": np.zeros((0, 2))}, "empty episode: every array has 0 steps (keys: ['a'])"),
+        ({"a": np.zeros(3, dtype=np.complex64)}, "key 'a': unsupported dtype complex64"),
+        ({"a": np.array(["x", "y"])}, "key 'a': unsupported dtype <U1"),
+        (
+            {"a": np.float64(1.0)},
+            "key 'a': expected an array with a leading time dimension, got a scalar",
+        ),
+        ({"/a": np.zeros(3)}, "key '/a': expected a non-empty '/'-separated path"),
+        ({"a//b": np.zeros(3)}, "key 'a//b': expected a non-empty '/'-separated path"),
+    ],
+    ids=[
+        "empty",
+        "ragged",
+        "zero-steps",
+        "complex",
+        "str",
+        "scalar",
+        "leading-slash",
+        "double-slash",
+    ],
+)
+def test_invalid_episode_rejected_before_writing(tmp_path, arrays, message):
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        with pytest.raises(InvalidEpisodeError, match=re.escape(message)):
+            w.add_episode(arrays)
+    assert os.listdir(path / "episodes") == []
+    assert Dataset(path).__len__() == 0
+
+
+def test_bad_metadata_rejected(tmp_path):
+    with DatasetWriter(tmp_path / "ds", preset=FAST) as w:
+        with pytest.raises(
+            InvalidEpisodeError, match=re.escape("metadata key 'obj': value of type object")
+        ):
+            w.add_episode({"a": np.zeros(3)}, metadata={"obj": object()})
+    assert os.listdir(tmp_path / "ds" / "episodes") == []
+
+
+def test_schema_mismatch(small_dataset, episode_factory):
+    path, _ = small_dataset
+    ep = episode_factory(length=4, size=16)
+    with DatasetWriter(path, append=True, preset=FAST) as w:
+        bad = dict(ep, actions=ep["actions"].astype(np.float32))
+        with pytest.raises(
+            SchemaMismatchError,
+            match=re.escape(
+                f"{path}: key 'actions': expected dtype float64 with step shape (7,), got dtype float32 with step shape (7,)"  # noqa: E501
+            ),
+        ):
+            w.add_episode(bad)
+        missing = {k: v for k, v in ep.items() if k != "states"}
+        with pytest.raises(
+            SchemaMismatchError, match=re.escape("missing ['states'], unexpected []")
+        ):
+            w.add_episode(missing)
+        wrong = dict(ep, states=ep["states"][:, :10])
+        with pytest.raises(
+            SchemaMismatchError,
+            match=re.escape(
+                "key 'states': expected dtype float64 with step shape (110,), got dtype float64 with step shape (10,)"  # noqa: E501
+            ),
+        ):
+            w.add_encoded(encode_episode(wrong, preset=FAST))
+    assert len(Dataset(path)) == 2
+    assert len(os.listdir(path / "episodes")) == 2
+
+
+def test_unknown_preset_and_codec(tmp_path, small_dataset):
+    with pytest.raises(
+        UnknownCodecError, match=re.escape("unknown preset 'nope': expected one of")
+    ):
+        encode_episode({"a": np.zeros(3)}, preset="nope")
+    path, _ = small_dataset
+    ds = Dataset(path)
+    file = ds.file(0)
+    data = open(file, "rb").read()
+    header = data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
+    obj = json.loads(header)
+    key = next(iter(obj["arrays"]))
+    obj["arrays"][key]["codecs"][0]["name"] = "mystery"
+    _rewrite_header(file, data, obj)
+    _fix_manifest_checksum(path, 0, file)
+    with pytest.raises(
+        UnknownCodecError, match=re.escape("unknown codec 'mystery': expected one of")
+    ):
+        Dataset(path).read_episode(0)
+
+
+def _rewrite_header(file, data, obj):
+    import zlib
+
+    from knonik_torchrl.format.episode import _PREAMBLE, _align
+
+    old_len = int.from_bytes(data[12:16], "little")
+    old_start = _align(PREAMBLE_SIZE + old_len)
+    header = json.dumps(obj).encode()
+    start = _align(PREAMBLE_SIZE + len(header))
+    body = data[old_start:]
+    size = start + len(body)
+    pre = _PREAMBLE.pack(
+        MAGIC, obj.get("format_version", 1), len(header), zlib.crc32(header), 0, size
+    )
+    with open(file, "wb") as f:
+        f.write(pre + header + b"\0" * (start - PREAMBLE_SIZE - len(header)) + body)
+
+
+def _fix_manifest_checksum(path, i, file):
+    from knonik_torchrl.format.episode import blob_checksum
+
+    data = open(file, "rb").read()
+    header = data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["episodes"][i]["checksum"] = blob_checksum(header)
+    manifest["episodes"][i]["nbytes"] = len(data)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_corrupt_truncated_foreign(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    file = ds.file(0)
+    data = open(file, "rb").read()
+    open(file, "wb").write(data[:-10])
+    with pytest.raises(
+        CorruptEpisodeError,
+        match=re.escape(
+            f"{file}: truncated or corrupt: file is {len(data) - 10} bytes, the preamble expects {len(data)}"  # noqa: E501
+        ),
+    ):
+        ds.read_episode(0)
+    open(file, "wb").write(b"PK\x03\x04 not an episode" * 4)
+    with pytest.raises(
+        CorruptEpisodeError,
+        match=re.escape(f"{file}: not a Knonik episode file: magic b'PK\\x03\\x04 not'"),
+    ):
+        ds.read_episode(0)
+    open(file, "wb").write(b"\x89K")
+    with pytest.raises(
+        CorruptEpisodeError,
+        match=re.escape(f"{file}: truncated: 2 bytes, shorter than the 32-byte preamble"),
+    ):
+        ds.read_episode(0, keys=["actions"])
+    os.remove(file)
+    with pytest.raises(EpisodeNotFoundError, match=re.escape(f"{file}: no such file")):
+        ds.read_episode(0)
+
+
+def test_blob_checksum_mismatch_names_key(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    header = ds.read_header(0)
+    entry = header.arrays["actions"]
+    pos = header.data_start + entry["offset"] + entry["nbytes"] // 2
+    raw = bytearray(open(ds.file(0), "rb").read())
+    raw[pos] ^= 0x10
+    open(ds.file(0), "wb").write(bytes(raw))
+    for keys in (None, ["actions"]):
+        with pytest.raises(
+            CorruptEpisodeError, match=re.escape(f"{ds.file(0)}: key 'actions': checksum mismatch")
+        ):
+            Dataset(path).read_episode(0, keys=keys)
+    with pytest.raises(CorruptEpisodeError, match=re.escape("key 'actions': checksum mismatch")):
+        Dataset(path).verify_episode(0)
+
+
+def test_unsupported_version(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    raw = bytearray(open(ds.file(0), "rb").read())
+    raw[8:12] = (7).to_bytes(4, "little")
+    open(ds.file(0), "wb").write(bytes(raw))
+    with pytest.raises(
+        UnsupportedFormatVersionError,
+        match=re.escape(f"{ds.file(0)}: episode format version 7 is not supported"),
+    ):
+        ds.read_episode(0)
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(
+        UnsupportedFormatVersionError, match=re.escape("dataset format version 99 is not supported")
+    ):
+        Dataset(path)
+
+
+def test_missing_and_corrupt_manifest(tmp_path, small_dataset):
+    with pytest.raises(EpisodeNotFoundError, match=re.escape(f"{tmp_path}: no manifest.json")):
+        Dataset(tmp_path)
+    path, _ = small_dataset
+    (path / "manifest.json").write_text("{not json")
+    with pytest.raises(
+        CorruptEpisodeError, match=re.escape(f"{path}/manifest.json: corrupt manifest JSON")
+    ):
+        Dataset(path)
+
+
+def test_replaced_file_detected(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    os.replace(ds.file(1), ds.file(0))
+    with pytest.raises(CorruptEpisodeError, match=re.escape("does not match the manifest's")):
+        ds.read_episode(0)
+
+
+def test_random_bit_flips_always_detected(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    file = ds.file(0)
+    original = open(file, "rb").read()
+    rng = np.random.default_rng(0)
+    positions = list(rng.integers(0, len(original), 150)) + list(range(0, 64)) + [len(original) - 1]
+    for pos in positions:
+        raw = bytearray(original)
+        raw[pos] ^= 1 << int(rng.integers(0, 8))
+        open(file, "wb").write(bytes(raw))
+        with pytest.raises((CorruptEpisodeError, UnsupportedFormatVersionError)):
+            Dataset(path).read_episode(0)
+        with pytest.raises((CorruptEpisodeError, UnsupportedFormatVersionError)):
+            Dataset(path).verify_episode(0, deep=True)
+    open(file, "wb").write(original)
+    Dataset(path).verify_episode(0, deep=True)
+
+
+def test_index_errors(small_dataset):
+    path, _ = small_dataset
+    ds = Dataset(path)
+    with pytest.raises(
+        IndexError, match=re.escape(f"{path}: episode 5 out of range; the dataset has 2 episodes")
+    ):
+        ds.read_episode(5)
+    with pytest.raises(KeyError, match=re.escape("no key 'nope'")):
+        ds.read_episode(0, keys=["nope"])
+
+
+def test_import_format_without_torch():
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import knonik_torchrl.format as f, knonik_torchrl\n"
+        "assert knonik_torchrl.Dataset is f.Dataset\n"
+        "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,0 +1,172 @@
+"""A 2 Hz hardware monitor: CPU and RAM via psutil, GPU utilisation/memory/power via NVML.
+
+NVML comes from the optional ``nvidia-ml-py`` package (``pynvml``); without it, or
+without a GPU, the GPU fields are ``None``. Energy is NVML power integrated over
+the monitor's samples (trapezoid).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+
+__all__ = ["HardwareMonitor", "process_tree_rss"]
+
+
+def process_tree_rss(pid: int | None = None) -> int:
+    """Resident set size in bytes of a process and all its live children.
+
+    Examples:
+        >>> process_tree_rss() > 0
+        True
+    """
+    try:
+        proc = psutil.Process(pid or os.getpid())
+        procs = [proc, *proc.children(recursive=True)]
+    except psutil.Error:
+        return 0
+    total = 0
+    for p in procs:
+        try:
+            total += p.memory_info().rss
+        except psutil.Error:
+            continue
+    return total
+
+
+class _NVML:
+    def __init__(self, index: int = 0) -> None:
+        self.handle: Any = None
+        try:
+            import pynvml  # type: ignore[import-not-found]
+
+            pynvml.nvmlInit()
+            if pynvml.nvmlDeviceGetCount() > index:
+                self.handle = pynvml.nvmlDeviceGetHandleByIndex(index)
+                self.nvml = pynvml
+                self.name = pynvml.nvmlDeviceGetName(self.handle)
+        except Exception:  # no package, no driver, no GPU
+            self.handle = None
+
+    def sample(self) -> dict[str, float | None]:
+        if self.handle is None:
+            return {"gpu_util_pct": None, "gpu_mem_bytes": None, "gpu_power_w": None}
+        n = self.nvml
+        try:
+            util = n.nvmlDeviceGetUtilizationRates(self.handle).gpu
+            mem = n.nvmlDeviceGetMemoryInfo(self.handle).used
+            power = n.nvmlDeviceGetPowerUsage(self.handle) / 1000.0
+        except Exception:
+            return {"gpu_util_pct": None, "gpu_mem_bytes": None, "gpu_power_w": None}
+        return {"gpu_util_pct": float(util), "gpu_mem_bytes": float(mem), "gpu_power_w": power}
+
+
+class HardwareMonitor:
+    """Samples the machine every ``1 / hz`` seconds in a daemon thread.
+
+    Args:
+        hz: sampling rate (2 Hz by default).
+        log_path: optional JSON-lines file, one sample per line.
+        gpu_index: NVML device index.
+
+    Examples:
+        >>> with HardwareMonitor(hz=20) as mon:
+        ...     time.sleep(0.15)
+        >>> mon.summary()["peak_rss_bytes"] > 0
+        True
+    """
+
+    def __init__(
+        self, *, hz: float = 2.0, log_path: str | os.PathLike[str] | None = None, gpu_index: int = 0
+    ) -> None:
+        self.interval = 1.0 / hz
+        self.log_path = Path(log_path) if log_path is not None else None
+        self.gpu_index = gpu_index
+        self.samples: list[dict[str, Any]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._nvml: _NVML | None = None
+        self._t0 = 0.0
+
+    def _sample(self) -> dict[str, Any]:
+        vm = psutil.virtual_memory()
+        assert self._nvml is not None
+        rec: dict[str, Any] = {
+            "t": time.perf_counter() - self._t0,
+            "cpu_pct": psutil.cpu_percent(interval=None),
+            "ram_used_bytes": int(vm.total - vm.available),
+            "rss_tree_bytes": process_tree_rss(),
+        }
+        rec.update(self._nvml.sample())
+        return rec
+
+    def _run(self) -> None:
+        fh = open(self.log_path, "a") if self.log_path is not None else None  # noqa: SIM115
+        try:
+            while not self._stop.is_set():
+                rec = self._sample()
+                self.samples.append(rec)
+                if fh is not None:
+                    fh.write(json.dumps(rec) + "\n")
+                    fh.flush()
+                self._stop.wait(self.interval)
+        finally:
+            if fh is not None:
+                fh.close()
+
+    def start(self) -> HardwareMonitor:
+        if self._thread is not None:
+            return self
+        self._nvml = _NVML(self.gpu_index)
+        self._t0 = time.perf_counter()
+        psutil.cpu_percent(interval=None)
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="knonik-hwmon", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._thread = None
+
+    def __enter__(self) -> HardwareMonitor:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def summary(self) -> dict[str, Any]:
+        """Peaks and means over the samples, plus NVML energy in joules (or ``None``)."""
+        s = self.samples
+        rss = [r["rss_tree_bytes"] for r in s] + [process_tree_rss()]
+        gpu_mem = [r["gpu_mem_bytes"] for r in s if r.get("gpu_mem_bytes") is not None]
+        gpu_util = [r["gpu_util_pct"] for r in s if r.get("gpu_util_pct") is not None]
+        power = [(r["t"], r["gpu_power_w"]) for r in s if r.get("gpu_power_w") is not None]
+        energy = None
+        if len(power) >= 2:
+            energy = sum(
+                (t1 - t0) * (p0 + p1) / 2 for (t0, p0), (t1, p1) in zip(power, power[1:])
+            )
+        cpu = [r["cpu_pct"] for r in s]
+        return {
+            "samples": len(s),
+            "hz": 1.0 / self.interval,
+            "peak_rss_bytes": int(max(rss)),
+            "mean_cpu_pct": float(sum(cpu) / len(cpu)) if cpu else None,
+            "peak_ram_used_bytes": int(max((r["ram_used_bytes"] for r in s), default=0)),
+            "gpu_present": bool(gpu_mem),
+            "peak_gpu_mem_bytes": int(max(gpu_mem)) if gpu_mem else None,
+            "mean_gpu_util_pct": float(sum(gpu_util) / len(gpu_util)) if gpu_util else None,
+            "gpu_energy_j": energy,
+        }

@@ -1,0 +1,159 @@
+"""Index normalisation and the batch path: copy windows into preallocated tensors.
+
+TensorDict fancy indexing of ``[B, T]`` uint8 images is several times slower than
+copying each window's contiguous slice, so windows that look like windows (one episode,
+consecutive steps, edge steps repeated) are copied slice by slice; anything else falls
+back to one fancy-index per episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["normalize_index", "gather"]
+
+
+def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Flat ``np.int64`` step indices and the output batch shape of ``index``.
+
+    Raises:
+        IndexError: an index is out of ``[-length, length)``.
+        TypeError: the index is not an int, slice, range, sequence, array or tensor.
+    """
+    if isinstance(index, tuple):
+        if len(index) != 1:
+            raise IndexError(
+                f"KnonikStorage is one-dimensional (steps); got a {len(index)}-element "
+                f"index tuple {index!r}."
+            )
+        index = index[0]
+    if isinstance(index, (int, np.integer)):
+        arr = np.asarray([int(index)], dtype=np.int64)
+        shape: tuple[int, ...] = ()
+    elif isinstance(index, slice):
+        arr = np.arange(*index.indices(length), dtype=np.int64)
+        shape = (arr.size,)
+    elif isinstance(index, range):
+        arr = np.asarray(index, dtype=np.int64)
+        shape = (arr.size,)
+    elif isinstance(index, torch.Tensor):
+        if index.dtype == torch.bool:
+            index = index.nonzero().squeeze(-1)
+        arr = index.detach().to("cpu", torch.int64).numpy()
+        shape = tuple(arr.shape)
+        arr = arr.reshape(-1)
+    elif isinstance(index, (np.ndarray, Sequence)):
+        arr = np.asarray(index)
+        if arr.dtype == bool:
+            arr = np.flatnonzero(arr)
+        if arr.size and arr.dtype.kind not in "iu":
+            raise TypeError(f"KnonikStorage indices must be integers, got dtype {arr.dtype}.")
+        arr = arr.astype(np.int64)
+        shape = tuple(arr.shape)
+        arr = arr.reshape(-1)
+    else:
+        raise TypeError(
+            f"KnonikStorage cannot be indexed with {type(index).__name__}; use an int, "
+            "slice, range, list, numpy array or tensor of step indices."
+        )
+    if arr.size:
+        low, high = int(arr.min()), int(arr.max())
+        if low < -length or high >= length:
+            bad = low if low < -length else high
+            raise IndexError(
+                f"step index {bad} is out of range for a KnonikStorage of {length} steps."
+            )
+        if low < 0:
+            arr = np.where(arr < 0, arr + length, arr)
+    return arr, shape
+
+
+def _window_rows(steps: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """For ``[B, T]`` steps: which rows are clamped windows, with their layout."""
+    width = steps.shape[1]
+    lo = steps.min(1)
+    hi = steps.max(1)
+    front = (steps == lo[:, None]).sum(1) - 1
+    expected = np.clip(lo[:, None] - front[:, None] + np.arange(width), lo[:, None], hi[:, None])
+    ok = (expected == steps).all(1) & (episodes == episodes[:, :1]).all(1)
+    return ok, lo, hi, front
+
+
+def gather(
+    steps: np.ndarray,
+    shape: tuple[int, ...],
+    episodes: np.ndarray,
+    local: np.ndarray,
+    arrays: Callable[[int], Mapping[str, np.ndarray]],
+    specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
+) -> dict[str, torch.Tensor]:
+    """Copy the steps at ``(episodes, local)`` into fresh tensors of batch ``shape``.
+
+    Args:
+        steps: flat global step indices (used only to recognise windows).
+        shape: output batch shape (``()`` for a single step).
+        episodes: cache episode id of each step (flat).
+        local: step inside its episode (flat).
+        arrays: ``arrays(episode) -> {key: array [L, ...]}``.
+        specs: ``{key: (per-step shape, dtype)}`` of the output.
+    """
+    n = steps.size
+    flat_shape = (n,)
+    out = {
+        key: torch.empty(flat_shape + tuple(step_shape), dtype=_torch_dtype(dtype))
+        for key, (step_shape, dtype) in specs.items()
+    }
+    views = {key: tensor.numpy() for key, tensor in out.items()}
+    done = np.zeros(n, dtype=bool)
+    if len(shape) == 2 and n:
+        rows, width = shape
+        ep2 = episodes.reshape(rows, width)
+        loc2 = local.reshape(rows, width)
+        ok, lo, hi, front = _window_rows(loc2, ep2)
+        for row in np.flatnonzero(ok):
+            source = arrays(int(ep2[row, 0]))
+            a, b, f = int(lo[row]), int(hi[row]) + 1, int(front[row])
+            base = row * width
+            m = b - a
+            for key, view in views.items():
+                arr = source[key]
+                view[base + f : base + f + m] = arr[a:b]
+                if f:
+                    view[base : base + f] = arr[a]
+                if f + m < width:
+                    view[base + f + m : base + width] = arr[b - 1]
+        done = np.repeat(ok, width)
+    rest = np.flatnonzero(~done)
+    if rest.size:
+        for episode in np.unique(episodes[rest]):
+            sel = rest[episodes[rest] == episode]
+            source = arrays(int(episode))
+            for key, view in views.items():
+                view[sel] = source[key][local[sel]]
+    return {key: tensor.reshape(shape + tensor.shape[1:]) for key, tensor in out.items()}
+
+
+_DTYPES = {
+    np.dtype("uint8"): torch.uint8,
+    np.dtype("int8"): torch.int8,
+    np.dtype("int16"): torch.int16,
+    np.dtype("uint16"): torch.uint16,
+    np.dtype("int32"): torch.int32,
+    np.dtype("uint32"): torch.uint32,
+    np.dtype("int64"): torch.int64,
+    np.dtype("float16"): torch.float16,
+    np.dtype("float32"): torch.float32,
+    np.dtype("float64"): torch.float64,
+    np.dtype("bool"): torch.bool,
+}
+
+
+def _torch_dtype(dtype: np.dtype) -> torch.dtype:
+    try:
+        return _DTYPES[np.dtype(dtype)]
+    except KeyError:
+        raise TypeError(f"KnonikStorage cannot hold arrays of dtype {dtype} in tensors.") from None

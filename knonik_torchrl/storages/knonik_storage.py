@@ -1,0 +1,399 @@
+"""KnonikStorage: a TorchRL storage over a Knonik dataset directory.
+
+It is a :class:`~torchrl.data.replay_buffers.TensorStorage` as far as TorchRL can tell
+(``get`` returns a TensorDict whose batch shape is the index shape, so the replay buffer
+uses the identity collate), but the steps live compressed on disk and are decoded per
+episode into an :class:`~knonik_torchrl.storages.cache.EpisodeCache`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data.replay_buffers.checkpointers import StorageCheckpointerBase
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+from knonik_torchrl.errors import ReadOnlyDatasetError
+from knonik_torchrl.storages.cache import EpisodeCache
+from knonik_torchrl.storages.episodes import nested_of, select_keys, split_episodes
+from knonik_torchrl.storages.gather import gather, normalize_index
+
+__all__ = ["KnonikStorage", "KnonikStorageCheckpointer"]
+
+_STATE_FILE = "knonik_storage.json"
+_UNBOUNDED = 2**62
+
+
+class KnonikStorageCheckpointer(StorageCheckpointerBase):
+    """Saves what identifies a :class:`KnonikStorage` view (the data stays where it is)."""
+
+    def dumps(self, storage: KnonikStorage, path: str | os.PathLike) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        (path / _STATE_FILE).write_text(json.dumps(storage.state_dict(), indent=1))
+
+    def loads(self, storage: KnonikStorage, path: str | os.PathLike) -> None:
+        file = Path(path) / _STATE_FILE
+        if not file.exists():
+            raise FileNotFoundError(
+                f"{file}: no KnonikStorage state here; pass the directory given to dumps()."
+            )
+        storage.load_state_dict(json.loads(file.read_text()))
+
+
+class KnonikStorage(TensorStorage):
+    """TorchRL storage of compressed demonstrations with a capped decoded-episode cache.
+
+    ``len(storage)`` is the number of (visible) steps; ``storage[index]`` is a TensorDict
+    of batch shape ``index.shape`` with nested keys mirroring the stored paths
+    (``("obs", "agentview_rgb")`` uint8 HWC, ``"actions"``, ...) plus ``"episode"`` and
+    ``"step"`` (int64 source indices).
+
+    Args:
+        path: the dataset directory (created on the first ``extend`` when
+            ``writable=True`` and it does not exist).
+
+    Keyword Args:
+        cache: ``"mmap"`` (decoded episodes as memory-mapped files under ``cache_dir``,
+            shared by every process on the host, surviving restarts) or ``"ram"``.
+        max_active_episodes: at most this many decoded episodes resident (LRU); ``None``:
+            no cap. :class:`~knonik_torchrl.samplers.KnonikWindowSampler` sizes its active
+            pool from it.
+        cache_dir: mmap cache location (default ``$KNONIK_CACHE_DIR`` or
+            ``~/.cache/knonik/decoded``).
+        keys: stored paths (or nested tuples, or prefixes such as ``"obs"``) to load;
+            default all.
+        num_workers: background decode threads (default: CPU count, at most 8).
+        device: device of the returned TensorDicts.
+        episodes: dataset episode indices to expose (e.g. from
+            :func:`~knonik_torchrl.storages.episodes_where`); default all.
+        exclude_quarantined: hide the dataset's quarantined episodes.
+        writable: allow ``ReplayBuffer.extend`` to append whole episodes.
+        preset: codec preset of appended episodes (and of a new dataset).
+        float_dtype: floating-point arrays are returned in this dtype (default
+            ``torch.float32``; ``None`` keeps the stored dtype).
+
+    Raises:
+        EpisodeNotFoundError: ``path`` is not a dataset (and ``writable`` is False).
+    """
+
+    ndim = 1
+    supports_conditional_update = False
+    _default_checkpointer = KnonikStorageCheckpointer
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        cache: str = "mmap",
+        max_active_episodes: int | None = None,
+        cache_dir: str | os.PathLike | None = None,
+        keys: Sequence[str | tuple[str, ...]] | None = None,
+        num_workers: int | None = None,
+        device: torch.device | str = "cpu",
+        episodes: Sequence[int] | None = None,
+        exclude_quarantined: bool = True,
+        writable: bool = False,
+        preset: str = "lossless",
+        float_dtype: torch.dtype | None = torch.float32,
+        checkpointer: StorageCheckpointerBase | None = None,
+    ) -> None:
+        Storage.__init__(self, _UNBOUNDED, checkpointer=checkpointer)
+        self.path = os.fspath(path)
+        self.cache_mode = cache
+        self.max_active_episodes = max_active_episodes
+        self.cache_dir = None if cache_dir is None else os.fspath(cache_dir)
+        self.keys_requested = None if keys is None else [k if isinstance(k, str) else tuple(k) for k in keys]
+        self.num_workers = num_workers
+        self.device = torch.device(device)
+        self.episodes_requested = None if episodes is None else [int(e) for e in episodes]
+        self.exclude_quarantined = exclude_quarantined
+        self.writable = writable
+        self.preset = preset
+        self.float_dtype = float_dtype
+        self.initialized = True
+        self._storage = None
+        self._last_cursor = None
+        self.__dict__["_storage_keys"] = None
+        self._open()
+
+    # -------------------------------------------------------------- opening
+    def _open(self) -> None:
+        from knonik_torchrl.format import Dataset
+
+        exists = os.path.exists(os.path.join(self.path, "manifest.json"))
+        if not exists and self.writable:
+            self._dataset = None
+            self._set_view(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), {})
+            return
+        dataset = Dataset(self.path)
+        self._dataset = dataset
+        lengths = np.asarray(dataset.episode_lengths, dtype=np.int64)
+        if self.episodes_requested is None:
+            ids = np.arange(lengths.size, dtype=np.int64)
+        else:
+            ids = np.asarray(list(dict.fromkeys(self.episodes_requested)), dtype=np.int64)
+            bad = ids[(ids < 0) | (ids >= lengths.size)]
+            if bad.size:
+                raise IndexError(
+                    f"{self.path}: episodes={bad[:5].tolist()} are not in the dataset, which "
+                    f"holds episodes 0..{lengths.size - 1}."
+                )
+        if self.exclude_quarantined:
+            quarantined = set(getattr(dataset, "quarantined", ()) or ())
+            ids = np.asarray([i for i in ids if int(i) not in quarantined], dtype=np.int64)
+        schema = {key: spec for key, spec in dataset.schema.items()}
+        self._set_view(ids, lengths[ids], schema)
+
+    def _set_view(self, ids: np.ndarray, lengths: np.ndarray, schema: dict[str, Any]) -> None:
+        self._ids = ids
+        self._lengths = lengths
+        self._starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if lengths.size else np.zeros(0, dtype=np.int64)
+        self._num_steps = int(lengths.sum())
+        self._schema = schema
+        self._keys = select_keys(schema, self.keys_requested, where=self.path) if schema else []
+        self._specs = {}
+        for key in self._keys:
+            spec = schema[key]
+            dtype = np.dtype(spec.dtype)
+            if self.float_dtype is not None and dtype.kind == "f":
+                dtype = np.dtype(str(self.float_dtype).replace("torch.", ""))
+            self._specs[key] = (tuple(spec.shape), dtype)
+        self._cache_obj: EpisodeCache | None = None
+
+    @property
+    def _cache(self) -> EpisodeCache:
+        cache = self.__dict__.get("_cache_obj")
+        if cache is None:
+            cast = self.float_dtype
+            suffix = "" if cast is None else "." + str(cast).replace("torch.", "")
+            cache = EpisodeCache(
+                self._decode,
+                self._token,
+                self._keys,
+                mode=self.cache_mode,
+                capacity=self.max_active_episodes,
+                cache_dir=self.cache_dir,
+                num_workers=self.num_workers,
+                transform=self._cast,
+                suffix=suffix,
+            )
+            self._cache_obj = cache
+        return cache
+
+    def _decode(self, episode: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
+        assert self._dataset is not None
+        return self._dataset.read_episode(episode, keys=list(keys))
+
+    def _token(self, episode: int) -> str:
+        assert self._dataset is not None
+        return self._dataset.cache_token(episode)
+
+    def _cast(self, key: str, array: np.ndarray) -> np.ndarray:
+        dtype = self._specs[key][1]
+        return array if array.dtype == dtype else array.astype(dtype)
+
+    @property
+    def dataset(self) -> Any:
+        """The underlying :class:`~knonik_torchrl.format.Dataset` (None before any write)."""
+        return self._dataset
+
+    # ------------------------------------------------ the sampler's interface
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """Lengths of the visible episodes, ``np.int64 [N]``."""
+        return self._lengths
+
+    @property
+    def episode_ids(self) -> np.ndarray:
+        """Dataset index of each visible episode, ``np.int64 [N]``."""
+        return self._ids
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """First step (in this storage's numbering) of each visible episode."""
+        return self._starts
+
+    def prefetch(self, episode_ids: Sequence[int]) -> None:
+        """Hint: decode these visible episodes next, in the background (priority order)."""
+        if len(self._ids):
+            self._cache.prefetch(int(self._ids[int(e)]) for e in episode_ids)
+
+    @property
+    def keys(self) -> list[str]:
+        """The stored paths this storage loads."""
+        return list(self._keys)
+
+    # ---------------------------------------------------------------- reads
+    def __len__(self) -> int:
+        return self._num_steps
+
+    def get(self, index: Any) -> TensorDict:
+        steps, shape = normalize_index(index, self._num_steps)
+        visible = np.searchsorted(self._starts, steps, side="right") - 1
+        local = steps - self._starts[visible]
+        episodes = self._ids[visible]
+        cache = self._cache
+        loaded = cache.get_many(np.unique(episodes).tolist()) if steps.size else {}
+        tensors = gather(steps, shape, episodes, local, loaded.__getitem__, self._specs)
+        tree: dict[str, Any] = {}
+        for key, tensor in tensors.items():
+            parts = nested_of(key)
+            node = tree
+            for part in parts[:-1]:
+                node = node.setdefault(part, {})
+            node[parts[-1]] = tensor
+        tree["episode"] = torch.from_numpy(episodes.reshape(shape))
+        tree["step"] = torch.from_numpy(local.reshape(shape))
+        out = TensorDict(tree, batch_size=shape)
+        if self.device.type != "cpu":
+            out = out.to(self.device, non_blocking=True)
+        return out
+
+    def contains(self, item: Any) -> Any:
+        if isinstance(item, (int, np.integer)):
+            return -self._num_steps <= int(item) < self._num_steps
+        if isinstance(item, torch.Tensor):
+            return (item >= -self._num_steps) & (item < self._num_steps)
+        raise NotImplementedError(f"KnonikStorage.contains does not support {type(item).__name__}.")
+
+    # --------------------------------------------------------------- writes
+    def set(self, cursor: Any, data: Any, *, set_cursor: bool = True) -> None:
+        where = f"KnonikStorage({self.path!r})"
+        if not self.writable:
+            n = len(data) if hasattr(data, "__len__") else 1
+            raise ReadOnlyDatasetError(
+                f"{where} is read-only: it cannot store {n} new step(s). Open it with "
+                "KnonikStorage(path, writable=True) to append whole episodes."
+            )
+        if not set_cursor:
+            raise ReadOnlyDatasetError(
+                f"{where} is append-only: stored steps cannot be overwritten in place. "
+                "Append whole new episodes with ReplayBuffer.extend instead."
+            )
+        if not isinstance(data, TensorDict) and not hasattr(data, "batch_size"):
+            raise TypeError(
+                f"{where}: extend() takes a TensorDict of whole episodes, got {type(data).__name__}."
+            )
+        from knonik_torchrl.format import DatasetWriter
+
+        episodes = split_episodes(data, where=where)
+        if self._cache_obj is not None:
+            self._cache_obj.wait()
+        append = self._dataset is not None
+        new_ids = []
+        with DatasetWriter(self.path, preset=self.preset, append=append) as writer:
+            for arrays in episodes:
+                new_ids.append(int(writer.add_episode(arrays)))
+        if self.episodes_requested is not None:
+            self.episodes_requested = self.episodes_requested + new_ids
+        old_cache = self._cache_obj
+        self._open()
+        if old_cache is not None and old_cache.keys == self._keys:
+            self._cache_obj = old_cache  # decoded episodes stay valid: the data is append-only
+        if set_cursor:
+            self._set_last_cursor(cursor)
+        self._bump_mutation_revision()
+
+    def _empty(self) -> None:
+        raise ReadOnlyDatasetError(
+            f"KnonikStorage({self.path!r}) cannot be emptied: its episodes live in the "
+            "dataset directory; open another dataset instead."
+        )
+
+    # ------------------------------------------------- TensorStorage shapes
+    @property
+    def _len(self) -> int:
+        return self._num_steps
+
+    @_len.setter
+    def _len(self, value: int) -> None:  # writers may try; the dataset decides
+        pass
+
+    @property
+    def _total_shape(self) -> torch.Size:
+        return torch.Size([self._num_steps])
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size([self._num_steps])
+
+    @property
+    def _is_full(self) -> bool:
+        return False
+
+    @property
+    def _len_along_dim0(self) -> int:
+        return self._num_steps
+
+    def _max_size_along_dim0(self, *, single_data: Any = None, batched_data: Any = None) -> int:
+        return self.max_size
+
+    def flatten(self) -> KnonikStorage:
+        return self
+
+    def _init(self) -> None:
+        return None
+
+    def _rand_given_ndim(self, batch_size: int) -> torch.Tensor:
+        return torch.randint(0, len(self), (batch_size,), generator=self._rng)
+
+    # ---------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        checksums = []
+        if self._dataset is not None:
+            checksums = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
+        return {
+            "path": os.path.abspath(self.path),
+            "episodes": self._ids.tolist(),
+            "checksums": checksums,
+            "keys": list(self._keys),
+            "num_steps": self._num_steps,
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.path = state_dict["path"]
+        self.episodes_requested = list(state_dict["episodes"])
+        self.exclude_quarantined = False  # the saved view is restored exactly
+        self._cache_obj = None
+        self._open()
+        if self._dataset is not None:
+            now = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
+            if now != list(state_dict["checksums"]):
+                raise ValueError(
+                    f"{self.path}: the saved KnonikStorage state names episodes whose "
+                    "content changed since it was saved (checksums differ); load it with the "
+                    "dataset it was saved from."
+                )
+        self._bump_mutation_revision()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = Storage.__getstate__(self)
+        state.pop("_dataset", None)
+        state.pop("_cache_obj", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        Storage.__setstate__(self, state)
+        self._open()
+
+    def close(self) -> None:
+        """Stop the decode threads and drop the decoded episodes."""
+        if self._cache_obj is not None:
+            self._cache_obj.close()
+            self._cache_obj = None
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(path={self.path!r}, episodes={len(self._ids)}, "
+            f"steps={self._num_steps}, cache={self.cache_mode!r}, "
+            f"max_active_episodes={self.max_active_episodes}, keys={len(self._keys)}, "
+            f"writable={self.writable})"
+        )

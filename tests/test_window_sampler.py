@@ -1,0 +1,208 @@
+"""KnonikWindowSampler: geometry, padding, order, determinism, resume, rank split."""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from knonik_torchrl.samplers import KnonikWindowSampler, WindowIndex, window_counts
+
+
+class FakeStorage:
+    """All a sampler may see of a storage: lengths, len() and prefetch()."""
+
+    def __init__(self, lengths, max_active_episodes=None):
+        self.episode_lengths = np.asarray(lengths, dtype=np.int64)
+        self.max_active_episodes = max_active_episodes
+        self.prefetched: list[list[int]] = []
+
+    def __len__(self):
+        return int(self.episode_lengths.sum())
+
+    def prefetch(self, ids):
+        self.prefetched.append(list(ids))
+
+
+LENGTHS = [12, 7, 20, 15, 9, 18, 3, 25]
+STARTS = np.concatenate([[0], np.cumsum(LENGTHS)[:-1]])
+
+
+def owner(step):
+    return int(np.searchsorted(STARTS, step, side="right") - 1)
+
+
+def robomimic_window(length, anchor, seq_len, frame_stack):
+    """robomimic SequenceDataset.get_sequence_from_demo, pads on (the LIBERO setting)."""
+    n = frame_stack - 1
+    begin, end = max(0, anchor - n), min(length, anchor + seq_len)
+    begin_pad, end_pad = max(0, n - anchor), max(0, anchor + seq_len - length)
+    steps = [begin] * begin_pad + list(range(begin, end)) + [end - 1] * end_pad
+    mask = [False] * begin_pad + [True] * (end - begin) + [False] * end_pad
+    return steps, mask
+
+
+MODES = {
+    "uniform": {},
+    "epoch": {"without_replacement": True},
+    "ordered": {"shuffle": False},
+    "pool": {"pool_size": 3},
+}
+
+
+@pytest.mark.parametrize("frame_stack", [1, 3], ids=["fs1", "fs3"])
+def test_windows_match_robomimic_padding(frame_stack):
+    storage = FakeStorage(LENGTHS)
+    sampler = KnonikWindowSampler(10, seed=0, shuffle=False, frame_stack=frame_stack)
+    total = sum(LENGTHS)
+    index, info = sampler.sample(storage, total)
+    assert index.shape == (total, frame_stack - 1 + 10) and info["mask"].dtype == torch.bool
+    row = 0
+    for ep, length in enumerate(LENGTHS):
+        for anchor in range(length):  # every step anchors a window (pad_seq_length=True)
+            steps, mask = robomimic_window(length, anchor, 10, frame_stack)
+            assert index[row].tolist() == [STARTS[ep] + s for s in steps]
+            assert info["mask"][row].tolist() == mask
+            row += 1
+
+
+def test_no_pad_windows_fit_inside_episodes():
+    storage = FakeStorage(LENGTHS)
+    sampler = KnonikWindowSampler(10, seed=1, pad=False)
+    index, info = sampler.sample(storage, 500)
+    assert bool(info["mask"].all())
+    assert {owner(s) for s in index[:, 0].tolist()} <= {0, 2, 3, 5, 7}  # episodes >= 10 steps
+    assert window_counts(np.array(LENGTHS), 10, pad=False).tolist() == [3, 0, 11, 6, 0, 9, 0, 16]
+
+
+@pytest.mark.parametrize("mode", list(MODES), ids=list(MODES))
+def test_windows_never_cross_episodes(mode):
+    sampler = KnonikWindowSampler(6, seed=3, **MODES[mode])
+    storage = FakeStorage(LENGTHS)
+    for _ in range(20):
+        index, info = sampler.sample(storage, 16)
+        for row, mask in zip(index.tolist(), info["mask"].tolist()):
+            assert len({owner(s) for s in row}) == 1
+            valid = [s for s, m in zip(row, mask) if m]
+            assert valid == list(range(valid[0], valid[0] + len(valid)))
+
+
+def test_uniform_over_all_window_starts():
+    storage = FakeStorage(LENGTHS)
+    index, _ = KnonikWindowSampler(10, seed=0).sample(storage, 40_000)
+    counts = Counter(index[:, 0].tolist())
+    assert len(counts) == sum(LENGTHS)  # every step starts some window
+    expected = 40_000 / sum(LENGTHS)
+    assert max(counts.values()) < 1.5 * expected and min(counts.values()) > 0.5 * expected
+
+
+@pytest.mark.parametrize("mode", ["epoch", "ordered"], ids=["epoch", "ordered"])
+def test_epoch_yields_every_window_once(mode):
+    storage = FakeStorage(LENGTHS)
+    sampler = KnonikWindowSampler(10, seed=0, **MODES[mode])
+    n = sum(LENGTHS)
+    index, _ = sampler.sample(storage, n)
+    assert sorted(index[:, 0].tolist()) == list(range(n))
+    assert sampler.ran_out
+    sampler.sample(storage, 1)
+    assert not sampler.ran_out
+
+
+def test_pool_holds_few_episodes_and_yields_each_window_once_per_pass():
+    storage = FakeStorage(LENGTHS)
+    sampler = KnonikWindowSampler(10, seed=5, pool_size=3, prefetch_depth=1)
+    windows = [(owner(s), s) for s in sampler.sample(storage, 600)[0][:, 0].tolist()]
+    pool_epochs = [p[1] for p in sampler._pool]
+    assert max(pool_epochs) >= 2  # several passes over the episodes happened
+    # in any stretch of 16 draws, few distinct episodes (the pool, plus replacements)
+    for i in range(0, 600 - 16, 16):
+        assert len({e for e, _ in windows[i : i + 16]}) <= 3 + 2
+    # each prefetch hint is the pool (<= 3) plus the next episode
+    assert all(len(h) <= 4 for h in storage.prefetched)
+    # after the staggered first pool, every window of an episode visit comes exactly once
+    sampler2 = KnonikWindowSampler(10, seed=5, pool_size=1)
+    starts = sampler2.sample(storage, 3 * sum(LENGTHS))[0][:, 0].tolist()
+    later = Counter(starts[sum(LENGTHS) :])
+    assert set(later.values()) <= {1, 2} and len(later) == sum(LENGTHS)
+
+
+def test_pool_size_comes_from_the_storage_cap():
+    storage = FakeStorage(LENGTHS, max_active_episodes=4)
+    sampler = KnonikWindowSampler(10, seed=0)
+    sampler.sample(storage, 8)
+    assert len(sampler._pool) == 3  # 4 - 1 episode decoded ahead
+    assert all(len(h) <= 4 for h in storage.prefetched)
+
+
+@pytest.mark.parametrize("mode", list(MODES), ids=list(MODES))
+def test_deterministic_and_resumable(mode, tmp_path):
+    storage = FakeStorage(LENGTHS)
+    a = KnonikWindowSampler(10, seed=7, **MODES[mode])
+    b = KnonikWindowSampler(10, seed=7, **MODES[mode])
+    first = [a.sample(storage, 8)[0] for _ in range(5)]
+    assert all(torch.equal(x, b.sample(storage, 8)[0]) for x in first)
+    state = a.state_dict()
+    a.dumps(tmp_path / "s")
+    expected = [a.sample(storage, 8)[0] for _ in range(40)]
+    for restored in (KnonikWindowSampler(10, seed=0, **MODES[mode]),
+                     KnonikWindowSampler(10, **MODES[mode])):
+        restored.load_state_dict(state)
+        assert all(torch.equal(x, restored.sample(storage, 8)[0]) for x in expected)
+    loaded = KnonikWindowSampler(10, **MODES[mode])
+    loaded.loads(tmp_path / "s")
+    assert torch.equal(loaded.sample(storage, 8)[0], expected[0])
+    other = KnonikWindowSampler(10, seed=8, **MODES[mode])
+    if mode != "ordered":
+        assert not torch.equal(other.sample(storage, 64)[0], first[0].repeat(8, 1))
+
+
+@pytest.mark.parametrize("mode", list(MODES), ids=list(MODES))
+def test_rank_split_is_disjoint_and_complete(mode):
+    storage = FakeStorage(LENGTHS)
+    seen = []
+    for rank in range(3):
+        sampler = KnonikWindowSampler(10, seed=2, rank=rank, world_size=3, **MODES[mode])
+        index, _ = sampler.sample(storage, 400)
+        seen.append({owner(s) for s in index[:, 0].tolist()})
+    assert all(not (seen[i] & seen[j]) for i in range(3) for j in range(i + 1, 3))
+    assert set().union(*seen) == set(range(len(LENGTHS)))
+
+
+def test_window_index_round_trip():
+    wi = WindowIndex(np.array(LENGTHS), 10, frame_stack=2, pad=False)
+    ids = np.arange(len(wi))
+    episodes, anchors = wi.locate(ids)
+    assert np.array_equal(wi.window_id(episodes, anchors), ids)
+    steps, mask = wi.steps(episodes, anchors)
+    assert mask.all() and steps.shape == (len(wi), 11)
+
+
+def test_errors_are_explicit():
+    with pytest.raises(ValueError, match=re.escape("seq_len and frame_stack must be >= 1")):
+        KnonikWindowSampler(0)
+    with pytest.raises(ValueError, match=re.escape("rank must be in [0, world_size), got rank=2")):
+        KnonikWindowSampler(10, rank=2, world_size=2)
+    with pytest.raises(ValueError, match=re.escape("no window of seq_len=50")):
+        KnonikWindowSampler(50, pad=False).sample(FakeStorage(LENGTHS), 2)
+    state = KnonikWindowSampler(10, seed=1).state_dict()
+    with pytest.raises(ValueError, match=re.escape("saved with seq_len=10 but this sampler has seq_len=5")):
+        KnonikWindowSampler(5).load_state_dict(state)
+    sampler = KnonikWindowSampler(10, seed=1)
+    sampler.sample(FakeStorage(LENGTHS), 2)
+    restored = KnonikWindowSampler(10)
+    restored.load_state_dict(sampler.state_dict())
+    with pytest.raises(ValueError, match=re.escape("saved for a storage of 8 episodes / 109 steps")):
+        restored.sample(FakeStorage(LENGTHS[:3]), 2)
+
+
+def test_picklable():
+    import pickle
+
+    sampler = KnonikWindowSampler(10, seed=4, pool_size=2)
+    storage = FakeStorage(LENGTHS)
+    sampler.sample(storage, 4)
+    clone = pickle.loads(pickle.dumps(sampler))
+    assert torch.equal(clone.sample(storage, 8)[0], sampler.sample(storage, 8)[0])

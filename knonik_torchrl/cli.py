@@ -36,12 +36,89 @@ def _parse_range(text: str) -> list[int]:
 
 # --- format: info, verify (issue: format) -----------------------------------------
 def _register_format(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    pass
+    info = sub.add_parser(
+        "info",
+        help="summarise a dataset or episode file",
+        description="Print episodes, steps, keys (dtype, step shape), the codec chains in use, "
+        "bytes on disk per key and the compression ratio against the raw arrays.",
+    )
+    info.add_argument("path", metavar="PATH", help="dataset directory or one .knk episode file")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON instead")
+    info.set_defaults(func=_cmd_info)
+
+    verify = sub.add_parser(
+        "verify",
+        help="check a dataset's integrity",
+        description="Check every episode file: preamble, header CRC, per-blob checksums, "
+        "padding and agreement with the manifest. Exit code 0 when all is well, 1 when "
+        "anything is corrupt, 2 when PATH is not a dataset.",
+    )
+    verify.add_argument("path", metavar="PATH", help="dataset directory or one .knk episode file")
+    verify.add_argument("--deep", action="store_true", help="also decode every array (slower)")
+    verify.set_defaults(func=_cmd_verify)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    import json
+
+    from knonik_torchrl.format.inspect import dataset_info, format_info
+
+    info = dataset_info(args.path)
+    print(json.dumps(info, indent=1) if args.json else format_info(info))
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from knonik_torchrl.format.inspect import verify_path
+
+    report = verify_path(args.path, deep=args.deep)
+    for index, message in report.problems:
+        where = "dataset" if index is None else f"episode {index}"
+        print(f"CORRUPT {where}: {message}")
+    mode = "deep" if args.deep else "checksums"
+    status = "ok" if report.ok else f"{len(report.problems)} problem(s)"
+    print(f"{report.path}: {report.checked} episode(s) verified ({mode}): {status}")
+    return 0 if report.ok else 1
 
 
 # --- LIBERO data: collect-libero, convert, export-hdf5 -------------------------------
+def _cmd_collect_libero(args: argparse.Namespace) -> int:
+    from knonik_torchrl.envs.collect import collect_libero
+
+    report = collect_libero(
+        args.tasks,
+        args.demos,
+        args.out,
+        workers=args.workers,
+        seed=args.seed,
+        camera_size=args.camera_size,
+        suite=args.suite,
+        max_attempts=args.max_attempts,
+    )
+    print(report.summary())
+    return 0
+
+
 def _register_libero(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    pass
+    p = sub.add_parser(
+        "collect-libero",
+        help="scripted LIBERO demonstrations in the real simulator (HDF5, LIBERO layout)",
+        description="Run a scripted pick-and-place policy on privileged simulator state "
+        "from fresh seeded random placements (never the tasks' fixed evaluation init "
+        "states), keep successful episodes and write one LIBERO-layout HDF5 file per "
+        "task (<OUT>/<task_name>_demo.hdf5). Rerunning resumes: finished demos are kept.",
+    )
+    p.add_argument("--tasks", type=_parse_range, default=_parse_range("0-9"),
+                   help="task ids, e.g. '0-9' or '0,3' (default 0-9)")
+    p.add_argument("--demos", type=int, default=50, help="demonstrations per task (default 50)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--workers", type=int, default=1, help="simulator processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; output is a function of it")
+    p.add_argument("--camera-size", type=int, default=128, help="camera height=width (128)")
+    p.add_argument("--suite", default="libero_object", help="LIBERO suite (libero_object)")
+    p.add_argument("--max-attempts", type=int, default=5,
+                   help="attempts per demonstration before giving it up (default 5)")
+    p.set_defaults(func=_cmd_collect_libero)
 
 
 # --- training and evaluation: train, eval, demo -------------------------------------
@@ -51,7 +128,166 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
 
 # --- curation: score, annotate --------------------------------------------------------
 def _register_curation(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    pass
+    score = sub.add_parser(
+        "score",
+        help="rate every episode and quarantine the bad ones (Score Agent)",
+        description="Score every episode of a Knonik dataset in [0, 1] from four sub-scores: "
+        "task completion (reward/done/success), motion smoothness (action and end-effector "
+        "jerk, gripper chatter, idle stretches), sensor consistency (frozen, black or jumping "
+        "frames, NaN/inf and out-of-range values, stuck sensors, timestamp gaps) and "
+        "uniqueness (exact and near duplicates by perceptual frame hashes, paths and action "
+        "sequences). An episode with any flag scores below 0.5 and is quarantined. Without "
+        "--write nothing is changed.",
+    )
+    score.add_argument("dataset", help="Knonik dataset directory")
+    score.add_argument(
+        "--write", action="store_true",
+        help="store each score in its episode's metadata (metadata['curation']) and the "
+        "quarantined episodes in the manifest's quarantine list, which KnonikStorage("
+        "exclude_quarantined=True) never samples",
+    )
+    score.add_argument("--workers", type=int, default=1, metavar="N",
+                       help="processes decoding and checking episodes (default 1)")
+    score.add_argument("--json", metavar="PATH", help="also write the full report as JSON")
+    score.add_argument("--all", action="store_true",
+                       help="list every episode, not only the flagged ones")
+    score.add_argument("--allow-failed", action="store_true",
+                       help="do not flag episodes that never report success")
+    score.add_argument("--max-action-roughness", type=float, metavar="X",
+                       help="median |2nd difference| of arm actions above which an episode "
+                       "is jerky_actions (default 0.03 action units)")
+    score.add_argument("--max-idle-steps", type=int, metavar="N",
+                       help="longest motionless stretch before 'idle' (default 60 steps)")
+    score.add_argument("--frozen-min-steps", type=int, metavar="N",
+                       help="unchanged frames while the arm moves that make a camera "
+                       "frozen (default 6)")
+    score.add_argument("--near-duplicate-path", type=float, metavar="M",
+                       help="RMS end-effector distance (metres) of aligned episodes below "
+                       "which, with actions and frame hashes close too, they are near "
+                       "duplicates (default 0.002)")
+    score.add_argument(
+        "--set", action="append", default=[], metavar="NAME=VALUE",
+        help="any other threshold of knonik_torchrl.curation.ScoreThresholds, e.g. "
+        "--set max_path_jerk=0.01 --set jump_factor=8 (repeatable)",
+    )
+    score.add_argument("--quarantine", metavar="FLAGS",
+                       help="comma-separated flags that quarantine an episode (default: "
+                       "every flag), e.g. task_failed,nan_values,exact_duplicate")
+    score.add_argument("--episodes", type=_parse_range, metavar="RANGE",
+                       help="score only these episodes, e.g. '0-9' or '0,3,5'")
+    score.set_defaults(func=_cmd_score)
+
+    ann = sub.add_parser(
+        "annotate",
+        help="store phase, object, language and outcome annotations (Processing Agent)",
+        description="Annotate every episode of a Knonik dataset and store the result under "
+        "metadata['annotation']: phase segmentation (approach, grasp, transport, release, "
+        "retreat) from the gripper command/state, end-effector motion and height; object "
+        "labels, target, destination and language instruction from the LIBERO BDDL problem "
+        "when the episode carries one; success/failure tags; a one-sentence description. "
+        "The built-in annotator needs no model and always runs; --vlm adds descriptions "
+        "from a local vision-language model through the optional 'transformers' package "
+        "(nothing is downloaded). Episodes with the scripted collector's 'phase' log also "
+        "get the agreement of the segmentation with it.",
+    )
+    ann.add_argument("dataset", help="Knonik dataset directory")
+    ann.add_argument(
+        "--vlm", metavar="MODEL_DIR",
+        help="local directory of a vision-language model (transformers) for the "
+        "descriptions; without it the built-in template annotator writes them",
+    )
+    ann.add_argument("--bddl", metavar="FILE",
+                     help="BDDL problem file for every episode whose metadata has none")
+    ann.add_argument("--dry-run", action="store_true",
+                     help="print the annotations' summary without storing them")
+    ann.add_argument("--json", metavar="PATH", help="also write every annotation as JSON")
+    ann.add_argument("--episodes", type=_parse_range, metavar="RANGE",
+                     help="annotate only these episodes, e.g. '0-9'")
+    ann.set_defaults(func=_cmd_annotate)
+
+
+def _progress(desc: str):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    return lambda it, n: tqdm(it, total=n, desc=desc, unit="ep", leave=False)
+
+
+def _cmd_score(args: argparse.Namespace) -> int:
+    import json
+
+    from knonik_torchrl.curation import ScoreThresholds, score_dataset
+    from knonik_torchrl.curation.report import format_table, summarize
+
+    changes: dict[str, object] = {
+        "max_action_roughness": args.max_action_roughness,
+        "max_idle_steps": args.max_idle_steps,
+        "frozen_min_steps": args.frozen_min_steps,
+        "near_duplicate_path": args.near_duplicate_path,
+    }
+    if args.allow_failed:
+        changes["require_success"] = False
+    defaults = ScoreThresholds()
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not hasattr(defaults, name):
+            print(f"knonik score: error: --set {item!r}: expected NAME=VALUE with NAME a "
+                  f"field of ScoreThresholds", file=sys.stderr)
+            return 2
+        kind = type(getattr(defaults, name))
+        try:
+            changes[name] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        except (TypeError, ValueError):
+            print(f"knonik score: error: --set {item!r}: {value!r} is not a {kind.__name__}",
+                  file=sys.stderr)
+            return 2
+    if args.quarantine:
+        changes["quarantine"] = frozenset(f.strip() for f in args.quarantine.split(",") if f)
+    th = defaults.replace(**changes)
+    scores = score_dataset(args.dataset, thresholds=th, write=args.write,
+                           workers=args.workers, episodes=args.episodes,
+                           progress=_progress("score"))
+    print(format_table(scores, show_all=args.all))
+    print("stored in the dataset" if args.write else "dry run: nothing stored (use --write)")
+    if args.json:
+        report = {"dataset": args.dataset, "thresholds": th.to_dict(),
+                  "summary": summarize(scores),
+                  "episodes": [{"episode": s.episode, **s.to_metadata(),
+                                "measures": s.measures} for s in scores]}
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
+    return 0
+
+
+def _cmd_annotate(args: argparse.Namespace) -> int:
+    import json
+
+    from knonik_torchrl.curation import annotate_dataset, load_describer
+
+    describer = load_describer(args.vlm)
+    bddl = None
+    if args.bddl:
+        with open(args.bddl, encoding="utf-8") as f:
+            bddl = f.read()
+    anns = annotate_dataset(args.dataset, describer=describer, bddl=bddl,
+                            write=not args.dry_run, episodes=args.episodes,
+                            progress=_progress("annotate"))
+    matched = sum(a.get("phase_log_agreement", {}).get("matched", 0) for a in anns)
+    total = sum(a.get("phase_log_agreement", {}).get("total", 0) for a in anns)
+    tags: dict[str, int] = {}
+    for a in anns:
+        for t in a["tags"]:
+            tags[t] = tags.get(t, 0) + 1
+    print(f"{len(anns)} episodes annotated with the {describer.name} describer"
+          + (f"; tags: {', '.join(f'{k} {v}' for k, v in sorted(tags.items()))}" if tags else ""))
+    if total:
+        print(f"phase boundaries within 3 steps of the collector's log: {matched}/{total} "
+              f"({100.0 * matched / total:.1f}%)")
+    print("dry run: nothing stored" if args.dry_run else "stored under metadata['annotation']")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(anns, f, indent=1)
+    return 0
 
 
 # --- benchmarks: bench ------------------------------------------------------------------

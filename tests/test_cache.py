@@ -1,0 +1,111 @@
+"""EpisodeCache: LRU cap, background prefetch, mmap files shared across instances."""
+
+from __future__ import annotations
+
+import os
+import re
+import threading
+
+import numpy as np
+import pytest
+
+from knonik_torchrl.storages import EpisodeCache, default_cache_dir
+
+
+class Source:
+    """Counts decodes; episode ``e`` holds ``e`` in every element."""
+
+    def __init__(self):
+        self.calls: list[tuple[int, tuple[str, ...]]] = []
+        self.lock = threading.Lock()
+
+    def decode(self, episode, keys):
+        with self.lock:
+            self.calls.append((episode, tuple(keys)))
+        return {k: np.full((4, 3), episode, dtype=np.float64) for k in keys}
+
+    @staticmethod
+    def token(episode):
+        return f"tok{episode}"
+
+
+def make(mode, tmp_path, **kw):
+    src = Source()
+    cache = EpisodeCache(src.decode, src.token, ["a", "obs/b"], mode=mode, cache_dir=str(tmp_path), **kw)
+    return src, cache
+
+
+@pytest.mark.parametrize("mode", ["ram", "mmap"])
+def test_lru_cap_holds(mode, tmp_path):
+    src, cache = make(mode, tmp_path, capacity=2)
+    for e in [0, 1, 0, 2, 3]:
+        assert cache.get(e)["a"][0, 0] == e
+    assert cache.resident() == [2, 3]
+    cache.get(0)
+    assert cache.resident() == [3, 0]
+    assert len(cache) == 2
+    cache.close()
+
+
+@pytest.mark.parametrize("mode", ["ram", "mmap"])
+def test_prefetch_decodes_in_background_within_the_cap(mode, tmp_path):
+    src, cache = make(mode, tmp_path, capacity=3, num_workers=2)
+    cache.prefetch([5, 6, 7, 8, 9])  # only the first 3 fit
+    cache.wait()
+    assert sorted(cache.resident()) == [5, 6, 7]
+    cache.prefetch([7, 8])  # 7 is kept (marked recently used), 8 evicts the oldest
+    cache.wait()
+    assert set(cache.resident()) == {6, 7, 8} or set(cache.resident()) == {5, 7, 8}
+    assert len(cache) <= 3
+    got = cache.get_many([1, 2])
+    assert sorted(got) == [1, 2] and got[2]["obs/b"][0, 0] == 2
+    cache.close()
+
+
+def test_mmap_files_are_reused_across_instances(tmp_path):
+    src, cache = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
+    first = cache.get(4)
+    assert isinstance(first["a"], np.memmap) and first["a"].dtype == np.float32
+    assert not first["a"].flags.writeable
+    files = sorted(os.listdir(tmp_path / "tok4"))
+    assert files == ["a.f32.npy", "obs_b.f32.npy"]
+    src2, cache2 = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
+    assert np.array_equal(cache2.get(4)["obs/b"], first["obs/b"])
+    assert src2.calls == [] and cache2.decodes == 0  # mapped, not decoded
+    # a partial entry (one key missing) decodes only that key
+    os.remove(tmp_path / "tok4" / "a.f32.npy")
+    _, cache3 = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
+    cache3._decode = src2.decode
+    cache3.get(4)
+    assert src2.calls == [(4, ("a",))]
+
+
+def test_ram_cache_never_writes_files(tmp_path):
+    _, cache = make("ram", tmp_path)
+    cache.get(1)
+    assert os.listdir(tmp_path) == []
+
+
+def test_errors_and_defaults(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match=re.escape("cache='disk' is not a cache mode; use one of ('ram', 'mmap').")):
+        make("disk", tmp_path)
+    with pytest.raises(ValueError, match=re.escape("max_active_episodes must be >= 1 or None, got 0.")):
+        make("ram", tmp_path, capacity=0)
+    monkeypatch.setenv("KNONIK_CACHE_DIR", str(tmp_path / "c"))
+    assert default_cache_dir() == str(tmp_path / "c")
+    monkeypatch.delenv("KNONIK_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == os.path.join(str(tmp_path), "knonik", "decoded")
+
+
+def test_decode_errors_propagate(tmp_path):
+    def broken(episode, keys):
+        raise RuntimeError(f"cannot decode {episode}")
+
+    cache = EpisodeCache(broken, str, ["a"], mode="ram")
+    cache.prefetch([3])
+    with pytest.raises(RuntimeError, match="cannot decode 3"):
+        cache.get(3)
+    with pytest.raises(RuntimeError, match="cannot decode 4"):
+        cache.get(4)
+    assert cache.resident() == [] and cache.pending() == []

@@ -1,0 +1,135 @@
+"""The Processing Agent: per-episode annotations stored as episode metadata.
+
+Each annotation holds the phase segmentation (:mod:`.phases`), the object labels,
+target, destination and language instruction of the LIBERO BDDL problem when the
+episode carries one (:mod:`.bddl`), success/failure tags and a free-text description
+(:mod:`.vlm`: built-in template, or a local vision-language model).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from knonik_torchrl.curation._signals import sample_indices
+from knonik_torchrl.curation.bddl import bddl_text_from_metadata, parse_bddl
+from knonik_torchrl.curation.completion import episode_success
+from knonik_torchrl.curation.phases import boundary_agreement, segment_phases
+from knonik_torchrl.curation.vlm import Describer, TemplateDescriber
+
+__all__ = ["ANNOTATION_KEY", "NEEDED_KEYS", "annotate_episode", "annotate_dataset"]
+
+ANNOTATION_KEY = "annotation"
+#: what the built-in annotator reads (cameras only for a vision-language describer)
+NEEDED_KEYS = ("actions", "obs/ee_pos", "obs/gripper_states", "rewards", "dones")
+#: the scripted collector's own per-step phase log, compared with when present
+PHASE_LOG_KEY = "phase"
+DESCRIBE_CAMERA = "obs/agentview_rgb"
+
+
+def annotate_episode(
+    arrays: Mapping[str, np.ndarray],
+    metadata: Mapping[str, Any] | None = None,
+    *,
+    describer: Describer | None = None,
+    bddl: str | None = None,
+    key_frames: int = 4,
+) -> dict[str, Any]:
+    """Annotate one episode.
+
+    Args:
+        arrays: the episode (at least :data:`NEEDED_KEYS` that it has; a camera for a
+            vision-language describer).
+        metadata: its metadata (language instruction, BDDL text or file, success).
+
+    Keyword Args:
+        describer: writes ``description`` (default: :class:`TemplateDescriber`).
+        bddl: BDDL problem text overriding whatever the metadata carries.
+        key_frames: frames handed to the describer, evenly spaced.
+
+    Returns:
+        A JSON-ready dict: ``phases`` (``[{"phase", "start", "end"}]``), ``phase_starts``,
+        ``language_instruction``, ``objects``, ``target_object``, ``destination``,
+        ``success``, ``tags``, ``description``, ``describer``; and
+        ``phase_log_agreement`` (``{"matched", "total", "tolerance"}`` boundaries) when
+        the episode has the scripted collector's ``phase`` log.
+    """
+    meta = dict(metadata or {})
+    seg = segment_phases(arrays)
+    text = bddl if bddl is not None else bddl_text_from_metadata(meta)
+    problem = parse_bddl(text) if text else None
+    success = episode_success(arrays, meta)
+    language = meta.get("language_instruction") or (problem.language if problem else "")
+    phases = seg.segments()
+    names = [p["phase"] for p in phases]
+    tags = ["success" if success else "failure"] if success is not None else []
+    if "grasp" not in names:
+        tags.append("no_grasp")
+    elif "release" not in names:
+        tags.append("not_released")
+    annotation: dict[str, Any] = {
+        "version": 1,
+        "phases": phases,
+        "phase_starts": seg.starts,
+        "language_instruction": str(language),
+        "objects": problem.labels if problem else [],
+        "target_object": problem.target if problem else None,
+        "destination": problem.destination if problem else None,
+        "success": success,
+        "tags": tags,
+    }
+    desc = describer or TemplateDescriber()
+    frames: list[np.ndarray] = []
+    if not isinstance(desc, TemplateDescriber) and DESCRIBE_CAMERA in arrays:
+        cam = arrays[DESCRIBE_CAMERA]
+        frames = [cam[i] for i in sample_indices(len(cam), key_frames)]
+    if PHASE_LOG_KEY in arrays:
+        matched, total = boundary_agreement(seg.labels, arrays[PHASE_LOG_KEY], tolerance=3)
+        annotation["phase_log_agreement"] = {"matched": matched, "total": total,
+                                             "tolerance": 3}
+    annotation["description"] = desc.describe(frames, annotation)
+    annotation["describer"] = getattr(desc, "name", type(desc).__name__)
+    return annotation
+
+
+def annotate_dataset(
+    path: str | os.PathLike[str],
+    *,
+    describer: Describer | None = None,
+    bddl: str | None = None,
+    write: bool = True,
+    episodes: Iterable[int] | None = None,
+    progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
+) -> list[dict[str, Any]]:
+    """Annotate the episodes of a Knonik dataset, reading only the keys it needs.
+
+    Keyword Args:
+        describer: see :func:`annotate_episode`.
+        bddl: BDDL text for every episode (when the metadata carries none).
+        write: store each annotation under ``metadata["annotation"]``.
+        episodes: only these indices.
+        progress: wraps the episode iterator, e.g. ``lambda it, n: tqdm(it, total=n)``.
+
+    Returns:
+        One annotation per annotated episode, in index order (each with ``episode``).
+    """
+    from knonik_torchrl.format import Dataset
+
+    ds = Dataset(os.fspath(path))
+    desc = describer or TemplateDescriber()
+    keys = [k for k in (*NEEDED_KEYS, PHASE_LOG_KEY) if k in ds.schema]
+    if not isinstance(desc, TemplateDescriber) and DESCRIBE_CAMERA in ds.schema:
+        keys.append(DESCRIBE_CAMERA)
+    idx = list(range(len(ds))) if episodes is None else sorted(set(int(i) for i in episodes))
+    wrap = progress or (lambda it, n: it)
+    out = []
+    for i in wrap(idx, len(idx)):
+        ann = annotate_episode(ds.read_episode(i, keys), ds.episode(i).metadata,
+                               describer=desc, bddl=bddl)
+        if write:
+            ds.update_metadata(i, {ANNOTATION_KEY: ann})
+        out.append({"episode": i, **ann})
+    return out

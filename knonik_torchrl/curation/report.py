@@ -1,0 +1,197 @@
+"""Result types of the Score Agent: one :class:`SubScore` per check, one :class:`EpisodeScore`
+per episode, and the flag names every check can raise."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "SubScore",
+    "EpisodeScore",
+    "FLAGS",
+    "TASK_FAILED",
+    "TOO_SHORT",
+    "JERKY_ACTIONS",
+    "JERKY_MOTION",
+    "GRIPPER_CHATTER",
+    "IDLE",
+    "FROZEN_CAMERA",
+    "BLACK_FRAMES",
+    "FRAME_JUMP",
+    "NAN_VALUES",
+    "OUT_OF_RANGE",
+    "SENSOR_DROPOUT",
+    "TIMESTAMP_GAP",
+    "EXACT_DUPLICATE",
+    "NEAR_DUPLICATE",
+    "summarize",
+    "format_table",
+]
+
+TASK_FAILED = "task_failed"
+TOO_SHORT = "too_short"
+JERKY_ACTIONS = "jerky_actions"
+JERKY_MOTION = "jerky_motion"
+GRIPPER_CHATTER = "gripper_chatter"
+IDLE = "idle"
+FROZEN_CAMERA = "frozen_camera"
+BLACK_FRAMES = "black_frames"
+FRAME_JUMP = "frame_jump"
+NAN_VALUES = "nan_values"
+OUT_OF_RANGE = "out_of_range"
+SENSOR_DROPOUT = "sensor_dropout"
+TIMESTAMP_GAP = "timestamp_gap"
+EXACT_DUPLICATE = "exact_duplicate"
+NEAR_DUPLICATE = "near_duplicate"
+
+#: every flag, grouped by the sub-score that raises it
+FLAGS: dict[str, tuple[str, ...]] = {
+    "completion": (TASK_FAILED, TOO_SHORT),
+    "smoothness": (JERKY_ACTIONS, JERKY_MOTION, GRIPPER_CHATTER, IDLE),
+    "sensors": (
+        FROZEN_CAMERA,
+        BLACK_FRAMES,
+        FRAME_JUMP,
+        NAN_VALUES,
+        OUT_OF_RANGE,
+        SENSOR_DROPOUT,
+        TIMESTAMP_GAP,
+    ),
+    "uniqueness": (EXACT_DUPLICATE, NEAR_DUPLICATE),
+}
+
+
+@dataclass
+class SubScore:
+    """One check's result: ``value`` in [0, 1] (1 = clean), the flags it raised with a
+    human-readable reason each, and the raw measurements behind it."""
+
+    name: str
+    value: float = 1.0
+    reasons: dict[str, str] = field(default_factory=dict)
+    measures: dict[str, float] = field(default_factory=dict)
+
+    def flag(self, flag: str, reason: str, *, value: float = 0.0) -> None:
+        """Raise ``flag`` and lower the sub-score to at most ``value`` (< 0.5)."""
+        self.reasons.setdefault(flag, reason)
+        self.value = min(self.value, value)
+
+    def measure(self, name: str, value: float) -> None:
+        self.measures[name] = float(value)
+
+
+@dataclass
+class EpisodeScore:
+    """The Score Agent's verdict on one episode.
+
+    Attributes:
+        episode: index in the dataset.
+        score: overall quality in [0, 1]: the minimum of the sub-scores, so any flag
+            (a sub-score below 0.5) pulls it below 0.5.
+        flags: reason strings (see :data:`FLAGS`).
+        quarantined: whether training should skip the episode.
+        subscores: ``{"completion", "smoothness", "sensors", "uniqueness"} -> [0, 1]``.
+        reasons: one sentence per flag saying what was measured where.
+        measures: raw measurements (roughness, idle steps, distances, ...).
+        duplicate_of: the earlier episode this one duplicates, if any.
+    """
+
+    episode: int
+    score: float
+    flags: set[str]
+    quarantined: bool
+    subscores: dict[str, float]
+    reasons: dict[str, str] = field(default_factory=dict)
+    measures: dict[str, float] = field(default_factory=dict)
+    duplicate_of: int | None = None
+
+    @property
+    def completion(self) -> float:
+        return self.subscores.get("completion", 1.0)
+
+    @property
+    def smoothness(self) -> float:
+        return self.subscores.get("smoothness", 1.0)
+
+    @property
+    def sensors(self) -> float:
+        return self.subscores.get("sensors", 1.0)
+
+    @property
+    def uniqueness(self) -> float:
+        return self.subscores.get("uniqueness", 1.0)
+
+    def to_metadata(self) -> dict[str, Any]:
+        """JSON-ready form stored under ``metadata["curation"]`` by ``score_dataset(write=True)``."""
+        return {
+            "score": round(self.score, 6),
+            "flags": sorted(self.flags),
+            "quarantined": self.quarantined,
+            "subscores": {k: round(v, 6) for k, v in self.subscores.items()},
+            "reasons": dict(sorted(self.reasons.items())),
+            "duplicate_of": self.duplicate_of,
+        }
+
+    @classmethod
+    def combine(cls, episode: int, parts: list[SubScore], *, quarantine: frozenset[str] | None,
+                duplicate_of: int | None = None) -> EpisodeScore:
+        reasons: dict[str, str] = {}
+        measures: dict[str, float] = {}
+        for p in parts:
+            reasons.update(p.reasons)
+            measures.update({f"{p.name}.{k}": v for k, v in p.measures.items()})
+        subscores = {p.name: float(p.value) for p in parts}
+        flags = set(reasons)
+        score = min(subscores.values()) if subscores else 1.0
+        hits = flags if quarantine is None else flags & quarantine
+        return cls(
+            episode=episode,
+            score=float(score),
+            flags=flags,
+            quarantined=bool(hits),
+            subscores=subscores,
+            reasons=reasons,
+            measures=measures,
+            duplicate_of=duplicate_of,
+        )
+
+
+def summarize(scores: list[EpisodeScore]) -> dict[str, Any]:
+    """Counts for a report: episodes, flagged, quarantined, episodes per flag."""
+    per_flag: dict[str, int] = {}
+    for s in scores:
+        for f in s.flags:
+            per_flag[f] = per_flag.get(f, 0) + 1
+    return {
+        "episodes": len(scores),
+        "flagged": sum(bool(s.flags) for s in scores),
+        "quarantined": [s.episode for s in scores if s.quarantined],
+        "per_flag": dict(sorted(per_flag.items())),
+        "mean_score": float(sum(s.score for s in scores) / len(scores)) if scores else 1.0,
+    }
+
+
+def format_table(scores: list[EpisodeScore], *, show_all: bool = False) -> str:
+    """A plain-text table (one row per flagged episode, or every one) and a summary line.
+
+    Examples:
+        >>> s = EpisodeScore(3, 0.0, {"task_failed"}, True, {"completion": 0.0},
+        ...                  {"task_failed": "rewards never positive"})
+        >>> print(format_table([s]))
+        episode  score  quarantined  flags
+              3  0.000          yes  task_failed: rewards never positive
+        1 episodes, 1 flagged, 1 quarantined (task_failed: 1)
+    """
+    rows = ["episode  score  quarantined  flags"]
+    for s in scores:
+        if not (show_all or s.flags):
+            continue
+        why = "; ".join(f"{f}: {s.reasons.get(f, '')}".rstrip(": ") for f in sorted(s.flags))
+        rows.append(f"{s.episode:7d}  {s.score:5.3f}  {'yes' if s.quarantined else 'no':>11}  "
+                    f"{why or '-'}")
+    summ = summarize(scores)
+    per = ", ".join(f"{k}: {v}" for k, v in summ["per_flag"].items())
+    rows.append(f"{summ['episodes']} episodes, {summ['flagged']} flagged, "
+                f"{len(summ['quarantined'])} quarantined" + (f" ({per})" if per else ""))
+    return "\n".join(rows)

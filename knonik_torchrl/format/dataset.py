@@ -44,7 +44,14 @@ from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 from knonik_torchrl.format.presets import Preset, get_preset
 from knonik_torchrl.format.spec import ArraySpec
 
-__all__ = ["Dataset", "DatasetWriter", "EpisodeInfo", "MANIFEST"]
+__all__ = [
+    "Dataset",
+    "DatasetWriter",
+    "EpisodeInfo",
+    "MANIFEST",
+    "read_episode_file",
+    "verify_episode_bytes",
+]
 
 MANIFEST = "manifest.json"
 _HEADER_CACHE = 4096
@@ -143,6 +150,49 @@ def _manifest_lock(fs: FileSystem, path: str) -> Iterator[None]:
 
 def _write_manifest(fs: FileSystem, path: str, manifest: Mapping[str, Any]) -> None:
     fs.write_atomic(join(path, MANIFEST), dumps_json(manifest, indent=1).encode("utf-8"))
+
+
+def verify_episode_bytes(file: str, data: bytes, *, deep: bool = False) -> EpisodeHeader:
+    """Check a whole ``.knk`` file held in ``data``: preamble, header, padding, checksums.
+
+    ``deep`` also decodes every blob. Returns the parsed header.
+    """
+    header = parse_header(file, data, len(data))
+    check_padding(header, data)
+    view = memoryview(data)
+    for key, entry in header.arrays.items():
+        start = header.data_start + int(entry["offset"])
+        blob = view[start : start + int(entry["nbytes"])]
+        if deep:
+            decode_blob(header, key, blob, verify=True)
+        elif blob_checksum(blob) != entry["checksum"]:
+            raise CorruptEpisodeError(
+                f"{file}: key {key!r}: checksum mismatch: blob hashes to {blob_checksum(blob)}, "
+                f"header expects {entry['checksum']}"
+            )
+    return header
+
+
+def read_episode_file(
+    path: str | os.PathLike[str], keys: Sequence[str] | None = None
+) -> tuple[EpisodeHeader, dict[str, np.ndarray]]:
+    """Read one ``.knk`` file without its dataset: ``(header, {key: array})``.
+
+    Every byte is checked (there is no manifest to compare the header against).
+    """
+    fs, file = get_filesystem(path)
+    data = fs.read_bytes(file)
+    header = parse_header(file, data, len(data))
+    check_padding(header, data)
+    view = memoryview(data)
+    out = {}
+    for key in header.arrays if keys is None else keys:
+        if key not in header.arrays:
+            raise KeyError(f"{file}: no key {key!r}; the episode has {sorted(header.arrays)}")
+        entry = header.arrays[key]
+        start = header.data_start + int(entry["offset"])
+        out[key] = decode_blob(header, key, view[start : start + int(entry["nbytes"])])
+    return header, out
 
 
 class Dataset:
@@ -379,24 +429,13 @@ class Dataset:
         """Check every byte of episode ``i``'s file; ``deep`` also decodes every blob.
 
         Raises:
-            CorruptEpisodeError, EpisodeNotFoundError, UnsupportedFormatVersionError.
+            CorruptEpisodeError, EpisodeNotFoundError, UnsupportedFormatVersionError,
+            UnknownCodecError.
         """
         j = self._index(i)
         file = self.file(j)
         data = self._fs.read_bytes(file)
-        header = self._check_header(j, parse_header(file, data, len(data)))
-        check_padding(header, data)
-        view = memoryview(data)
-        for key, entry in header.arrays.items():
-            start = header.data_start + int(entry["offset"])
-            blob = view[start : start + int(entry["nbytes"])]
-            if deep:
-                decode_blob(header, key, blob, verify=True)
-            elif blob_checksum(blob) != entry["checksum"]:
-                raise CorruptEpisodeError(
-                    f"{file}: key {key!r}: checksum mismatch: blob hashes to {blob_checksum(blob)}, "  # noqa: E501
-                    f"header expects {entry['checksum']}"
-                )
+        self._check_header(j, verify_episode_bytes(file, data, deep=deep))
 
     def iter_episodes(self, keys: Sequence[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
         for i in range(len(self)):

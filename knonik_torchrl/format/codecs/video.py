@@ -15,6 +15,7 @@ conversion rounds), so those codecs report ``lossless = False`` whatever their s
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from fractions import Fraction
@@ -41,6 +42,7 @@ _HEADER = struct.Struct(
     "<2sBBIHHII"
 )  # magic, version, flags, frames, width, height, extradata, packets
 _MAGIC = b"KV"
+_BT601 = 5  # av.video.reformatter.Colorspace.ITU601
 
 
 def ycocg_r_forward(rgb: np.ndarray) -> np.ndarray:
@@ -136,24 +138,20 @@ class _Video(Codec):
         return {}
 
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
-        av = _av()
-        frames = []
-        for image in array:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
-            frames.append(frame.reformat(format=pix_fmt))
-        return frames
+        raise NotImplementedError
 
     def from_frames(
         self, frames: list[Any], spec: ArraySpec, height: int, width: int
     ) -> np.ndarray:
-        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
-        for i, frame in enumerate(frames):
-            out[i] = frame.to_ndarray(format="rgb24")
-        return out
+        raise NotImplementedError
+
+    def color_range(self) -> int | None:
+        return None
 
     # -- codec --------------------------------------------------------------
     def encode(self, data: np.ndarray) -> bytes:
         av = _av()
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner at info level
         spec = ArraySpec.of(data)
         padded = _pad_even(data)
         height, width = padded.shape[1], padded.shape[2]
@@ -164,6 +162,8 @@ class _Video(Codec):
             cc.time_base = Fraction(1, 20)
             cc.framerate = Fraction(20, 1)
             cc.thread_count = 1
+            if self.color_range() is not None:
+                cc.color_range = self.color_range()
             cc.options = self.options()
             packets: list[bytes] = []
             for i, frame in enumerate(self.to_frames(padded, pix_fmt)):
@@ -366,9 +366,69 @@ class FFV1(_Video):
 
 
 class _LossyVideo(_Video):
+    """RGB <-> YUV through swscale (one thread), BT.601, full range unless ``full_range=False``."""
+
+    full_range: bool
+    label: ClassVar[str] = ""
+    min_size: ClassVar[int] = 0  # smallest height/width the encoder handles safely
+
     @property
     def lossless(self) -> bool:
         return False
+
+    def accepts(self, spec: ArraySpec) -> str | None:
+        reason = super().accepts(spec)
+        if reason is None and min(spec.shape[1:3]) < self.min_size:
+            size = self.min_size
+            got = f"{spec.shape[1]}x{spec.shape[2]}"
+            return f"{self.label} needs frames of at least {size}x{size}, got {got}"
+        return reason
+
+    def color_range(self) -> int | None:
+        from av.video.reformatter import ColorRange
+
+        return int(ColorRange.JPEG if self.full_range else ColorRange.MPEG)
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        from av.video.reformatter import VideoReformatter
+
+        reformatter = VideoReformatter()
+        frames = []
+        for image in array:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frames.append(
+                reformatter.reformat(
+                    frame,
+                    format=pix_fmt,
+                    src_colorspace=_BT601,
+                    dst_colorspace=_BT601,
+                    src_color_range=2,
+                    dst_color_range=self.color_range(),
+                    threads=1,
+                )
+            )
+        return frames
+
+    def from_frames(
+        self, frames: list[Any], spec: ArraySpec, height: int, width: int
+    ) -> np.ndarray:
+        from av.video.reformatter import VideoReformatter
+
+        reformatter = VideoReformatter()
+        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
+        for i, frame in enumerate(frames):
+            rgb = reformatter.reformat(
+                frame,
+                format="rgb24",
+                src_colorspace=_BT601,
+                dst_colorspace=_BT601,
+                src_color_range=self.color_range(),
+                dst_color_range=2,
+                threads=1,
+            )
+            out[i] = rgb.to_ndarray()
+        return out
 
 
 @register_codec
@@ -382,6 +442,7 @@ class X264(_LossyVideo):
     crf: float = 18.0
     pix_fmt_name: str = "yuv444p"
     preset: str = "slow"
+    full_range: bool = True
 
     def pix_fmt(self, spec: ArraySpec) -> str:
         return self.pix_fmt_name
@@ -393,14 +454,21 @@ class X264(_LossyVideo):
 @register_codec
 @dataclass(frozen=True)
 class X265(_LossyVideo):
-    """Lossy HEVC (libx265) with ``crf`` and ``pix_fmt``."""
+    """Lossy HEVC (libx265) with ``crf`` and ``pix_fmt``; frames at least 64x64.
+
+    (libx265 corrupts its heap on some small frame sizes such as 18x36, so smaller
+    streams are refused and a preset falls through to its next candidate.)
+    """
 
     name: ClassVar[str] = "x265"
     encoder: ClassVar[str] = "libx265"
     decoder: ClassVar[str] = "hevc"
+    label: ClassVar[str] = "x265"
+    min_size: ClassVar[int] = 64
     crf: float = 20.0
     pix_fmt_name: str = "yuv444p"
     preset: str = "slow"
+    full_range: bool = True
 
     def pix_fmt(self, spec: ArraySpec) -> str:
         return self.pix_fmt_name
@@ -421,14 +489,11 @@ class SVTAV1(_LossyVideo):
     name: ClassVar[str] = "svtav1"
     encoder: ClassVar[str] = "libsvtav1"
     decoder: ClassVar[str] = "libdav1d"
+    label: ClassVar[str] = "SVT-AV1"
+    min_size: ClassVar[int] = 64
     crf: int = 30
     preset: int = 6
-
-    def accepts(self, spec: ArraySpec) -> str | None:
-        reason = super().accepts(spec)
-        if reason is None and min(spec.shape[1:3]) < 64:
-            return f"SVT-AV1 needs frames of at least 64x64, got {spec.shape[1]}x{spec.shape[2]}"
-        return reason
+    full_range: bool = True
 
     def pix_fmt(self, spec: ArraySpec) -> str:
         return "yuv420p"

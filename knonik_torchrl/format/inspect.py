@@ -1,0 +1,179 @@
+"""Summaries and integrity checks behind ``knonik info`` and ``knonik verify``."""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+from knonik_torchrl.errors import KnonikError
+from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
+from knonik_torchrl.format.io import get_filesystem
+
+__all__ = ["dataset_info", "format_info", "verify_path", "VerifyReport"]
+
+
+def _ratio(raw: int, disk: int) -> float:
+    return raw / disk if disk else float("nan")
+
+
+def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A JSON-able summary of a dataset directory or a single ``.knk`` file.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> from knonik_torchrl.format import DatasetWriter
+        >>> d = tempfile.mkdtemp()
+        >>> with DatasetWriter(d) as w:
+        ...     w.add_episode({"actions": np.zeros((8, 7))})
+        0
+        >>> info = dataset_info(d)
+        >>> info["episodes"], info["steps"], info["keys"]["actions"]["codecs"]
+        (1, 8, {'bytes+zstd': 1})
+    """
+    fs, p = get_filesystem(path)
+    if p.endswith(".knk") and not fs.exists(os.path.join(p, "manifest.json")):
+        data = fs.read_bytes(p)
+        header = verify_episode_bytes(p, data)
+        keys = {
+            key: {
+                "dtype": e["dtype"],
+                "shape": e["shape"][1:],
+                "codecs": {"+".join(c["name"] for c in e["codecs"]): 1},
+                "chain": e["codecs"],
+                "nbytes": e["nbytes"],
+                "raw_nbytes": e["raw_nbytes"],
+                "ratio": _ratio(e["raw_nbytes"], e["nbytes"]),
+            }
+            for key, e in header.arrays.items()
+        }
+        raw = sum(e["raw_nbytes"] for e in header.arrays.values())
+        return {
+            "path": p,
+            "kind": "episode",
+            "preset": header.preset,
+            "episodes": 1,
+            "steps": header.length,
+            "quarantined": 0,
+            "nbytes": len(data),
+            "raw_nbytes": raw,
+            "ratio": _ratio(raw, len(data)),
+            "metadata": dict(header.metadata),
+            "keys": keys,
+        }
+    ds = Dataset(p)
+    codecs: dict[str, Counter[str]] = {k: Counter() for k in ds.schema}
+    for i in range(len(ds)):
+        for key, chain in ds.episode(i).codecs.items():
+            codecs.setdefault(key, Counter())["+".join(chain)] += 1
+    disk, raw = ds.key_nbytes(), ds.key_raw_nbytes()
+    keys = {
+        key: {
+            "dtype": spec.dtype,
+            "shape": list(spec.shape),
+            "codecs": dict(codecs[key]),
+            "nbytes": disk[key],
+            "raw_nbytes": raw[key],
+            "ratio": _ratio(raw[key], disk[key]),
+        }
+        for key, spec in ds.schema.items()
+    }
+    return {
+        "path": p,
+        "kind": "dataset",
+        "preset": ds.preset,
+        "episodes": len(ds),
+        "steps": ds.num_steps,
+        "quarantined": len(ds.quarantined),
+        "nbytes": ds.nbytes,
+        "raw_nbytes": ds.raw_nbytes,
+        "ratio": _ratio(ds.raw_nbytes, ds.nbytes),
+        "keys": keys,
+    }
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"  # pragma: no cover
+
+
+def format_info(info: dict[str, Any]) -> str:
+    """Render :func:`dataset_info` as a table."""
+    lines = [
+        f"{info['kind']}: {info['path']}",
+        f"preset: {info['preset']}   episodes: {info['episodes']}   steps: {info['steps']}   "
+        f"quarantined: {info['quarantined']}",
+        f"on disk: {_size(info['nbytes'])}   raw: {_size(info['raw_nbytes'])}   "
+        f"ratio: {info['ratio']:.2f}x",
+        "",
+    ]
+    rows = [("key", "dtype", "step shape", "codecs", "on disk", "raw", "ratio")]
+    for key, k in info["keys"].items():
+        codecs = ", ".join(f"{c} x{n}" if n > 1 else c for c, n in k["codecs"].items())
+        rows.append(
+            (
+                key,
+                k["dtype"],
+                str(tuple(k["shape"])),
+                codecs,
+                _size(k["nbytes"]),
+                _size(k["raw_nbytes"]),
+                f"{k['ratio']:.2f}x",
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        lines.append(
+            "  ".join(
+                c.ljust(w) if i < 4 else c.rjust(w)
+                for i, (c, w) in enumerate(zip(r, widths, strict=True))
+            )
+        )
+    return "\n".join(lines)
+
+
+@dataclass
+class VerifyReport:
+    """Result of :func:`verify_path`: how many episodes were checked and what failed."""
+
+    path: str
+    checked: int
+    problems: list[tuple[int | None, str]]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def verify_path(path: str | os.PathLike[str], *, deep: bool = False) -> VerifyReport:
+    """Check every episode of a dataset (or one ``.knk`` file); never raises on corruption.
+
+    ``deep`` decodes every blob as well as checking its checksum.
+
+    Raises:
+        EpisodeNotFoundError: ``path`` is neither a dataset nor an episode file.
+    """
+    fs, p = get_filesystem(path)
+    if p.endswith(".knk") and fs.exists(p) and not fs.exists(os.path.join(p, "manifest.json")):
+        try:
+            verify_episode_bytes(p, fs.read_bytes(p), deep=deep)
+        except KnonikError as exc:
+            return VerifyReport(p, 1, [(None, str(exc))])
+        return VerifyReport(p, 1, [])
+    try:
+        ds = Dataset(p)
+    except KnonikError as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        return VerifyReport(p, 0, [(None, str(exc))])
+    problems: list[tuple[int | None, str]] = []
+    for i in range(len(ds)):
+        try:
+            ds.verify_episode(i, deep=deep)
+        except KnonikError as exc:
+            problems.append((i, str(exc)))
+    return VerifyReport(p, len(ds), problems)

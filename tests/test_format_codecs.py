@@ -1,0 +1,267 @@
+"""Codecs: registry, JSON form, array codecs (hypothesis), video codecs on small frames."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from knonik_torchrl.errors import CodecError, UnknownCodecError
+from knonik_torchrl.format import SUPPORTED_DTYPES, ArraySpec
+from knonik_torchrl.format.codecs import (
+    FFV1,
+    SVTAV1,
+    X264,
+    X264RGB,
+    X265,
+    YCOCGX264,
+    Bytes,
+    Delta,
+    Shuffle,
+    Zstd,
+    chain_from_json,
+    chain_to_json,
+    decode_chain,
+    encode_chain,
+    get_codec,
+    registered_codecs,
+)
+from knonik_torchrl.format.codecs.video import ycocg_r_forward, ycocg_r_inverse
+from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+
+
+def _roundtrip(chain, array):
+    data = encode_chain(chain, array)
+    return data, decode_chain(chain, data, ArraySpec.of(array))
+
+
+def _frames(t=6, h=20, w=24, seed=0, channels=3):
+    """Smooth moving frames without noise (what video codecs are for)."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = []
+    for i in range(t):
+        chans = [
+            128 + 90 * np.sin(0.3 * xx + 0.2 * i + c) * np.cos(0.25 * yy - 0.1 * i)
+            for c in range(channels)
+        ]
+        out.append(np.stack(chans, -1))
+    rng = np.random.default_rng(seed)
+    return np.clip(np.array(out) + rng.normal(0, 1, (t, h, w, channels)), 0, 255).astype(np.uint8)
+
+
+def _psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b) ** 2)
+    return float("inf") if mse == 0 else 10 * np.log10(255**2 / mse)
+
+
+# -- registry and JSON ----------------------------------------------------------------
+def test_registry_has_every_codec():
+    assert set(registered_codecs()) >= {
+        "bytes", "shuffle", "delta", "zstd",
+        "ycocg_x264", "x264rgb", "ffv1", "x264", "x265", "svtav1",
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "codec",
+    [
+        Bytes(order="F"),
+        Shuffle(),
+        Delta(op="xor"),
+        Zstd(5),
+        YCOCGX264(),
+        X264RGB(),
+        FFV1(),
+        X264(crf=20),
+        X265(),
+        SVTAV1(),
+    ],
+    ids=str,
+)
+def test_json_round_trip(codec):
+    assert chain_from_json(chain_to_json([codec])) == (codec,)
+    assert get_codec(codec.to_json()) == codec
+
+
+def test_unknown_codec():
+    with pytest.raises(
+        UnknownCodecError, match=re.escape("unknown codec 'lzma': expected one of bytes, delta")
+    ):
+        get_codec({"name": "lzma", "configuration": {}})
+
+
+def test_invalid_configuration():
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'zstd': invalid configuration {'speed': 3}")
+    ):
+        get_codec({"name": "zstd", "configuration": {"speed": 3}})
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'zstd': level must be in [-7, 22], got 40")
+    ):
+        Zstd(40)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'delta': op must be 'sub' or 'xor', got 'add'")
+    ):
+        Delta(op="add")
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'bytes': order must be 'C' or 'F', got 'X'")
+    ):
+        Bytes(order="X")
+
+
+def test_invalid_chain():
+    with pytest.raises(
+        CodecError, match=re.escape("invalid codec chain ['zstd(level=19)', 'bytes(order=C)']")
+    ):
+        encode_chain((Zstd(), Bytes()), np.zeros(3))
+    with pytest.raises(CodecError, match=re.escape("then exactly one array->bytes codec")):
+        encode_chain((Delta(),), np.zeros(3))
+
+
+# -- array codecs -----------------------------------------------------------------------
+@settings(max_examples=60, deadline=None)
+@given(
+    array=hnp.arrays(
+        dtype=st.sampled_from(SUPPORTED_DTYPES).map(np.dtype),
+        shape=hnp.array_shapes(min_dims=1, max_dims=3, min_side=1, max_side=6),
+    ),
+    chain=st.sampled_from(ARRAY_CANDIDATES),
+)
+def test_array_chains_exact(array, chain):
+    _, back = _roundtrip(chain, array)
+    assert back.dtype == array.dtype and back.shape == array.shape
+    assert back.tobytes() == array.tobytes()  # bit-exact, NaN payloads and -0.0 included
+    assert back.flags.writeable
+
+
+def test_delta_exact_on_special_floats():
+    x = np.array([[np.nan, -0.0], [np.inf, 1e-308], [-np.inf, 5e-324], [0.0, np.nan]])
+    for op in ("sub", "xor"):
+        _, back = _roundtrip((Delta(op=op), Shuffle(order="F"), Zstd(3)), x)
+        assert back.tobytes() == x.tobytes()
+
+
+def test_zstd_corrupt_data():
+    with pytest.raises(CodecError, match=re.escape("codec 'zstd': cannot decompress 5 bytes")):
+        Zstd().decode(b"hello", ArraySpec("uint8", (5,)))
+
+
+def test_bytes_wrong_size():
+    with pytest.raises(CodecError, match=re.escape("codec 'bytes': got 3 bytes, expected 8 for")):
+        Bytes().decode(b"abc", ArraySpec("float64", (1,)))
+
+
+# -- video codecs ---------------------------------------------------------------------------
+def test_ycocg_r_exact_on_every_colour():
+    v = np.arange(256, dtype=np.uint8)
+    rgb = np.stack(np.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 3)
+    planes = ycocg_r_forward(rgb)
+    assert planes[0].max() <= 255 and planes[1:].max() <= 511 and planes[1:].min() >= 1
+    assert np.array_equal(ycocg_r_inverse(planes), rgb)
+
+
+LOSSLESS = [YCOCGX264(preset="ultrafast"), YCOCGX264(), X264RGB(preset="ultrafast"), FFV1()]
+
+
+@pytest.mark.parametrize("codec", LOSSLESS, ids=str)
+@pytest.mark.parametrize("size", [(20, 24), (17, 19), (16, 33)], ids=["even", "odd", "odd-width"])
+def test_lossless_video_exact(codec, size):
+    frames = _frames(5, *size)
+    data, back = _roundtrip((codec,), frames)
+    assert codec.lossless
+    assert np.array_equal(back, frames)
+
+
+def test_lossless_video_on_noise():
+    frames = np.random.default_rng(1).integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
+    for codec in LOSSLESS:
+        assert np.array_equal(_roundtrip((codec,), frames)[1], frames), codec
+
+
+@pytest.mark.parametrize(
+    ("codec", "min_psnr"),
+    [
+        (X264(crf=18, pix_fmt_name="yuv444p", preset="ultrafast"), 30),
+        (X264(crf=18, pix_fmt_name="yuv420p", preset="ultrafast"), 28),
+        (X264(crf=18, full_range=False, preset="ultrafast"), 30),
+        (X264RGB(qp=10, preset="ultrafast"), 30),
+    ],
+    ids=str,
+)
+@pytest.mark.parametrize("size", [(32, 32), (17, 35)], ids=["even", "odd"])
+def test_lossy_video(codec, min_psnr, size):
+    frames = _frames(6, *size)
+    data, back = _roundtrip((codec,), frames)
+    assert not codec.lossless
+    assert back.shape == frames.shape and back.dtype == np.uint8
+    assert _psnr(frames, back) > min_psnr
+    assert len(data) < frames.nbytes
+
+
+@pytest.mark.parametrize(
+    ("codec", "label"),
+    [(SVTAV1(crf=30, preset=10), "SVT-AV1"), (X265(crf=20, preset="ultrafast"), "x265")],
+    ids=str,
+)
+def test_svtav1_x265(codec, label):
+    frames = _frames(8, 64, 67)
+    data, back = _roundtrip((codec,), frames)
+    assert _psnr(frames, back) > 30 and back.shape == frames.shape
+    assert codec.accepts(ArraySpec("uint8", (8, 32, 70, 3))) == (
+        f"{label} needs frames of at least 64x64, got 32x70"
+    )
+
+
+@pytest.mark.parametrize(
+    "frames",
+    [
+        _frames(4, 20, 18)[..., 0],
+        _frames(4, 17, 21)[..., :1],
+        (_frames(4, 20, 20)[..., 0].astype(np.uint16) * 257),
+        (_frames(4, 19, 16)[..., :1].astype(np.uint16) * 100 + 7),
+    ],
+    ids=["gray", "gray-hw1-odd", "depth16", "depth16-hw1-odd"],
+)
+def test_ffv1_planes_exact(frames):
+    _, back = _roundtrip((FFV1(),), frames)
+    assert back.dtype == frames.dtype and np.array_equal(back, frames)
+
+
+@pytest.mark.parametrize("codec", [YCOCGX264(), X264RGB(), X264(), X265(), SVTAV1()], ids=str)
+@pytest.mark.parametrize(
+    "spec",
+    [
+        ArraySpec("uint8", (4, 16, 16)),
+        ArraySpec("uint16", (4, 16, 16, 3)),
+        ArraySpec("float32", (4, 16, 16, 3)),
+    ],
+    ids=["gray", "uint16-rgb", "float"],
+)
+def test_video_rejects_what_it_cannot_take(codec, spec):
+    assert codec.accepts(spec) == f"expected (T, H, W, 3) uint8 frames, got {spec}"
+    with pytest.raises(
+        CodecError, match=re.escape(f"cannot encode {spec}: expected (T, H, W, 3) uint8")
+    ):
+        encode_chain((codec,), np.zeros(spec.shape, spec.dtype))
+
+
+def test_video_corrupt_blob():
+    frames = _frames(3, 16, 16)
+    data = encode_chain((X264RGB(preset="ultrafast"),), frames)
+    spec = ArraySpec.of(frames)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'x264rgb': blob of 4 bytes is too short")
+    ):
+        X264RGB().decode(data[:4], spec)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'x264rgb': packet table does not match blob size")
+    ):
+        X264RGB().decode(data[:-3], spec)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'x264rgb': not a video blob (magic b'XX', version 1)")
+    ):
+        X264RGB().decode(b"XX" + data[2:], spec)

@@ -1,0 +1,164 @@
+"""Presets: lossless/lossy/ultra on small episodes, custom presets, automatic choice."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from knonik_torchrl.errors import CodecError
+from knonik_torchrl.format import (
+    ArraySpec,
+    Dataset,
+    DatasetWriter,
+    Preset,
+    StreamPolicy,
+    encode_episode,
+    get_preset,
+    register_preset,
+    registered_presets,
+)
+from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, Bytes, Codec, Delta, Shuffle, Zstd
+from knonik_torchrl.format.codecs.base import register_codec
+
+
+def _psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b) ** 2)
+    return float("inf") if mse == 0 else 10 * np.log10(255**2 / mse)
+
+
+def _extra_streams(t):
+    rng = np.random.default_rng(3)
+    return {
+        "obs/gray": rng.integers(0, 255, (t, 16, 17), dtype=np.uint8),
+        "obs/gray1": rng.integers(0, 255, (t, 17, 16, 1), dtype=np.uint8),
+        "obs/depth": rng.integers(0, 4000, (t, 18, 20), dtype=np.uint16),
+        "obs/flags": rng.integers(0, 2, (t, 3)).astype(bool),
+        "obs/f16": rng.normal(size=(t, 4)).astype(np.float16),
+        "obs/i32": rng.integers(-9, 9, (t,), dtype=np.int32),
+    }
+
+
+@pytest.mark.parametrize("preset", ["lossless", "lossy", "ultra"])
+def test_presets_round_trip(tmp_path, episode_factory, preset):
+    ep = {**episode_factory(length=10, size=64), **_extra_streams(10)}
+    ep["obs/odd_rgb"] = ep["obs/agentview_rgb"][:, 3:20, 5:24]
+    with DatasetWriter(tmp_path / "ds", preset=preset) as w:
+        w.add_episode(ep)
+    ds = Dataset(tmp_path / "ds")
+    out = ds.read_episode(0)
+    for key, value in ep.items():
+        assert out[key].dtype == value.dtype and out[key].shape == value.shape, key
+        if get_preset(preset).lossless or not key.endswith("_rgb"):
+            assert out[key].tobytes() == value.tobytes(), key  # non-image arrays always exact
+        else:
+            assert _psnr(value, out[key]) > 20, key
+    if preset != "lossless":
+        assert ds.nbytes < Dataset(tmp_path / "ds").raw_nbytes / 3
+
+
+def test_lossless_picks_smallest_verified_candidate(episode_factory):
+    ep = episode_factory(length=8, size=32)
+    enc = encode_episode(ep, preset="lossless")
+    chosen = enc.arrays["obs/agentview_rgb"]
+    sizes = []
+    for chain in get_preset("lossless").rgb.candidates:
+        single = Preset("one", rgb=StreamPolicy((chain,)))
+        sizes.append(
+            len(encode_episode({"x": ep["obs/agentview_rgb"]}, preset=single).arrays["x"].data)
+        )
+    assert len(chosen.data) == min(sizes)
+
+
+@register_codec
+class _Broken(Codec):
+    """A 'lossless' codec that is not: the verification step must catch it."""
+
+    name = "test_broken"
+    kind = "array_to_bytes"
+
+    def __eq__(self, other):
+        return isinstance(other, _Broken)
+
+    def __hash__(self):
+        return 0
+
+    def to_json(self):
+        return {"name": self.name, "configuration": {}}
+
+    def encode(self, data):
+        return np.zeros_like(data).tobytes()
+
+    def decode(self, data, spec):
+        return np.frombuffer(data, dtype=spec.np_dtype).reshape(spec.shape)
+
+
+def test_unverified_candidate_is_skipped():
+    policy = StreamPolicy(((_Broken(),), (Bytes(), Zstd(3))))
+    x = np.arange(10.0)
+    chain, _ = policy.encode("x", x)
+    assert chain == (Bytes(), Zstd(3))
+    with pytest.raises(
+        CodecError,
+        match=re.escape(
+            "key 'x': no candidate codec chain can encode ArraySpec(dtype='float64', shape=(10,)): "
+            "test_broken(): decoded array differs from the input"
+        ),
+    ):
+        StreamPolicy(((_Broken(),),)).encode("x", x)
+
+
+def test_fallback_when_codec_cannot_take_stream():
+    policy = StreamPolicy(((SVTAV1(),), (X264(preset="ultrafast"),)), select="first")
+    frames = np.random.default_rng(0).integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    chain, _ = policy.encode("cam", frames)
+    assert chain == (X264(preset="ultrafast"),)
+
+
+def test_custom_preset(tmp_path):
+    mine = register_preset(
+        Preset(
+            "mine",
+            array=StreamPolicy(((Delta(), Shuffle(), Zstd(1)),)),
+            keys={"obs/depth": StreamPolicy(((FFV1(),),))},
+            description="test",
+        )
+    )
+    assert "mine" in registered_presets()
+    assert Preset.from_json(mine.to_json()) == mine
+    ep = {"a": np.arange(6.0), "obs/depth": np.ones((6, 16, 16), np.uint16)}
+    with DatasetWriter(tmp_path / "ds", preset="mine") as w:
+        w.add_episode(ep)
+    ds = Dataset(tmp_path / "ds")
+    assert ds.episode(0).codecs == {"a": ["delta", "shuffle", "zstd"], "obs/depth": ["ffv1"]}
+    assert ds.preset == "mine"
+
+
+def test_preset_rejects_lossy_array_policy():
+    with pytest.raises(
+        CodecError,
+        match=re.escape(
+            "preset 'bad': the 'array' policy holds a lossy codec chain; "
+            "non-image arrays must stay bit-exact"
+        ),
+    ):
+        Preset("bad", array=StreamPolicy(((X264(),),)))
+
+
+def test_policy_validation():
+    with pytest.raises(
+        CodecError, match=re.escape("StreamPolicy.select must be 'smallest' or 'first', got 'best'")
+    ):
+        StreamPolicy(((Bytes(),),), select="best")
+    with pytest.raises(
+        CodecError, match=re.escape("StreamPolicy needs at least one candidate codec chain")
+    ):
+        StreamPolicy(())
+
+
+def test_policy_for_kinds():
+    p = get_preset("lossy")
+    assert p.policy_for("cam", ArraySpec("uint8", (3, 64, 64, 3))) is p.rgb
+    assert p.policy_for("d", ArraySpec("uint16", (3, 64, 64))) is p.depth
+    assert p.policy_for("x", ArraySpec("uint8", (3, 8, 8, 3))) is p.array

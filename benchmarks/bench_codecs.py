@@ -1,0 +1,389 @@
+"""Codec benchmark on real LIBERO episodes: ratio, speed and quality per preset and codec.
+
+For each preset (``lossless``, ``lossy``, ``ultra``) the episodes are encoded with
+:func:`knonik_torchrl.format.encode_episode`, written with ``DatasetWriter`` and read
+back with ``Dataset.read_episode``; ratio = raw bytes of every array / bytes of the
+episode files on disk. For each candidate codec the camera streams are coded alone
+(ratio, encode/decode frames per second, PSNR/SSIM or bit-exactness), and each
+low-dimensional key is coded with every exactly invertible array chain.
+
+Speeds are per core: every codec runs one thread, and frames/s is measured against
+the CPU time of the calling thread (``time.thread_time``), so other processes on a
+shared machine do not distort it; wall-clock rates are recorded too.
+
+Usage::
+
+    python benchmarks/bench_codecs.py --data data/libero_object --episodes 10
+    python benchmarks/bench_codecs.py --data data/libero_object --quick   # 3 episodes
+
+Reads LIBERO HDF5 files (``*_demo.hdf5`` with ``data/demo_i/...``); prints tables and
+writes JSON (with a machine description) to ``benchmarks/results/bench_codecs.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from knonik_torchrl.format import (
+    ArraySpec,
+    Dataset,
+    DatasetWriter,
+    decode_chain,
+    encode_chain,
+    encode_episode,
+    get_preset,
+    stream_kind,
+)
+from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, X264RGB, X265, YCOCGX264, Bytes, Zstd
+from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+
+CAMERA_CANDIDATES = [
+    ("zstd-19", (Bytes(), Zstd(19))),
+    ("ycocg-r+x264 qp0 veryslow", (YCOCGX264(preset="veryslow"),)),
+    ("x264rgb qp0 veryslow", (X264RGB(preset="veryslow"),)),
+    ("ffv1 bgr0", (FFV1(),)),
+    ("x264 444 crf18", (X264(crf=18, pix_fmt_name="yuv444p", preset="veryslow"),)),
+    ("x264 444 crf20", (X264(crf=20, pix_fmt_name="yuv444p", preset="veryslow"),)),
+    ("x264 444 crf22", (X264(crf=22, pix_fmt_name="yuv444p", preset="veryslow"),)),
+    ("x264 420 crf18", (X264(crf=18, pix_fmt_name="yuv420p", preset="veryslow"),)),
+    ("x264 420 crf26", (X264(crf=26, pix_fmt_name="yuv420p", preset="veryslow"),)),
+    ("x265 444 crf20", (X265(crf=20, pix_fmt_name="yuv444p", preset="slow"),)),
+    ("svtav1 crf35", (SVTAV1(crf=35, preset=4),)),
+    ("svtav1 crf40", (SVTAV1(crf=40, preset=4),)),
+]
+
+
+# -- data ------------------------------------------------------------------------------------
+def iter_libero_episodes(data: str, limit: int) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+    """Yield ``(name, {key: array})`` from LIBERO HDF5 files under ``data``."""
+    import h5py
+
+    files = sorted(glob.glob(os.path.join(data, "**", "*.hdf5"), recursive=True))
+    if not files:
+        raise SystemExit(
+            f"{data}: no *.hdf5 files; collect LIBERO demos first (knonik collect-libero)"
+        )
+    count = 0
+    # round-robin over files so a few episodes still cover several tasks
+    handles = [h5py.File(f, "r") for f in files]
+    try:
+        demos = [sorted(h["data"].keys(), key=lambda s: int(s.split("_")[-1])) for h in handles]
+        for j in range(max(len(d) for d in demos)):
+            for f, h, names in zip(files, handles, demos, strict=True):
+                if j >= len(names):
+                    continue
+                group = h["data"][names[j]]
+                arrays: dict[str, np.ndarray] = {}
+                group.visititems(
+                    lambda k, v: arrays.__setitem__(k, v[()]) if hasattr(v, "shape") else None
+                )
+                lengths = {a.shape[0] for a in arrays.values() if a.ndim}
+                arrays = {k: a for k, a in arrays.items() if a.ndim and a.shape[0] == max(lengths)}
+                yield f"{os.path.basename(f)}:{names[j]}", arrays
+                count += 1
+                if count >= limit:
+                    return
+    finally:
+        for h in handles:
+            h.close()
+
+
+# -- quality ---------------------------------------------------------------------------------
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
+
+
+def _box(x: np.ndarray, r: int) -> np.ndarray:
+    """Mean over (2r+1)^2 windows of the last two axes ('valid' region)."""
+    k = 2 * r + 1
+    c = np.cumsum(np.cumsum(x, axis=-1), axis=-2)
+    c = np.pad(c, [(0, 0)] * (x.ndim - 2) + [(1, 0), (1, 0)])
+    s = c[..., k:, k:] - c[..., :-k, k:] - c[..., k:, :-k] + c[..., :-k, :-k]
+    return s / (k * k)
+
+
+def ssim(a: np.ndarray, b: np.ndarray, *, step: int = 4) -> float:
+    """Mean SSIM (7x7 uniform window, per channel, like scikit-image) on every ``step``-th frame."""
+    x = a[::step].astype(np.float64).transpose(0, 3, 1, 2)
+    y = b[::step].astype(np.float64).transpose(0, 3, 1, 2)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    mx, my = _box(x, 3), _box(y, 3)
+    n = 49
+    vx = (_box(x * x, 3) - mx * mx) * n / (n - 1)
+    vy = (_box(y * y, 3) - my * my) * n / (n - 1)
+    cxy = (_box(x * y, 3) - mx * my) * n / (n - 1)
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return float(s.mean())
+
+
+def _timed(fn: Any, *args: Any) -> tuple[Any, float, float]:
+    w, c = time.perf_counter(), time.thread_time()
+    out = fn(*args)
+    return out, time.perf_counter() - w, time.thread_time() - c
+
+
+# -- benchmarks --------------------------------------------------------------------------
+def bench_preset(
+    name: str, episodes: Sequence[dict[str, np.ndarray]], workdir: str
+) -> dict[str, Any]:
+    path = os.path.join(workdir, name)
+    raw_key: dict[str, int] = {}
+    enc_cpu = enc_wall = 0.0
+    with DatasetWriter(path, preset=name) as w:
+        for ep in episodes:
+            enc, wall, cpu = _timed(lambda e: encode_episode(e, preset=name), ep)
+            enc_wall, enc_cpu = enc_wall + wall, enc_cpu + cpu
+            w.add_encoded(enc)
+            for k, a in ep.items():
+                raw_key[k] = raw_key.get(k, 0) + a.nbytes
+    ds = Dataset(path)
+    cams = [
+        k
+        for k in ds.schema
+        if stream_kind(ArraySpec(ds.schema[k].dtype, (1, *ds.schema[k].shape))) == "rgb"
+    ]
+    dec_cpu = dec_wall = 0.0
+    exact = True
+    quality: dict[str, dict[str, list[float]]] = {k: {"psnr": [], "ssim": []} for k in cams}
+    for i, ep in enumerate(episodes):
+        out, wall, cpu = _timed(ds.read_episode, i)
+        dec_wall, dec_cpu = dec_wall + wall, dec_cpu + cpu
+        for k, a in ep.items():
+            same = out[k].tobytes() == a.tobytes()
+            if k in cams:
+                quality[k]["psnr"].append(psnr(a, out[k]))
+                quality[k]["ssim"].append(ssim(a, out[k]))
+                exact &= same or not get_preset(name).lossless
+            elif not same:
+                raise SystemExit(f"{name}: key {k!r} of episode {i} is not bit-exact")
+    key_disk = ds.key_nbytes()
+    steps = ds.num_steps
+    cam_raw = sum(raw_key[k] for k in cams)
+    cam_disk = sum(key_disk[k] for k in cams)
+    low_raw = ds.raw_nbytes - cam_raw
+    low_disk = sum(v for k, v in key_disk.items() if k not in cams)
+    codecs: dict[str, dict[str, int]] = {}
+    for i in range(len(ds)):
+        for k, chain in ds.episode(i).codecs.items():
+            label = "+".join(chain)
+            codecs.setdefault(k, {})[label] = codecs.setdefault(k, {}).get(label, 0) + 1
+    psnrs = [p for k in cams for p in quality[k]["psnr"]]
+    return {
+        "preset": name,
+        "episodes": len(ds),
+        "steps": steps,
+        "camera_frames": steps * len(cams),
+        "raw_nbytes": ds.raw_nbytes,
+        "disk_nbytes": ds.nbytes,
+        "ratio_overall": ds.raw_nbytes / ds.nbytes,
+        "ratio_images": cam_raw / cam_disk,
+        "ratio_lowdim": low_raw / low_disk if low_disk else None,
+        "lowdim_share_of_disk": (ds.nbytes - cam_disk) / ds.nbytes,
+        "per_key": {
+            k: {
+                "raw": raw_key[k],
+                "disk": key_disk[k],
+                "ratio": raw_key[k] / key_disk[k],
+                "codecs": codecs.get(k),
+            }
+            for k in ds.schema
+        },
+        "bit_exact_all_keys": exact and get_preset(name).lossless,
+        "camera_psnr_db": {k: float(np.mean(q["psnr"])) for k, q in quality.items()},
+        "camera_ssim": {k: float(np.mean(q["ssim"])) for k, q in quality.items()},
+        "mean_camera_psnr_db": float(np.mean(psnrs)) if psnrs else None,
+        "mean_camera_ssim": float(np.mean([s for k in cams for s in quality[k]["ssim"]])),
+        "encode_steps_per_s_cpu": steps / enc_cpu,
+        "decode_steps_per_s_cpu": steps / dec_cpu,
+        "decode_camera_frames_per_s_cpu": steps * len(cams) / dec_cpu,
+        "decode_steps_per_s_wall": steps / dec_wall,
+        "decode_camera_frames_per_s_wall": steps * len(cams) / dec_wall,
+    }
+
+
+def bench_candidates(
+    episodes: Sequence[dict[str, np.ndarray]], cams: list[str]
+) -> list[dict[str, Any]]:
+    rows = []
+    for label, chain in CAMERA_CANDIDATES:
+        for cam in cams:
+            raw = disk = 0
+            enc_cpu = dec_cpu = 0.0
+            frames = 0
+            psnrs, ssims, exact = [], [], True
+            for ep in episodes:
+                a = ep[cam]
+                data, _, ec = _timed(encode_chain, chain, a)
+                back, _, dc = _timed(decode_chain, chain, data, ArraySpec.of(a))
+                raw, disk, frames = raw + a.nbytes, disk + len(data), frames + len(a)
+                enc_cpu, dec_cpu = enc_cpu + ec, dec_cpu + dc
+                exact &= back.tobytes() == a.tobytes()
+                psnrs.append(psnr(a, back))
+                ssims.append(ssim(a, back))
+            rows.append(
+                {
+                    "codec": label,
+                    "chain": [c.to_json() for c in chain],
+                    "stream": cam,
+                    "lossless_claim": all(c.lossless for c in chain),
+                    "bit_exact": exact,
+                    "ratio": raw / disk,
+                    "encode_fps_cpu": frames / enc_cpu,
+                    "decode_fps_cpu": frames / dec_cpu,
+                    "psnr_db": float(np.mean(psnrs)),
+                    "ssim": float(np.mean(ssims)),
+                }
+            )
+            print(f"  {label:28s} {cam:24s} {rows[-1]['ratio']:7.2f}x  dec {rows[-1]['decode_fps_cpu']:7.0f} f/s"
+                  f"  {rows[-1]['psnr_db']:6.2f} dB", file=sys.stderr)  # fmt: skip
+    return rows
+
+
+def bench_lowdim(
+    episodes: Sequence[dict[str, np.ndarray]], keys: list[str]
+) -> dict[str, dict[str, float]]:
+    out: dict[str, dict[str, float]] = {}
+    for key in keys:
+        raw = sum(ep[key].nbytes for ep in episodes)
+        out[key] = {}
+        for chain in ARRAY_CANDIDATES:
+            disk = sum(len(encode_chain(chain, ep[key])) for ep in episodes)
+            out[key]["+".join(str(c) for c in chain)] = raw / disk
+    return out
+
+
+def machine() -> dict[str, Any]:
+    import av
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "av": av.__version__,
+        "ffmpeg_libraries": {k: ".".join(map(str, v)) for k, v in av.library_versions.items()},
+        "threads_per_codec": 1,
+    }
+
+
+def _table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join(
+        "  ".join(
+            c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        )
+        for r in rows
+    )  # noqa: E501
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--data", default="data/libero_object", help="directory with LIBERO *.hdf5 files"
+    )
+    parser.add_argument("--episodes", type=int, default=10, help="episodes for the preset runs")
+    parser.add_argument(
+        "--candidate-episodes", type=int, default=3, help="episodes for the per-codec runs"
+    )
+    parser.add_argument(
+        "--presets", default="lossless,lossy,ultra", help="comma-separated preset names"
+    )
+    parser.add_argument(
+        "--no-candidates", action="store_true", help="skip the per-codec comparison"
+    )
+    parser.add_argument("--quick", action="store_true", help="3 episodes, 2 for the per-codec runs")
+    parser.add_argument(
+        "--out", default="benchmarks/results/bench_codecs.json", help="JSON output path"
+    )
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.episodes, args.candidate_episodes = 3, 2
+    names_eps = list(iter_libero_episodes(args.data, args.episodes))
+    episodes = [e for _, e in names_eps]
+    first = episodes[0]
+    cams = [k for k, a in first.items() if stream_kind(ArraySpec.of(a)) == "rgb"]
+    lowdim = [k for k in first if k not in cams]
+    raw = sum(a.nbytes for e in episodes for a in e.values())
+    img = sum(e[k].nbytes for e in episodes for k in cams)
+    print(f"{len(episodes)} episodes, {sum(len(e[cams[0]]) for e in episodes)} steps, cameras {cams}, "
+          f"images {100 * img / raw:.1f}% of raw bytes", file=sys.stderr)  # fmt: skip
+    result: dict[str, Any] = {
+        "machine": machine(),
+        "data": {
+            "path": args.data,
+            "episodes": [n for n, _ in names_eps],
+            "image_share_of_raw": img / raw,
+        },
+        "ratio_definition": "raw bytes of every array (uint8 images + float64/uint8 low-dim) / bytes of episode files",
+        "presets": [],
+    }
+    with tempfile.TemporaryDirectory() as workdir:
+        for name in args.presets.split(","):
+            print(f"preset {name} ...", file=sys.stderr)
+            result["presets"].append(bench_preset(name, episodes, workdir))
+    rows = [["preset", "overall", "images", "low-dim", "low-dim % disk", "PSNR dB", "SSIM", "exact",
+             "enc steps/s", "dec steps/s", "dec cam-frames/s"]]  # fmt: skip
+    for p in result["presets"]:
+        rows.append([
+            p["preset"], f"{p['ratio_overall']:.2f}x", f"{p['ratio_images']:.2f}x", f"{p['ratio_lowdim']:.2f}x",
+            f"{100 * p['lowdim_share_of_disk']:.1f}", f"{p['mean_camera_psnr_db']:.2f}", f"{p['mean_camera_ssim']:.4f}",
+            str(p["bit_exact_all_keys"]), f"{p['encode_steps_per_s_cpu']:.0f}", f"{p['decode_steps_per_s_cpu']:.0f}",
+            f"{p['decode_camera_frames_per_s_cpu']:.0f}",
+        ])  # fmt: skip
+    print("\nPresets (speeds per core, CPU time of one thread)")
+    print(_table(rows))
+    for p in result["presets"]:
+        print(f"\n{p['preset']}: per key")
+        krows = [["key", "ratio", "codecs"]]
+        for k, v in p["per_key"].items():
+            krows.append(
+                [
+                    k,
+                    f"{v['ratio']:.2f}x",
+                    ", ".join(f"{c} x{n}" for c, n in (v["codecs"] or {}).items()),
+                ]
+            )
+        print(_table(krows))
+    if not args.no_candidates:
+        sub = episodes[: args.candidate_episodes]
+        print(f"candidates on {len(sub)} episodes ...", file=sys.stderr)
+        result["candidates"] = bench_candidates(sub, cams)
+        result["lowdim_candidates"] = bench_lowdim(episodes, lowdim)
+        crow = [["codec", "stream", "ratio", "exact", "PSNR dB", "SSIM", "enc f/s", "dec f/s"]]
+        for r in result["candidates"]:
+            crow.append([
+                r["codec"], r["stream"], f"{r['ratio']:.2f}x", str(r["bit_exact"]),
+                "inf" if r["psnr_db"] == float("inf") else f"{r['psnr_db']:.2f}", f"{r['ssim']:.4f}",
+                f"{r['encode_fps_cpu']:.0f}", f"{r['decode_fps_cpu']:.0f}",
+            ])  # fmt: skip
+        print(f"\nCamera codecs alone ({len(sub)} episodes; frames/s per core)")
+        print(_table(crow))
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1, default=float)
+    print(f"\nwrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,3 +1,4 @@
+# ruff: noqa: E501
 """Codec benchmark on real LIBERO episodes: ratio, speed and quality per preset and codec.
 
 For each preset (``lossless``, ``lossy``, ``ultra``) the episodes are encoded with
@@ -84,10 +85,7 @@ def iter_libero_episodes(data: str, limit: int) -> Iterator[tuple[str, dict[str,
                 if j >= len(names):
                     continue
                 group = h["data"][names[j]]
-                arrays: dict[str, np.ndarray] = {}
-                group.visititems(
-                    lambda k, v: arrays.__setitem__(k, v[()]) if hasattr(v, "shape") else None
-                )
+                arrays = _read_group(group)
                 lengths = {a.shape[0] for a in arrays.values() if a.ndim}
                 arrays = {k: a for k, a in arrays.items() if a.ndim and a.shape[0] == max(lengths)}
                 yield f"{os.path.basename(f)}:{names[j]}", arrays
@@ -97,6 +95,17 @@ def iter_libero_episodes(data: str, limit: int) -> Iterator[tuple[str, dict[str,
     finally:
         for h in handles:
             h.close()
+
+
+def _read_group(group: Any) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+
+    def visit(key: str, item: Any) -> None:
+        if hasattr(item, "shape"):
+            arrays[key] = item[()]
+
+    group.visititems(visit)
+    return arrays
 
 
 # -- quality ---------------------------------------------------------------------------------

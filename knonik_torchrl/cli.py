@@ -99,7 +99,48 @@ def _cmd_collect_libero(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from knonik_torchrl.envs.convert import convert
+
+    report = convert(args.src, args.dst, preset=args.preset, workers=args.workers)
+    print(report.summary())
+    return 0
+
+
+def _cmd_export_hdf5(args: argparse.Namespace) -> int:
+    from knonik_torchrl.envs.convert import export_hdf5
+
+    for path in export_hdf5(args.src, args.dst):
+        print(path)
+    return 0
+
+
 def _register_libero(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    c = sub.add_parser(
+        "convert",
+        help="LIBERO/robomimic HDF5 or a Knonik dataset -> Knonik dataset",
+        description="Encode every demonstration of SRC (an HDF5 file, a directory of HDF5 "
+        "files, or a Knonik dataset) into the Knonik dataset DST with a preset. Episodes "
+        "keep task, task_id, suite, language_instruction, demo_id and source_file as "
+        "metadata. Each episode is committed atomically; rerunning resumes, skipping the "
+        "episodes already in DST.",
+    )
+    c.add_argument("src", help="HDF5 file, directory of HDF5 files, or Knonik dataset")
+    c.add_argument("dst", help="Knonik dataset directory (created or resumed)")
+    c.add_argument("--preset", default="lossless",
+                   help="codec preset: lossless (bit-exact), lossy or ultra (default lossless)")
+    c.add_argument("--workers", type=int, default=1, help="encoding processes (default 1)")
+    c.set_defaults(func=_cmd_convert)
+    e = sub.add_parser(
+        "export-hdf5",
+        help="Knonik dataset -> LIBERO-layout HDF5 files",
+        description="Write SRC (a Knonik dataset) as LIBERO-layout HDF5 files in DST, one per "
+        "source file, restoring the recorded attributes; bit-exact for lossless datasets.",
+    )
+    e.add_argument("src", help="Knonik dataset directory")
+    e.add_argument("dst", help="output directory for the HDF5 files")
+    e.set_defaults(func=_cmd_export_hdf5)
+
     p = sub.add_parser(
         "collect-libero",
         help="scripted LIBERO demonstrations in the real simulator (HDF5, LIBERO layout)",

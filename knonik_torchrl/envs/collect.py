@@ -28,7 +28,7 @@ import numpy as np
 
 from knonik_torchrl.envs.hdf5 import read_demo, read_demo_attrs, write_demos
 from knonik_torchrl.envs.libero import IMAGE_CONVENTION, robot_state_from_raw
-from knonik_torchrl.envs.scripted import PHASE_NAMES, PickPlacePolicy
+from knonik_torchrl.envs.scripted import PHASE_NAMES_JSON, PickPlacePolicy
 
 __all__ = ["CollectReport", "collect_libero", "demo_seed", "run_scripted_episode", "task_file"]
 
@@ -148,7 +148,7 @@ def _run_job(job: _Job) -> dict[str, Any]:
             attrs = {
                 "num_samples": len(arrays["actions"]),
                 "init_state": arrays["states"][0],
-                "phase_names": json.dumps(list(PHASE_NAMES)),
+                "phase_names": PHASE_NAMES_JSON,
                 "collector_seed": s,
                 "collector_attempts": attempt + 1,
                 "collector_index": job.demo,

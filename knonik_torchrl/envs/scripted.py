@@ -30,7 +30,8 @@ __all__ = [
 ]
 
 PHASE_NAMES: tuple[str, ...] = ("approach", "grasp", "transport", "release", "retreat")
-PHASE_NAMES_JSON = json.dumps({str(i): n for i, n in enumerate(PHASE_NAMES)})
+#: The ``phase_names`` attribute of every collected demo: ``phase[t]`` indexes this list.
+PHASE_NAMES_JSON = json.dumps(list(PHASE_NAMES))
 APPROACH, GRASP, TRANSPORT, RELEASE, RETREAT = range(5)
 
 #: OSC_POSE maps an action of 1.0 to this many metres of end-effector motion per step.

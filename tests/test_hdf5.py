@@ -1,0 +1,84 @@
+"""LIBERO-layout HDF5 reading and writing (synthetic files, no simulator)."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import h5py
+import numpy as np
+import pytest
+
+from knonik_torchrl.envs import hdf5
+from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError, InvalidEpisodeError
+
+
+def _demos(episode_factory, n=3):
+    return {
+        f"demo_{i}": (episode_factory(length=10 + i, size=16, seed=i), {"num_samples": 10 + i})
+        for i in range(n)
+    }
+
+
+def test_write_read_roundtrip(tmp_path, episode_factory):
+    demos = _demos(episode_factory)
+    path = hdf5.write_demos(
+        tmp_path / "t_demo.hdf5", demos, file_attrs={"problem_info": json.dumps({"a": 1})}
+    )
+    assert hdf5.is_hdf5(path)
+    assert hdf5.list_demos(path) == ["demo_0", "demo_1", "demo_2"]
+    attrs = hdf5.read_file_attrs(path)
+    assert attrs["num_demos"] == 3 and attrs["total"] == 10 + 11 + 12
+    assert json.loads(attrs["problem_info"]) == {"a": 1}
+    for name, (arrays, demo_attrs) in demos.items():
+        back = hdf5.read_demo(path, name)
+        assert sorted(back) == sorted(arrays)
+        for k, v in arrays.items():
+            assert back[k].dtype == v.dtype and back[k].tobytes() == v.tobytes(), k
+        assert hdf5.read_demo_attrs(path, name)["num_samples"] == demo_attrs["num_samples"]
+    # nested groups, LIBERO's layout
+    with h5py.File(path, "r") as f:
+        assert f["data/demo_0/obs/agentview_rgb"].shape == (10, 16, 16, 3)
+
+
+def test_list_demos_numeric_order(tmp_path, episode_factory):
+    ep = episode_factory(length=4, size=8)
+    path = hdf5.write_demos(tmp_path / "x.hdf5", {f"demo_{i}": (ep, {}) for i in (10, 2, 1)})
+    assert hdf5.list_demos(path) == ["demo_1", "demo_2", "demo_10"]
+
+
+def test_read_subset_and_missing(tmp_path, episode_factory):
+    path = hdf5.write_demos(tmp_path / "x.hdf5", _demos(episode_factory, 1))
+    assert list(hdf5.read_demo(path, "demo_0", keys=["actions"])) == ["actions"]
+    with pytest.raises(EpisodeNotFoundError, match=re.escape("lacks keys ['nope']")):
+        hdf5.read_demo(path, "demo_0", keys=["nope"])
+    with pytest.raises(EpisodeNotFoundError, match=re.escape("has no group data/demo_7")):
+        hdf5.read_demo(path, "demo_7")
+
+
+def test_ragged_demo_rejected_and_nothing_written(tmp_path):
+    bad = {"actions": np.zeros((5, 7)), "rewards": np.zeros(4, np.uint8)}
+    target = tmp_path / "bad.hdf5"
+    with pytest.raises(InvalidEpisodeError, match="share the leading time dimension"):
+        hdf5.write_demos(target, {"demo_0": (bad, {})})
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_not_libero_layout(tmp_path):
+    path = tmp_path / "other.hdf5"
+    with h5py.File(path, "w") as f:
+        f["x"] = np.zeros(3)
+    with pytest.raises(CorruptEpisodeError, match=re.escape("has no 'data' group")):
+        hdf5.list_demos(path)
+
+
+def test_iter_hdf5_files(tmp_path, episode_factory):
+    with pytest.raises(EpisodeNotFoundError, match="holds no"):
+        hdf5.iter_hdf5_files(tmp_path)
+    ep = episode_factory(length=4, size=8)
+    for name in ("b.hdf5", "a.h5"):
+        hdf5.write_demos(tmp_path / name, {"demo_0": (ep, {})})
+    (tmp_path / "notes.txt").write_text("x")
+    assert [p.name for p in hdf5.iter_hdf5_files(tmp_path)] == ["a.h5", "b.hdf5"]
+    with pytest.raises(EpisodeNotFoundError, match="does not exist"):
+        hdf5.iter_hdf5_files(tmp_path / "missing")

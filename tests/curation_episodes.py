@@ -164,3 +164,27 @@ def pick_place_episode(seed: int = 0, *, size: int = 64, close_steps: int = 12,
                                   np.arange(T)[:, None] * 0.0 + seed], axis=1),
         "phase": np.array(rows["phase"], np.int8),
     }
+
+
+_CACHE: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+
+
+def cached_episode(seed: int, size: int = 64) -> dict[str, np.ndarray]:
+    """:func:`pick_place_episode`, generated once per session; returns a fresh copy."""
+    key = (seed, size)
+    if key not in _CACHE:
+        _CACHE[key] = pick_place_episode(seed, size=size)
+    return {k: v.copy() for k, v in _CACHE[key].items()}
+
+
+def write_dataset(path, episodes, *, preset: str = "lossless", metadata=None) -> str:
+    """Write episodes to a Knonik dataset at ``path``; returns the path as str."""
+    from knonik_torchrl.format import DatasetWriter
+
+    with DatasetWriter(str(path), preset=preset) as w:
+        for i, ep in enumerate(episodes):
+            meta = {"task": "synthetic pick and place", "demo_id": i}
+            if metadata is not None:
+                meta.update(metadata[i] if isinstance(metadata, list) else metadata)
+            w.add_episode(ep, metadata=meta)
+    return str(path)

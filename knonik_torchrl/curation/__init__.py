@@ -7,7 +7,7 @@ Examples:
     >>> import numpy as np
     >>> from knonik_torchrl.curation import score_episodes
     >>> ok = {"actions": np.zeros((20, 7)), "rewards": np.r_[np.zeros(19), 1]}
-    >>> failed = {"actions": np.zeros((20, 7)), "rewards": np.zeros(20)}
+    >>> failed = {"actions": np.full((20, 7), 0.5), "rewards": np.zeros(20)}
     >>> [sorted(s.flags) for s in score_episodes([ok, failed])]
     [[], ['task_failed']]
 """

@@ -30,7 +30,7 @@ def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
         return []
     padded = np.concatenate([[False], m, [False]])
     edges = np.flatnonzero(padded[1:] != padded[:-1])
-    return [(int(s), int(e)) for s, e in zip(edges[::2], edges[1::2])]
+    return [(int(s), int(e)) for s, e in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def longest_run(mask: np.ndarray) -> tuple[int, int]:

@@ -104,8 +104,10 @@ def parse_bddl(text: str) -> BddlProblem:
         ...   (:objects alphabet_soup_1 - alphabet_soup basket_1 - basket)
         ...   (:obj_of_interest alphabet_soup_1 basket_1)
         ...   (:goal (And (In alphabet_soup_1 basket_1_contain_region))))''')
-        >>> p.language, p.labels, p.target, p.destination
-        ('Pick the alphabet soup and place it in the basket', ['alphabet soup', 'basket'], 'alphabet soup', 'basket')
+        >>> p.language
+        'Pick the alphabet soup and place it in the basket'
+        >>> p.labels, p.target, p.destination
+        (['alphabet soup', 'basket'], 'alphabet soup', 'basket')
     """
     text = re.sub(r";[^\n]*", "", text)  # comments
     problem = re.search(r"\(\s*problem\s+([^\s()]+)", text)

@@ -24,6 +24,8 @@ __all__ = ["dhash", "Fingerprint", "fingerprint", "DuplicateMatch", "find_duplic
 
 _BITS = np.uint64(1) << np.arange(64, dtype=np.uint64)
 _COARSE_POINTS = 32
+#: mean hash distance (fraction of bits) of frames that differ only by codec noise
+EXACT_FRAME_DISTANCE = 0.03
 
 
 def dhash(frames: np.ndarray) -> np.ndarray:
@@ -36,7 +38,7 @@ def dhash(frames: np.ndarray) -> np.ndarray:
     Examples:
         >>> f = np.zeros((2, 16, 18), np.uint8); f[:, :, :9] = 200
         >>> [bin(int(h)).count("1") for h in dhash(f)]
-        [8, 8]
+        [16, 16]
     """
     g = to_gray(frames) if np.asarray(frames).ndim == 4 else np.asarray(frames, np.float32)
     t, h, w = g.shape
@@ -67,10 +69,12 @@ class Fingerprint:
 
     @property
     def coarse(self) -> np.ndarray | None:
-        """The path resampled to a fixed number of points, for the cheap first pass."""
-        if self.path is None:
+        """The path (the actions without one) resampled to a fixed number of points, for
+        the cheap first pass."""
+        series = self.path if self.path is not None else self.actions
+        if series is None or self.length == 0:
             return None
-        return resample(np.nan_to_num(self.path), _COARSE_POINTS).astype(np.float32).ravel()
+        return resample(np.nan_to_num(series), _COARSE_POINTS).astype(np.float32).ravel()
 
 
 def fingerprint(
@@ -88,13 +92,13 @@ def fingerprint(
 
     cams = camera_keys(arrays)
     hashes = {k: dhash(gray[k] if gray is not None and k in gray else arrays[k]) for k in cams}
+    # the digest covers every non-image array: lossy video decodes two encodings of the
+    # same frames differently, so images are compared by hash distance instead
     h = hashlib.sha256()
     for k in sorted(arrays):
-        if k in cams:
-            h.update(hashes[k].tobytes())
-        else:
+        if k not in cams:
             v = np.ascontiguousarray(arrays[k])
-            h.update(k.encode() + str(v.dtype).encode() + v.tobytes())
+            h.update(k.encode() + str(v.dtype).encode() + str(v.shape).encode() + v.tobytes())
     length = len(next(iter(arrays.values()))) if arrays else 0
     path = arrays.get("obs/ee_pos")
     act = arrays.get("actions")
@@ -109,7 +113,12 @@ def fingerprint(
 
 @dataclass(frozen=True)
 class DuplicateMatch:
-    """Episode ``episode`` duplicates the earlier episode ``of``."""
+    """Episode ``episode`` duplicates the earlier episode ``of``.
+
+    ``exact``: every non-image array is identical and the frames differ by at most
+    codec noise (a lossy video codec does not decode two encodings of the same frames
+    to the same pixels).
+    """
 
     episode: int
     of: int
@@ -130,18 +139,24 @@ def _compare(a: Fingerprint, b: Fingerprint, th: ScoreThresholds) -> DuplicateMa
     """Best alignment of ``b`` against ``a`` within ``duplicate_shift`` steps."""
     best = None
     shortest = min(a.length, b.length)
-    for off in range(-th.duplicate_shift, th.duplicate_shift + 1):
+    for off in sorted(range(-th.duplicate_shift, th.duplicate_shift + 1), key=abs):
         sa, sb = max(0, off), max(0, -off)
         n = min(a.length - sa, b.length - sb)
         if n < max(2, int(0.8 * shortest)):
             continue
-        path = _rms(a.path[sa : sa + n], b.path[sb : sb + n]) if (
-            a.path is not None and b.path is not None) else 0.0
-        if best is None or path < best[1]:
-            best = (off, path, sa, sb, n)
+        if a.path is not None and b.path is not None:
+            path = _rms(a.path[sa : sa + n], b.path[sb : sb + n])
+            key = path
+        else:  # no end-effector path: align on the actions
+            path = 0.0
+            key = _rms(a.actions[sa : sa + n], b.actions[sb : sb + n]) if (
+                a.actions is not None and b.actions is not None
+                and a.actions.shape[1] == b.actions.shape[1]) else 0.0
+        if best is None or key < best[5]:
+            best = (off, path, sa, sb, n, key)
     if best is None:
         return None
-    off, path, sa, sb, n = best
+    off, path, sa, sb, n, _ = best
     act = 0.0
     if a.actions is not None and b.actions is not None and a.actions.shape[1] == b.actions.shape[1]:
         act = _rms(a.actions[sa : sa + n], b.actions[sb : sb + n])
@@ -174,18 +189,21 @@ def find_duplicates(
     first_by_digest: dict[str, int] = {}
     for i, fp in enumerate(prints):
         j = first_by_digest.setdefault(fp.digest, i)
-        if j != i:
-            matches[i] = DuplicateMatch(i, j, True)
-            nearest[i] = 0.0
+        if j != i:  # same trajectory data: exact when the frames agree up to codec noise
+            m = _compare(prints[j], fp, th)
+            if m is not None and m.offset == 0 and m.frame_distance <= EXACT_FRAME_DISTANCE:
+                matches[i] = DuplicateMatch(i, j, True, frame_distance=m.frame_distance)
+                nearest[i] = 0.0
     coarse = [fp.coarse for fp in prints]
     lengths = np.array([fp.length for fp in prints])
     have = [i for i, c in enumerate(coarse) if c is not None]
     if not have:
         return matches, nearest
-    mat = np.stack([coarse[i] for i in have]).reshape(len(have), _COARSE_POINTS, -1)
+    mat = np.stack([c for c in coarse if c is not None]).reshape(len(have), _COARSE_POINTS, -1)
     # cheap pass: fixed-length resampled paths within 10x the threshold (plus the error a
     # shift of duplicate_shift steps adds at the typical speed)
-    loose = 10 * th.near_duplicate_path + 0.02
+    with_path = prints[have[0]].path is not None  # a dataset has one schema
+    loose = 10 * th.near_duplicate_path + 0.02 if with_path else 10 * th.near_duplicate_action
     for row, i in enumerate(have):
         if i in matches or row == 0:
             continue

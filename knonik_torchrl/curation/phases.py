@@ -126,7 +126,9 @@ def segment_phases(
         return PhaseSegmentation(labels, starts)
     gs, rs = max(runs, key=lambda r: (r[1] - r[0], -r[0]))
     ts = _onset(arrays, gs + 1, rs, lift=True, command=command, rise=rise)
-    rts = _onset(arrays, rs + 1, length, lift=False, command=command, rise=rise) if rs < length else None
+    rts = None
+    if rs < length:
+        rts = _onset(arrays, rs + 1, length, lift=False, command=command, rise=rise)
     bounds = [(GRASP, gs), (TRANSPORT, ts), (RELEASE, rs if rs < length else None),
               (RETREAT, rts)]
     for phase, start in bounds:

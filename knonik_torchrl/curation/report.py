@@ -123,7 +123,8 @@ class EpisodeScore:
         return self.subscores.get("uniqueness", 1.0)
 
     def to_metadata(self) -> dict[str, Any]:
-        """JSON-ready form stored under ``metadata["curation"]`` by ``score_dataset(write=True)``."""
+        """JSON-ready form, stored as ``metadata["curation"]`` by ``score_dataset(write=True)``.
+        """
         return {
             "score": round(self.score, 6),
             "flags": sorted(self.flags),

@@ -53,7 +53,7 @@ def _combine(
 ) -> list[EpisodeScore]:
     uniq = uniqueness_scores([fp for _, fp in analyses], th)
     out = []
-    for n, ((parts, _), u) in enumerate(zip(analyses, uniq)):
+    for n, ((parts, _), u) in enumerate(zip(analyses, uniq, strict=True)):
         dup = u.measures.get("duplicate_of")
         idx = n if indices is None else indices[n]
         of = None if dup is None else (int(dup) if indices is None else indices[int(dup)])
@@ -78,7 +78,7 @@ def score_episodes(
     th = thresholds or ScoreThresholds()
     eps = list(episodes)
     metas = list(metadata) if metadata is not None else [None] * len(eps)
-    return _combine([analyze_episode(e, m, th) for e, m in zip(eps, metas)], th)
+    return _combine([analyze_episode(e, m, th) for e, m in zip(eps, metas, strict=True)], th)
 
 
 def _analyze_stored(args: tuple[str, int, ScoreThresholds]) -> tuple[list[SubScore], Fingerprint]:

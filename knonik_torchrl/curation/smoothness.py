@@ -34,7 +34,7 @@ def action_roughness(actions: np.ndarray) -> float:
     Examples:
         >>> t = np.linspace(0, 1, 50)[:, None]
         >>> round(action_roughness(np.hstack([np.sin(t * 3)] * 7)), 4)
-        0.0011
+        0.0028
     """
     a = _finite(actions).reshape(len(actions), -1)
     arm = a[:, :-1] if a.shape[1] > 1 else a

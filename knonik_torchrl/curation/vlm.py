@@ -52,7 +52,9 @@ class TemplateDescriber:
         ...     "destination": "basket", "success": True,
         ...     "phases": [{"phase": "approach", "start": 0, "end": 30},
         ...                {"phase": "grasp", "start": 30, "end": 42}]})
-        'The robot approaches the ketchup (steps 0-30), grasps the ketchup (steps 30-42); the basket is the goal. The episode succeeds.'
+        ... # doctest: +NORMALIZE_WHITESPACE
+        'The robot approaches the ketchup (steps 0-30), grasps the ketchup (steps 30-42);
+        the basket is the goal. The episode succeeds.'
     """
 
     name = "template"

@@ -1,0 +1,78 @@
+"""``knonik score`` and ``knonik annotate``."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from curation_episodes import cached_episode, write_dataset
+from test_curation_bddl import TEXT
+
+from knonik_torchrl.cli import build_parser, main
+from knonik_torchrl.curation.faults import fail_episode, jitter_actions
+from knonik_torchrl.format import Dataset
+
+
+def _lowdim(ep):
+    return {k: v for k, v in ep.items() if not k.endswith("_rgb")}
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    eps = [_lowdim(cached_episode(s)) for s in range(3)]
+    eps.append(fail_episode(eps[0]))
+    eps.append(jitter_actions(eps[1]))
+    return write_dataset(tmp_path / "ds", eps)
+
+
+def test_score_dry_run_then_write(dataset, capsys, tmp_path):
+    assert main(["score", dataset]) == 0
+    out = capsys.readouterr().out
+    assert "task_failed" in out and "jerky_actions" in out and "dry run" in out
+    assert Dataset(dataset).quarantined == frozenset()
+    report = tmp_path / "r.json"
+    assert main(["score", dataset, "--write", "--json", str(report)]) == 0
+    assert Dataset(dataset).quarantined == {3, 4}
+    data = json.loads(report.read_text())
+    assert data["summary"]["quarantined"] == [3, 4]
+    assert data["episodes"][3]["flags"] == ["task_failed"]
+
+
+def test_score_thresholds_from_the_command_line(dataset, capsys):
+    assert main(["score", dataset, "--allow-failed", "--max-action-roughness", "5",
+                 "--write"]) == 0
+    assert Dataset(dataset).quarantined == frozenset()
+    assert main(["score", dataset, "--set", "max_action_roughness=5", "--quarantine",
+                 "task_failed", "--write"]) == 0
+    assert Dataset(dataset).quarantined == {3}
+    capsys.readouterr()
+    assert main(["score", dataset, "--set", "bogus=1"]) == 2
+    assert "field of ScoreThresholds" in capsys.readouterr().err
+    assert main(["score", dataset, "--set", "max_idle_steps=abc"]) == 2
+
+
+def test_annotate(dataset, capsys, tmp_path):
+    bddl = tmp_path / "p.bddl"
+    bddl.write_text(TEXT)
+    assert main(["annotate", dataset, "--bddl", str(bddl)]) == 0
+    out = capsys.readouterr().out
+    assert "5 episodes annotated with the template describer" in out
+    assert "phase boundaries within 3 steps" in out
+    meta = Dataset(dataset).episode(0).metadata["annotation"]
+    assert meta["target_object"] == "alphabet soup"
+
+
+def test_annotate_with_an_unusable_vlm_fails_cleanly(dataset, capsys, tmp_path, monkeypatch):
+    from knonik_torchrl.curation import vlm
+
+    monkeypatch.setattr(vlm, "transformers_available", lambda: False)
+    assert main(["annotate", dataset, "--vlm", str(tmp_path)]) == 2
+    assert "transformers" in capsys.readouterr().err
+
+
+def test_help_says_the_built_in_annotator_runs_without_a_model():
+    sub = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+    text = " ".join(sub["annotate"].format_help().split())
+    assert "built-in annotator needs no model" in text
+    assert "nothing is downloaded" in text
+    assert "--write" in sub["score"].format_help()

@@ -36,7 +36,6 @@ from knonik_torchrl.format.codecs import (
     SVTAV1,
     X264,
     X264RGB,
-    X265,
     YCOCGX264,
     Bytes,
     Codec,
@@ -244,26 +243,32 @@ register_preset(
         description="every key bit-exact; per stream the smallest verified candidate",
     )
 )
+# Lossy settings measured on LIBERO-Object 128x128 frames (benchmarks/bench_codecs.py):
+# 4:4:4 beats 4:2:0 at equal size for this content, and tune=psnr gains ~0.7 dB.
 register_preset(
     Preset(
         "lossy",
         rgb=StreamPolicy(
-            ((X264(pix_fmt_name="yuv444p", crf=18.0, preset="veryslow"),),), select="first"
+            ((X264(crf=23.0, pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),),),
+            select="first",
         ),
         gray=StreamPolicy(_LOSSLESS_PLANE),
         depth=StreamPolicy(_LOSSLESS_PLANE),
-        description="high-quality 4:4:4 H.264 for cameras; other arrays bit-exact",
+        description="4:4:4 H.264, about 39 dB PSNR, for cameras; other arrays bit-exact",
     )
 )
 register_preset(
     Preset(
         "ultra",
         rgb=StreamPolicy(
-            ((SVTAV1(crf=35, preset=4),), (X264(pix_fmt_name="yuv420p", crf=26.0),)), select="first"
+            (
+                (SVTAV1(crf=45, preset=2),),
+                (X264(crf=28.0, pix_fmt_name="yuv420p", preset="veryslow", tune="psnr"),),
+            ),
+            select="first",
         ),
         gray=StreamPolicy(_LOSSLESS_PLANE),
         depth=StreamPolicy(_LOSSLESS_PLANE),
-        description="maximum ratio for cameras (AV1); other arrays bit-exact",
+        description="maximum ratio for cameras (AV1, about 34 dB PSNR); other arrays bit-exact",
     )
 )
-_ = (X265,)

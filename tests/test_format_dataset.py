@@ -11,6 +11,9 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
@@ -29,6 +32,7 @@ from knonik_torchrl.format import (
     encode_episode,
 )
 from knonik_torchrl.format.codecs import Bytes, Zstd
+from knonik_torchrl.format.dataset import read_episode_file
 from knonik_torchrl.format.episode import ALIGNMENT, MAGIC, PREAMBLE_SIZE
 
 FAST = Preset(
@@ -378,3 +382,25 @@ def test_import_format_without_torch():
         "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+_DTYPES = ["bool", "int8", "uint16", "int32", "uint64", "float16", "float32", "float64"]
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(data=st.data(), length=st.integers(1, 5), nkeys=st.integers(1, 4))
+def test_episode_file_round_trip_hypothesis(tmp_path, data, length, nkeys):
+    arrays = {}
+    for j in range(nkeys):
+        dtype = np.dtype(data.draw(st.sampled_from(_DTYPES)))
+        step = data.draw(hnp.array_shapes(min_dims=0, max_dims=2, min_side=1, max_side=4))
+        arrays[f"k{j}/v"] = data.draw(hnp.arrays(dtype, (length, *step)))
+    enc = encode_episode(arrays, preset="lossless")
+    blob, checksum = enc.to_bytes({"n": length})
+    file = tmp_path / f"e{length}_{nkeys}.knk"
+    file.write_bytes(blob)
+    header, out = read_episode_file(file)
+    assert header.checksum == checksum and header.metadata == {"n": length}
+    _assert_same(out, arrays)

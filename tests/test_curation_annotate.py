@@ -90,3 +90,15 @@ def test_a_vision_language_describer_gets_key_frames(tmp_path):
 def test_no_grasp_tag(keep):
     ann = annotate_episode(fail_episode(cached_episode(0), keep=keep))
     assert "no_grasp" in ann["tags"]
+
+
+def test_bddl_from_the_first_episode_of_the_same_source_file(tmp_path):
+    eps = [_lowdim(cached_episode(s)) for s in range(3)]
+    metas = [{"source_file": "a.hdf5", "hdf5_file_attrs": {"bddl_file_content": TEXT}},
+             {"source_file": "a.hdf5"}, {"source_file": "b.hdf5"}]
+    path = write_dataset(tmp_path / "ds", eps, metadata=metas)
+    anns = annotate_dataset(path, write=False)
+    assert [a["target_object"] for a in anns] == ["alphabet soup", "alphabet soup", None]
+    other = TEXT.replace("alphabet_soup", "ketchup").replace("alphabet soup", "ketchup")
+    anns = annotate_dataset(path, write=False, bddl=other)
+    assert [a["target_object"] for a in anns] == ["alphabet soup", "alphabet soup", "ketchup"]

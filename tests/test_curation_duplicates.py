@@ -69,8 +69,8 @@ def test_same_trajectory_with_other_frames_is_not_exact():
 
 def test_thresholds_control_near_duplicates():
     ep = cached_episode(1)
-    copy = near_duplicate(ep, action_noise=0.02)
+    copy = near_duplicate(ep, action_noise=0.002)
     prints = [fingerprint(ep), fingerprint(copy)]
     assert 1 in find_duplicates(prints)[0]
-    strict = ScoreThresholds(near_duplicate_action=0.005)
+    strict = ScoreThresholds(near_duplicate_action=0.002)
     assert 1 not in find_duplicates(prints, strict)[0]

@@ -108,7 +108,9 @@ def annotate_dataset(
 
     Keyword Args:
         describer: see :func:`annotate_episode`.
-        bddl: BDDL text for every episode (when the metadata carries none).
+        bddl: BDDL text for the episodes that carry none: an episode's own metadata
+            comes first, then that of another episode converted from the same source
+            file, then this.
         write: store each annotation under ``metadata["annotation"]``.
         episodes: only these indices.
         progress: wraps the episode iterator, e.g. ``lambda it, n: tqdm(it, total=n)``.
@@ -125,10 +127,20 @@ def annotate_dataset(
         keys.append(DESCRIBE_CAMERA)
     idx = list(range(len(ds))) if episodes is None else sorted(set(int(i) for i in episodes))
     wrap = progress or (lambda it, n: it)
+    # knonik convert keeps a source file's attributes (BDDL included) on its first episode
+    by_source: dict[str, str] = {}
+    for i in range(len(ds)):
+        meta = ds.episode(i).metadata
+        text = bddl_text_from_metadata(meta)
+        if text is not None and isinstance(meta.get("source_file"), str):
+            by_source.setdefault(meta["source_file"], text)
     out = []
     for i in wrap(idx, len(idx)):
-        ann = annotate_episode(ds.read_episode(i, keys), ds.episode(i).metadata,
-                               describer=desc, bddl=bddl)
+        meta = ds.episode(i).metadata
+        text = None  # the episode's own metadata first, then its source file's, then ``bddl``
+        if bddl_text_from_metadata(meta) is None:
+            text = by_source.get(str(meta.get("source_file"))) or bddl
+        ann = annotate_episode(ds.read_episode(i, keys), meta, describer=desc, bddl=text)
         if write:
             ds.update_metadata(i, {ANNOTATION_KEY: ann})
         out.append({"episode": i, **ann})

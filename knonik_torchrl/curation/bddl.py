@@ -127,8 +127,15 @@ def bddl_text_from_metadata(metadata: Mapping[str, Any]) -> str | None:
     """The BDDL text an episode's metadata carries or points to, if any.
 
     Looks at ``bddl_file_content`` / ``bddl`` (the text, as LIBERO's HDF5 attributes hold
-    it), then ``bddl_file_name`` / ``bddl_file`` (a path, read when it exists).
+    it), then ``bddl_file_name`` / ``bddl_file`` (a path, read when it exists), then the
+    same inside ``hdf5_file_attrs`` (the source file's attributes, which ``knonik
+    convert`` keeps on the first episode of each file) and ``problem_info``.
     """
+    nested = metadata.get("hdf5_file_attrs")
+    if isinstance(nested, Mapping):
+        found = bddl_text_from_metadata(nested)
+        if found is not None:
+            return found
     for key in ("bddl_file_content", "bddl_content", "bddl"):
         v = metadata.get(key)
         if isinstance(v, str) and "(:" in v:

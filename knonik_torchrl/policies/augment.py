@@ -10,39 +10,27 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["color_jitter", "random_translate", "rgb_to_hsv", "hsv_to_rgb"]
+__all__ = ["color_jitter", "random_translate"]
 
 
-def rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
-    """RGB in [0, 1] (channel dim -3) to HSV with hue in [0, 1)."""
-    r, g, b = img.unbind(-3)
-    maxc, _ = img.max(-3)
-    minc, _ = img.min(-3)
-    delta = maxc - minc
-    s = torch.where(maxc > 0, delta / maxc.clamp_min(1e-8), torch.zeros_like(maxc))
-    safe = delta.clamp_min(1e-8)
-    rc, gc, bc = (maxc - r) / safe, (maxc - g) / safe, (maxc - b) / safe
-    h = torch.where(maxc == r, bc - gc, torch.where(maxc == g, 2.0 + rc - bc, 4.0 + gc - rc))
-    h = torch.where(delta > 0, (h / 6.0) % 1.0, torch.zeros_like(h))
-    return torch.stack((h, s, maxc), dim=-3)
+_RGB2YIQ = torch.tensor(
+    [[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]]
+)
+_YIQ2RGB = torch.linalg.inv(_RGB2YIQ)
 
 
-def hsv_to_rgb(img: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`rgb_to_hsv`."""
-    h, s, v = img.unbind(-3)
-    i = torch.floor(h * 6.0)
-    f = h * 6.0 - i
-    i = i.to(torch.int64) % 6
-    p = v * (1 - s)
-    q = v * (1 - s * f)
-    t = v * (1 - s * (1 - f))
-    choices = (
-        torch.stack((v, q, p, p, t, v), -3),
-        torch.stack((t, v, v, q, p, p), -3),
-        torch.stack((p, p, t, v, v, q), -3),
-    )
-    idx = i.unsqueeze(-3)
-    return torch.stack([c.gather(-3, idx).squeeze(-3) for c in choices], dim=-3)
+def _hue_matrix(shift: torch.Tensor) -> torch.Tensor:
+    """``[B, 3, 3]`` RGB matrices rotating hue by ``shift`` turns in YIQ space.
+
+    A linear stand-in for torchvision's HSV hue shift: it keeps luma and rotates
+    chroma by the same angle, at a fraction of the cost on CPU.
+    """
+    theta = shift.to(torch.float32) * 2 * torch.pi
+    c, s = torch.cos(theta), torch.sin(theta)
+    rot = torch.zeros(shift.shape[0], 3, 3)
+    rot[:, 0, 0] = 1
+    rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = c, -s, s, c
+    return _YIQ2RGB @ rot @ _RGB2YIQ
 
 
 def _grayscale(img: torch.Tensor) -> torch.Tensor:
@@ -61,8 +49,10 @@ def color_jitter(
 
     Follows torchvision's ``ColorJitter(b, c, s, h)`` as LIBERO configures it
     (``BatchWiseImgColorJitterAug``): factors in ``[1 - x, 1 + x]`` (hue shift in
-    ``[-x, x]``, capped at 0.5), applied in a random order, and each sample left as
-    is with probability ``skip_prob``.
+    ``[-x, x]`` turns, capped at 0.5), and each sample left as is with probability
+    ``skip_prob``. For speed on CPU, brightness, saturation and hue (rotated in YIQ
+    space instead of HSV) are fused into one 3x3 colour matrix per sample, applied
+    before or after contrast in random order, clamping to [0, 1] after each.
 
     Args:
         images: float in [0, 1], shape ``[B, ..., 3, H, W]``; all leading dims after
@@ -90,24 +80,31 @@ def color_jitter(
     hue_max = min(strength, 0.5)
     hue = uniform(-hue_max, hue_max)
     keep = (torch.rand(b, generator=generator) < skip_prob).to(dev).view(view)
-    order = torch.randperm(4, generator=generator).tolist()
+    contrast_first = bool(torch.rand(1, generator=generator) < 0.5)
+
+    # Brightness, saturation and hue are linear in RGB: fuse them into one 3x3 matrix
+    # per sample (one pass over the pixels); contrast needs the image mean.
+    eye = torch.eye(3)
+    luma = torch.tensor([0.299, 0.587, 0.114])
+    sat_v = sat.reshape(b, 1, 1).cpu()
+    sat_m = sat_v * eye + (1 - sat_v) * luma.expand(3, 3)
+    mat = bright.reshape(b, 1, 1).cpu() * _hue_matrix(hue.reshape(b).cpu()) @ sat_m
+
+    def linear(x: torch.Tensor) -> torch.Tensor:
+        flat = x.reshape(b, -1, 3, x.shape[-2] * x.shape[-1])
+        m = mat.to(x.device, x.dtype)
+        return torch.einsum("bij,bnjp->bnip", m, flat).reshape(x.shape)
+
+    def contrast_op(x: torch.Tensor) -> torch.Tensor:
+        mean = _grayscale(x).mean(dim=(-3, -2, -1), keepdim=True)
+        return (x - mean) * contrast + mean
 
     out = images
-    for op in order:
-        if op == 0:
-            out = (out * bright).clamp(0, 1)
-        elif op == 1:
-            dims = tuple(range(-3, 0))
-            mean = _grayscale(out).mean(dim=dims, keepdim=True)
-            out = ((out - mean) * contrast + mean).clamp(0, 1)
-        elif op == 2:
-            gray = _grayscale(out)
-            out = ((out - gray) * sat + gray).clamp(0, 1)
-        else:
-            hsv = rgb_to_hsv(out)
-            h, s, v = hsv.unbind(-3)
-            h = (h + hue.squeeze(-3)) % 1.0
-            out = hsv_to_rgb(torch.stack((h, s, v), dim=-3)).clamp(0, 1)
+    if contrast_first:
+        out = linear(contrast_op(out).clamp(0, 1))
+    else:
+        out = contrast_op(linear(out).clamp(0, 1))
+    out = out.clamp(0, 1)
     return torch.where(keep, images, out)
 
 

@@ -1,0 +1,26 @@
+"""Offline BC training with data-starvation instrumentation, and rollout evaluation."""
+
+from __future__ import annotations
+
+from knonik_torchrl.trainers.checkpoint import load_checkpoint, load_policy, save_checkpoint
+from knonik_torchrl.trainers.data import LOADER_KINDS, TrainData, open_training_data, policy_keys
+from knonik_torchrl.trainers.evaluate import EvalResult, RolloutResult, evaluate
+from knonik_torchrl.trainers.offline import TrainConfig, train
+from knonik_torchrl.trainers.report import METRIC_FIELDS, build_metrics
+
+__all__ = [
+    "EvalResult",
+    "LOADER_KINDS",
+    "METRIC_FIELDS",
+    "RolloutResult",
+    "TrainConfig",
+    "TrainData",
+    "build_metrics",
+    "evaluate",
+    "load_checkpoint",
+    "load_policy",
+    "open_training_data",
+    "policy_keys",
+    "save_checkpoint",
+    "train",
+]

@@ -1,0 +1,282 @@
+"""Rollout evaluation in LIBERO, following LIBERO's protocol.
+
+Rollout ``k`` starts from the task's fixed init state ``k mod 50`` (after the env's
+10 no-op settle steps), runs the policy for at most ``max_steps`` steps and counts a
+success when the simulator reports the goal reached. Observations go through the
+policy's own preprocessing, the same path as training. Workers are separate
+processes, each with its own simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from knonik_torchrl.metrics.stats import wilson_interval
+from knonik_torchrl.policies import BCTransformerPolicy
+
+__all__ = ["RolloutResult", "EvalResult", "evaluate", "write_video"]
+
+
+@dataclass
+class RolloutResult:
+    """One rollout: its index, init state, outcome, length (steps) and wall time."""
+
+    index: int
+    init_state: int
+    success: bool
+    length: int
+    time_s: float
+    video: str | None = None
+
+
+@dataclass
+class EvalResult:
+    """Success rate with a Wilson 95% interval, and every rollout."""
+
+    task_id: int
+    rollouts: list[RolloutResult] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    workers: int = 1
+
+    @property
+    def n(self) -> int:
+        return len(self.rollouts)
+
+    @property
+    def successes(self) -> int:
+        return sum(r.success for r in self.rollouts)
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.n if self.n else 0.0
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+    def to_dict(self) -> dict[str, Any]:
+        lo, hi = self.interval
+        lengths = [r.length for r in self.rollouts]
+        return {
+            "task_id": self.task_id,
+            "rollouts": self.n,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "wilson95": [lo, hi],
+            "mean_length": float(np.mean(lengths)) if lengths else None,
+            "wall_time_s": self.wall_time_s,
+            "workers": self.workers,
+            "per_rollout": [asdict(r) for r in self.rollouts],
+        }
+
+
+def write_video(frames: list[np.ndarray], path: str | os.PathLike[str], fps: int = 20) -> Path:
+    """Write HWC uint8 frames to an H.264 mp4 with PyAV."""
+    import av
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height = w - w % 2, h - h % 2
+        stream.pix_fmt = "yuv420p"
+        for f in frames:
+            img = np.ascontiguousarray(f[: stream.height, : stream.width])
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def _obs_keys(policy: BCTransformerPolicy) -> list[str]:
+    cfg = policy.config
+    return [*cfg.image_keys, *(k for k, _ in cfg.proprio_keys)]
+
+
+def _run_rollouts(
+    policy: BCTransformerPolicy,
+    task_id: int,
+    policy_task: int,
+    indices: list[int],
+    *,
+    seed: int,
+    max_steps: int,
+    suite: str,
+    camera_size: int,
+    video_dir: str | None,
+    video_indices: set[int],
+    progress: Any = None,
+) -> list[RolloutResult]:
+    from knonik_torchrl.envs import make_libero_env
+
+    env = make_libero_env(
+        task_id, suite=suite, camera_size=camera_size, seed=seed, init_state_id=0,
+        max_episode_steps=max_steps,
+    )
+    keys = _obs_keys(policy)
+    device = next(policy.parameters()).device
+    results: list[RolloutResult] = []
+    try:
+        n_states = len(env.init_states) if getattr(env, "init_states", None) is not None else 50
+        dtype = env.action_spec.dtype
+        for k in indices:
+            t0 = time.perf_counter()
+            torch.manual_seed(seed * 100_003 + k)
+            env.init_state_id = k % n_states
+            policy.reset()
+            td = env.reset()
+            frames: list[np.ndarray] = []
+            success, length = False, 0
+            for _ in range(max_steps):
+                if k in video_indices:
+                    frames.append(td["obs", "agentview_rgb"].numpy()[::-1, ::-1].copy())
+                obs = td["obs"].select(*keys).unsqueeze(0).to(device)
+                action = policy.act(obs, policy_task)[0].clamp(-1, 1)
+                td["action"] = action.to("cpu", dtype)
+                td = env.step(td)["next"]
+                length += 1
+                if bool(td["success"].any()):
+                    success = True
+                    break
+                if bool(td["done"].any()):
+                    break
+            video = None
+            if frames and video_dir is not None:
+                tag = "success" if success else "failure"
+                video = str(write_video(frames, Path(video_dir) / f"rollout_{k:04d}_{tag}.mp4"))
+            results.append(
+                RolloutResult(k, k % n_states, success, length, time.perf_counter() - t0, video)
+            )
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+    finally:
+        env.close()
+    return results
+
+
+def _worker(args: tuple[Any, ...]) -> list[dict[str, Any]]:
+    ckpt, task_id, policy_task, indices, kwargs = args
+    torch.set_num_threads(1)
+    from knonik_torchrl.trainers.checkpoint import load_policy
+
+    policy, _ = load_policy(ckpt)
+    res = _run_rollouts(policy, task_id, policy_task, indices, **kwargs)
+    return [asdict(r) for r in res]
+
+
+def evaluate(
+    policy: BCTransformerPolicy | str | os.PathLike[str],
+    task_id: int,
+    *,
+    rollouts: int = 20,
+    workers: int = 1,
+    seed: int = 0,
+    max_steps: int = 280,
+    suite: str = "libero_object",
+    camera_size: int = 128,
+    policy_task: int | None = None,
+    video_dir: str | os.PathLike[str] | None = None,
+    videos: int = 0,
+    out: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Run ``rollouts`` episodes of ``policy`` on LIBERO task ``task_id``.
+
+    Args:
+        policy: a policy or the path of a checkpoint from :func:`~knonik_torchrl.trainers.train`.
+        task_id: task index in ``suite``.
+
+    Keyword Args:
+        rollouts: number of rollouts; rollout ``k`` starts from init state ``k mod 50``.
+        workers: simulator processes (``1`` runs in this process).
+        seed: seeds the simulator and the policy's action sampling.
+        max_steps: step limit per rollout (280 is LIBERO-Object's protocol).
+        suite: LIBERO suite.
+        camera_size: rendered camera side (the data's: 128).
+        policy_task: task id the policy was trained with (its embedding row); defaults
+            to the checkpoint's, else ``task_id``.
+        video_dir: where mp4s go; ``videos`` rollouts (the first ones) are recorded.
+        out: optional JSON path for the result.
+        progress: show a progress bar.
+
+    Returns:
+        An :class:`EvalResult`.
+
+    Raises:
+        SimulatorUnavailableError: LIBERO is not installed.
+    """
+    from tqdm.auto import tqdm
+
+    from knonik_torchrl.trainers.checkpoint import load_checkpoint, load_policy
+
+    ckpt: dict[str, Any] | None = None
+    if not isinstance(policy, BCTransformerPolicy):
+        ckpt = load_checkpoint(policy)
+        if policy_task is None:
+            policy_task = int(ckpt.get("train_config", {}).get("task", task_id))
+    if policy_task is None:
+        policy_task = task_id
+    kwargs: dict[str, Any] = {
+        "seed": seed,
+        "max_steps": max_steps,
+        "suite": suite,
+        "camera_size": camera_size,
+        "video_dir": str(video_dir) if video_dir is not None else None,
+        "video_indices": set(range(videos)) if video_dir is not None else set(),
+    }
+    indices = list(range(rollouts))
+    t0 = time.perf_counter()
+    result = EvalResult(task_id=task_id, workers=max(1, min(workers, rollouts)))
+    if result.workers <= 1:
+        if ckpt is not None:
+            pol, _ = load_policy(ckpt)
+        else:
+            assert isinstance(policy, BCTransformerPolicy)
+            pol = policy
+        was_training = pol.training
+        pol.eval()
+        bar = tqdm(total=rollouts, desc=f"eval task {task_id}", disable=not progress, leave=False)
+        try:
+            result.rollouts = _run_rollouts(
+                pol, task_id, policy_task, indices, progress=bar, **kwargs
+            )
+        finally:
+            bar.close()
+            pol.train(was_training)
+    else:
+        if ckpt is None:
+            assert isinstance(policy, BCTransformerPolicy)
+            from knonik_torchrl.trainers.checkpoint import save_checkpoint
+
+            tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"knonik_eval_{os.getpid()}.pt"
+            save_checkpoint(tmp, policy)
+            ckpt = load_checkpoint(tmp)
+            tmp.unlink(missing_ok=True)
+        chunks = [indices[w :: result.workers] for w in range(result.workers)]
+        ctx = mp.get_context("spawn")
+        jobs = [(ckpt, task_id, policy_task, c, kwargs) for c in chunks]
+        with ctx.Pool(result.workers) as pool:
+            bar = tqdm(total=rollouts, desc=f"eval task {task_id}", disable=not progress)
+            rows: list[dict[str, Any]] = []
+            for part in pool.imap_unordered(_worker, jobs):
+                rows.extend(part)
+                bar.update(len(part))
+            bar.close()
+        result.rollouts = sorted((RolloutResult(**r) for r in rows), key=lambda r: r.index)
+    result.wall_time_s = time.perf_counter() - t0
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(result.to_dict(), indent=2))
+    return result

@@ -43,18 +43,32 @@ class PhaseSegmentation:
         return phase_segments(self.labels)
 
 
+def _finger_width(arrays: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    if "obs/gripper_states" not in arrays:
+        return None
+    g = np.nan_to_num(np.asarray(arrays["obs/gripper_states"], dtype=np.float64))
+    return np.abs(g.reshape(len(g), -1)).sum(axis=1)
+
+
 def _closed_command(arrays: Mapping[str, np.ndarray]) -> np.ndarray | None:
     if "actions" in arrays:
         a = np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64))
         return a.reshape(len(a), -1)[:, -1] > 0
-    if "obs/gripper_states" in arrays:  # closing fingers: width below the midpoint
-        g = np.nan_to_num(np.asarray(arrays["obs/gripper_states"], dtype=np.float64))
-        width = np.abs(g.reshape(len(g), -1)).sum(axis=1)
+    width = _finger_width(arrays)
+    if width is not None:  # closing fingers: width below the midpoint
         lo, hi = float(width.min()), float(width.max())
         if hi - lo < 1e-4:
-            return np.zeros(len(g), dtype=bool)
+            return np.zeros(len(width), dtype=bool)
         return width < (lo + hi) / 2
     return None
+
+
+def _motion_start(width: np.ndarray, t: int, sign: float, eps: float = 5e-5) -> int:
+    """Walk back from a midpoint crossing at ``t`` to the command that started the finger
+    motion (``sign`` -1 closing, +1 opening); the fingers move one step after it."""
+    while t > 1 and sign * (width[t - 1] - width[t - 2]) > eps:
+        t -= 1
+    return max(0, t - 1)
 
 
 def _onset(arrays: Mapping[str, np.ndarray], start: int, stop: int, *, lift: bool,
@@ -79,10 +93,12 @@ def _onset(arrays: Mapping[str, np.ndarray], start: int, stop: int, *, lift: boo
     if "obs/ee_pos" in arrays:
         z = np.asarray(arrays["obs/ee_pos"], dtype=np.float64)[:, 2]
         z = np.nan_to_num(z, nan=float(np.nanmedian(z)))
-        seg = z[start:stop]
-        hits = np.flatnonzero(seg - np.minimum.accumulate(seg) > rise)
-        # the rise shows one step after the command that caused it
-        return max(start, start + int(hits[0]) - 1) if hits.size else None
+        dz = np.diff(z[start : stop + 1]) if stop < len(z) else np.diff(z[start:stop])
+        if dz.size == 0 or dz.max() <= rise / 4:
+            return None
+        # a deliberate rise: faster than a third of the stretch's fastest, at least rise/4
+        hits = np.flatnonzero(dz > max(rise / 4, dz.max() / 3))
+        return start + int(hits[0])
     return None
 
 
@@ -102,7 +118,8 @@ def segment_phases(
     Keyword Args:
         min_closed_steps: shorter closed-gripper stretches are ignored (chatter).
         command: arm command magnitude (action units) that counts as moving.
-        rise: end-effector rise (metres) that counts as lifting without actions.
+        rise: without actions, a lift is a rise faster than ``rise / 4`` metres per step
+            (and than a third of the fastest rise of the stretch).
 
     Returns:
         A :class:`PhaseSegmentation`; an episode whose gripper never closes is all
@@ -125,6 +142,11 @@ def segment_phases(
     if not runs:
         return PhaseSegmentation(labels, starts)
     gs, rs = max(runs, key=lambda r: (r[1] - r[0], -r[0]))
+    width = _finger_width(arrays)
+    if "actions" not in arrays and width is not None:
+        gs = _motion_start(width, gs, -1.0)
+        if rs < length:
+            rs = max(gs + 1, _motion_start(width, rs, +1.0))
     ts = _onset(arrays, gs + 1, rs, lift=True, command=command, rise=rise)
     rts = None
     if rs < length:

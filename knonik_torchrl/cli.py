@@ -363,7 +363,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:  # type: ignore
                        help="do not flag episodes that never report success")
     score.add_argument("--max-action-roughness", type=float, metavar="X",
                        help="median |2nd difference| of arm actions above which an episode "
-                       "is jerky_actions (default 0.03 action units)")
+                       "is jerky_actions (default 0.02 action units)")
     score.add_argument("--max-idle-steps", type=int, metavar="N",
                        help="longest motionless stretch before 'idle' (default 60 steps)")
     score.add_argument("--frozen-min-steps", type=int, metavar="N",

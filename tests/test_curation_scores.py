@@ -134,3 +134,17 @@ def test_scores_are_deterministic_and_bounded(clean):
         (s.score, s.flags, s.subscores) for s in b]
     assert all(0.0 <= s.score <= 1.0 for s in a)
     assert all(np.isfinite(v) for s in a for v in s.measures.values())
+
+
+def test_quarantined_episodes_are_never_sampled(tmp_path, clean):
+    pytest.importorskip("torchrl")
+    from knonik_torchrl.storages import KnonikStorage
+
+    eps = [_no_cameras(e) for e in clean[:3]]
+    eps.insert(1, FAULTS["failed_episode"][0](eps[0]))
+    path = write_dataset(tmp_path / "ds", eps)
+    score_dataset(path, write=True)
+    storage = KnonikStorage(path, cache="memory")
+    assert storage.episode_lengths.tolist() == [len(eps[i]["actions"]) for i in (0, 2, 3)]
+    everything = KnonikStorage(path, cache="memory", exclude_quarantined=False)
+    assert len(everything.episode_lengths) == 4

@@ -31,7 +31,8 @@ class ScoreThresholds:
             (reward > 0, ``dones`` set, or ``success`` in its metadata).
         max_action_roughness: median over steps of the mean absolute second difference of
             the arm action dimensions (all but the last, the gripper). Scripted and
-            teleoperated streams are far below; white noise of std s gives about 1.9 s.
+            teleoperated streams are far below (the scripted LIBERO-Object demos: 0.0015);
+            white noise of std s gives about 1.9 s.
         max_path_jerk: median absolute third difference of the end-effector path, metres.
         max_gripper_switches: open/close switches of the gripper command before
             ``gripper_chatter``.
@@ -67,7 +68,7 @@ class ScoreThresholds:
     """
 
     require_success: bool = True
-    max_action_roughness: float = 0.03
+    max_action_roughness: float = 0.02
     max_path_jerk: float = 0.004
     max_gripper_switches: int = 8
     max_idle_steps: int = 60

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 
 import pytest
@@ -48,3 +49,37 @@ def test_curation_never_imports_torch_or_transformers():
             "print('torch' in sys.modules, 'transformers' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+class _FakePipeline:
+    def __init__(self, task, model, model_kwargs):
+        if task != "image-to-text":
+            raise ValueError(f"no {task} head in this model")
+        self.model, self.kwargs = model, model_kwargs
+        self.seen = []
+
+    def __call__(self, image, max_new_tokens):
+        self.seen.append(image.size)
+        return [{"generated_text": " a robot puts a can in a basket "}]
+
+
+def test_transformers_backend_glue_with_a_stand_in_pipeline(monkeypatch, tmp_path):
+    import sys
+    import types
+
+    import numpy as np
+
+    fake = types.ModuleType("transformers")
+    fake.pipeline = _FakePipeline  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "transformers", fake)
+    monkeypatch.setattr(vlm, "transformers_available", lambda: True)
+    for var in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE"):
+        monkeypatch.setenv(var, "0")  # restored after the test
+    d = load_describer(tmp_path)
+    assert os.environ["HF_HUB_OFFLINE"] == "1"
+    assert isinstance(d, TransformersDescriber) and d._task == "image-to-text"
+    assert d._pipe.kwargs == {"local_files_only": True}
+    frames = [np.zeros((8, 8, 3), np.uint8)] * 3
+    assert d.describe(frames, {"language_instruction": "x"}) == "a robot puts a can in a basket"
+    assert d._pipe.seen == [(24, 8)]  # the key frames side by side
+    assert d.describe([], {}) == ""

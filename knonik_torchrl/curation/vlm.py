@@ -129,6 +129,9 @@ class TransformersDescriber:
                 f"vision-language model directory {path!r} does not exist; pass a local "
                 "directory holding the model (nothing is downloaded)"
             )
+        # never reach a model hub, whatever the environment says
+        os.environ["HF_HUB_OFFLINE"] = "1"
+        os.environ["TRANSFORMERS_OFFLINE"] = "1"
         from transformers import pipeline  # optional dependency, loaded only here
 
         errors = []

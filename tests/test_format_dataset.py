@@ -404,3 +404,10 @@ def test_episode_file_round_trip_hypothesis(tmp_path, data, length, nkeys):
     header, out = read_episode_file(file)
     assert header.checksum == checksum and header.metadata == {"n": length}
     _assert_same(out, arrays)
+
+
+def test_validation_before_schema_check(small_dataset):
+    path, _ = small_dataset
+    with DatasetWriter(path, append=True, preset=FAST) as w:
+        with pytest.raises(InvalidEpisodeError, match=re.escape("episode has no arrays")):
+            w.add_episode({})

@@ -42,7 +42,7 @@ from knonik_torchrl.format.episode import (
 )
 from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 from knonik_torchrl.format.presets import Preset, get_preset
-from knonik_torchrl.format.spec import ArraySpec
+from knonik_torchrl.format.spec import ArraySpec, validate_arrays
 
 __all__ = [
     "Dataset",
@@ -521,10 +521,10 @@ class DatasetWriter:
             InvalidEpisodeError: empty or ragged arrays, unsupported dtype, bad metadata.
             SchemaMismatchError: keys, dtypes or step shapes differ from the dataset's.
         """
-        self._check_schema_of(
-            {k: ArraySpec.of(np.asarray(v)) for k, v in arrays.items()}, where="episode"
-        )
-        return self.add_encoded(encode_episode(arrays, preset=self.preset, metadata=metadata))
+        checked = validate_arrays(arrays)
+        check_metadata(metadata)
+        self._check_schema_of({k: ArraySpec.of(v) for k, v in checked.items()}, where="episode")
+        return self.add_encoded(encode_episode(checked, preset=self.preset, metadata=metadata))
 
     def add_encoded(
         self, encoded: EncodedEpisode, *, metadata: Mapping[str, Any] | None = None

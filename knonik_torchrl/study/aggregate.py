@@ -1,0 +1,471 @@
+"""Every table of the study, built from a loaded :class:`~knonik_torchrl.study.Study`.
+
+Torch-free. Each ``*_table`` function returns a :class:`~knonik_torchrl.study.Table`;
+:func:`build_tables` returns all of them and :func:`write_study_tables` writes them as
+markdown + CSV under ``<study>/tables``. Missing inputs give empty tables (with a note),
+so a partial study still tabulates.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from knonik_torchrl.metrics.stats import epochs_to_fraction_of_peak
+from knonik_torchrl.study.compare import (
+    NO_DIFFERENCE,
+    compare_rates,
+    compare_samples,
+    mean_interval,
+    mean_std,
+    seed_deltas,
+    wilson_interval,
+)
+from knonik_torchrl.study.results import Study, load_study
+from knonik_torchrl.study.tables import Table, write_tables
+
+__all__ = [
+    "build_tables",
+    "write_study_tables",
+    "footprint_table",
+    "success_table",
+    "per_task_table",
+    "per_task_seed_table",
+    "stability_table",
+    "efficiency_table",
+    "convergence_table",
+    "success_per_gb_table",
+    "cache_table",
+    "zarr_table",
+    "loader_latency_table",
+    "format_vs_loader_table",
+    "resolution_table",
+    "loss_epochs_to_fraction",
+    "success_matrix",
+]
+
+MB = 1e6
+GB = 1e9
+WHICH = ("best", "latest")
+
+
+def _ms(d: dict[str, Any] | None, key: str = "mean") -> float | None:
+    if not d or d.get(key) is None:
+        return None
+    v = float(d[key])
+    return None if math.isnan(v) else v * 1e3
+
+
+# --------------------------------------------------------------------------- storage
+def footprint_table(study: Study) -> Table:
+    """Bytes on disk per mode's data, and ratios against raw arrays and the HDF5 files."""
+    t = Table("footprint", ["format", "episodes", "steps", "MB on disk", "raw MB",
+                            "ratio vs raw", "ratio vs HDF5", "camera MB", "low-dim MB"],
+              title="Dataset footprint")
+    fmts = study.datasets.get("formats", {})
+    hdf5 = fmts.get("hdf5", {}).get("bytes")
+    for name, d in fmts.items():
+        b = d.get("bytes")
+        t.rows.append([
+            name, d.get("episodes"), d.get("steps"), _div(b, MB), _div(d.get("raw_bytes"), MB),
+            _div(d.get("raw_bytes"), b), _div(hdf5, b), _div(d.get("camera_bytes"), MB),
+            _div(d.get("lowdim_bytes"), MB),
+        ])
+    t.notes.append("every stored key counted (cameras, proprio, actions, simulator states); "
+                   "raw = decoded array bytes; HDF5 = the collector's files (uncompressed)")
+    return t
+
+
+def _div(a: Any, b: Any) -> float | None:
+    if a is None or not b:
+        return None
+    return float(a) / float(b)
+
+
+# --------------------------------------------------------------------------- quality
+def success_table(study: Study) -> Table:
+    """Mean success of the best and latest checkpoints, std over runs, pooled Wilson 95%."""
+    t = Table("success", ["mode", "runs", "rollouts/run", "best mean", "best std",
+                          "best Wilson95", "latest mean", "latest std", "latest Wilson95"],
+              title="Success rate (post-hoc evaluation)")
+    for mode in study.modes:
+        runs = [r for r in study.runs_of(mode) if r.posthoc]
+        if not runs:
+            continue
+        row: list[Any] = [mode, len(runs), runs[0].successes("best")[1]]
+        for which in WHICH:
+            m, s = mean_std([r.success_rate(which) for r in runs])
+            k = sum(r.successes(which)[0] for r in runs)
+            n = sum(r.successes(which)[1] for r in runs)
+            lo, hi = wilson_interval(k, n)
+            row += [m, s, f"[{lo:.2f}, {hi:.2f}] ({k}/{n})"]
+        t.rows.append(row)
+    t.notes.append("mean and std over task x seed runs; Wilson 95% interval of the pooled rollouts")
+    same = [r for r in study.runs if r.posthoc and r.posthoc.get("same_checkpoint")]
+    if same:
+        t.notes.append(f"{len(same)} run(s) had no online evaluation, so best = latest "
+                       "(one checkpoint, evaluated once)")
+    return t
+
+
+def per_task_table(study: Study, which: str = "best") -> Table:
+    """Mean success over seeds per task (rows) and mode (columns)."""
+    modes = [m for m in study.modes if study.runs_of(m)]
+    t = Table(f"success_per_task_{which}", ["task", *modes],
+              title=f"Success per task ({which} checkpoint, mean over seeds)")
+    for task in study.tasks:
+        row: list[Any] = [task]
+        for mode in modes:
+            vals = [r.success_rate(which) for r in study.runs_of(mode) if r.task == task]
+            row.append(mean_std(vals)[0])
+        t.rows.append(row)
+    return t
+
+
+def per_task_seed_table(study: Study) -> Table:
+    """Best / latest success of every run."""
+    t = Table("success_per_task_seed", ["mode", "task", "seed", "best", "latest", "best k/n",
+                                        "latest k/n", "final loss"],
+              title="Success per task and seed")
+    for mode in study.modes:
+        for r in sorted(study.runs_of(mode), key=lambda r: (r.task, r.seed)):
+            kb, nb = r.successes("best")
+            kl, nl = r.successes("latest")
+            t.rows.append([mode, r.task, r.seed, r.success_rate("best"), r.success_rate("latest"),
+                           f"{kb}/{nb}", f"{kl}/{nl}", r.metrics.get("final_loss")])
+    return t
+
+
+def stability_table(study: Study) -> Table:
+    """Cross-seed stability: mean / max / std of |success(seed a) - success(seed b)| per task."""
+    t = Table("stability", ["mode", "checkpoint", "task pairs", "mean |delta|", "max |delta|",
+                            "std |delta|"], title="Cross-seed stability")
+    for mode in study.modes:
+        runs = study.runs_of(mode)
+        for which in WHICH:
+            per: dict[int, dict[int, float | None]] = {}
+            for r in runs:
+                per.setdefault(r.task, {})[r.seed] = r.success_rate(which)
+            d = seed_deltas(per)
+            if not d:
+                continue
+            arr = np.asarray(d)
+            t.rows.append([mode, which, len(d), float(arr.mean()), float(arr.max()),
+                           float(arr.std())])
+    t.notes.append("|delta| between the seeds of one task; lower is more stable")
+    return t
+
+
+# ------------------------------------------------------------------------ efficiency
+EFFICIENCY_COLUMNS = [
+    "mode", "runs", "throughput samples/s", "throughput std", "batch fetch ms (mean)",
+    "batch fetch ms (p99)", "inter-step gap ms", "step ms", "utilisation %", "data wait %",
+    "stalls/run", "first batch s", "wall time s", "train time s", "peak RSS MB",
+]
+
+
+def efficiency_table(study: Study) -> Table:
+    """Training-efficiency metrics per mode (means over runs)."""
+    t = Table("efficiency", EFFICIENCY_COLUMNS, title="Training efficiency")
+    label = None
+    for mode in study.modes:
+        runs = study.runs_of(mode)
+        if not runs:
+            continue
+        ms = [r.metrics for r in runs]
+        label = label or ms[0].get("utilisation_label")
+
+        def mean(key: str, sub: str | None = None, scale: float = 1.0,
+                 ms: list[dict[str, Any]] = ms) -> float | None:
+            vals = []
+            for m in ms:
+                v = m.get(key)
+                if sub is not None:
+                    v = v.get(sub) if isinstance(v, dict) else None
+                if v is not None and not (isinstance(v, float) and math.isnan(v)):
+                    vals.append(float(v) * scale)
+            return float(np.mean(vals)) if vals else None
+
+        thr = mean_std([m.get("throughput_samples_per_s") for m in ms])
+        t.rows.append([
+            mode, len(runs), thr[0], thr[1], mean("batch_fetch_s", "mean", 1e3),
+            mean("batch_fetch_s", "p99", 1e3), mean("inter_step_gap_s", "mean", 1e3),
+            mean("step_time_s", "mean", 1e3), mean("compute_utilisation", scale=100),
+            mean("data_wait_fraction", scale=100), mean("stall_count"),
+            mean("time_to_first_batch_s"), mean("total_wall_time_s"), mean("train_time_s"),
+            mean("peak_rss_bytes", scale=1 / MB),
+        ])
+    if label:
+        t.notes.append(f"utilisation: {label}")
+    t.notes.append("stall: a batch fetch over 2x the run's mean fetch time")
+    return t
+
+
+def loss_epochs_to_fraction(
+    losses: list[float], fractions: tuple[float, ...] = (0.5, 0.7, 0.9, 0.95)
+) -> dict[str, float | None]:
+    """First epoch (1-based) whose loss has made ``f`` of the run's total loss drop.
+
+    Examples:
+        >>> loss_epochs_to_fraction([4.0, 2.0, 1.5, 1.0], (0.5, 0.9))
+        {'50': 2.0, '90': 4.0}
+    """
+    if len(losses) < 2:
+        return {f"{round(f * 100):d}": None for f in fractions}
+    arr = np.asarray(losses, dtype=np.float64)
+    drop = arr[0] - arr.min()
+    gained = (arr[0] - arr) / drop if drop > 0 else np.zeros_like(arr)
+    return epochs_to_fraction_of_peak(list(range(1, len(arr) + 1)), list(gained), fractions)
+
+
+def convergence_table(study: Study) -> Table:
+    """Epochs to x% of peak success (online evaluation) and of the loss drop."""
+    keys = ("50", "70", "90", "95")
+    t = Table("convergence", ["mode", "runs", *(f"success {k}% ep" for k in keys), "success AUC",
+                              *(f"loss {k}% ep" for k in keys), "final loss"],
+              title="Convergence (epochs to x% of peak)")
+    for mode in study.modes:
+        runs = study.runs_of(mode)
+        if not runs:
+            continue
+        succ = {k: [] for k in keys}  # type: dict[str, list[float | None]]
+        loss = {k: [] for k in keys}  # type: dict[str, list[float | None]]
+        auc = []
+        for r in runs:
+            e = r.metrics.get("epochs_to_pct_of_peak") or {}
+            for k in keys:
+                succ[k].append(e.get(k))
+            auc.append(r.metrics.get("success_auc"))
+            lc = [p["loss"] for p in r.metrics.get("loss_curve", [])]
+            le = loss_epochs_to_fraction(lc)
+            for k in keys:
+                loss[k].append(le.get(k))
+        t.rows.append([mode, len(runs), *(mean_std(succ[k])[0] for k in keys), mean_std(auc)[0],
+                       *(mean_std(loss[k])[0] for k in keys),
+                       mean_std([r.metrics.get("final_loss") for r in runs])[0]])
+    t.notes.append("success columns need online evaluation (n/a when a scale has none or the "
+                   "peak is 0); loss columns: first epoch reaching x% of the run's loss drop")
+    return t
+
+
+def success_per_gb_table(study: Study) -> Table:
+    """Mean best success divided by the dataset's gigabytes on disk."""
+    t = Table("success_per_gb", ["mode", "format", "GB on disk", "best mean", "latest mean",
+                                 "best success per GB", "latest success per GB"],
+              title="Success per GB")
+    fmts = study.datasets.get("formats", {})
+    modes_fmt = study.config.get("mode_formats", {})
+    for mode in study.modes:
+        runs = [r for r in study.runs_of(mode) if r.posthoc]
+        fmt = modes_fmt.get(mode, mode)
+        b = fmts.get(fmt, {}).get("bytes")
+        if not runs or not b:
+            continue
+        gb = b / GB
+        best = mean_std([r.success_rate("best") for r in runs])[0]
+        latest = mean_std([r.success_rate("latest") for r in runs])[0]
+        t.rows.append([mode, fmt, gb, best, latest, _div(best, gb), _div(latest, gb)])
+    t.digits = 3
+    return t
+
+
+# ------------------------------------------------------------------------- ablations
+def _fetch_summary(row: dict[str, Any]) -> list[Any]:
+    f = np.asarray(row.get("fetch_s", []), dtype=np.float64)
+    if f.size == 0:
+        return [None] * 5
+    m, lo, hi = mean_interval(f.tolist())
+    p50, p99 = np.percentile(f, [50, 99])
+    return [m * 1e3, f"[{lo * 1e3:.1f}, {hi * 1e3:.1f}]", p50 * 1e3, p99 * 1e3,
+            1.0 / m if m > 0 else None]
+
+
+def cache_table(study: Study) -> Table:
+    """Decoded-episode cache mode: mmap vs ram."""
+    t = Table("ablation_cache", ["dataset", "cache", "batches", "fetch ms mean", "fetch ms 95% CI",
+                                 "fetch ms p50", "fetch ms p99", "batches/s", "first batch s",
+                                 "peak RSS MB"], title="Ablation: cache mode (mmap vs ram)")
+    ab = study.ablations.get("cache") or {}
+    for row in ab.get("rows", []):
+        t.rows.append([row.get("dataset"), row.get("cache"), len(row.get("fetch_s", [])),
+                       *_fetch_summary(row)[:4], _fetch_summary(row)[4],
+                       row.get("first_batch_s"), _div(row.get("peak_rss_bytes"), MB)])
+    rows = ab.get("rows", [])
+    by = {(r.get("dataset"), r.get("cache")): r for r in rows}
+    for ds in dict.fromkeys(r.get("dataset") for r in rows):
+        a, b = by.get((ds, "mmap")), by.get((ds, "ram"))
+        if a and b:
+            c = compare_samples(a["fetch_s"], b["fetch_s"], names=("mmap", "ram"))
+            t.notes.append(f"{ds}: mmap vs ram batch fetch: {c['conclusion']}")
+    t.notes += ab.get("notes", [])
+    return t
+
+
+def zarr_table(study: Study) -> Table:
+    """The same frames in a Zarr v3 store, uncompressed and with Zarr's default compressor."""
+    t = Table("ablation_zarr", ["store", "compressor", "MB on disk", "ratio vs raw", "workers",
+                                "fetch ms mean", "fetch ms 95% CI", "fetch ms p50", "fetch ms p99",
+                                "batches/s"], title="Ablation: Zarr v3 vs Knonik")
+    ab = study.ablations.get("zarr") or {}
+    for row in ab.get("rows", []):
+        t.rows.append([row.get("store"), row.get("compressor"), _div(row.get("bytes"), MB),
+                       _div(row.get("raw_bytes"), row.get("bytes")), row.get("workers"),
+                       *_fetch_summary(row)])
+    t.notes += ab.get("notes", [])
+    return t
+
+
+def loader_latency_table(study: Study) -> Table:
+    """Batch-fetch latency of every data path, one sampler configuration."""
+    t = Table("loader_latency", ["arm", "format", "loader", "batches", "fetch ms mean",
+                                 "fetch ms 95% CI", "fetch ms p50", "fetch ms p99", "batches/s",
+                                 "first batch s"], title="Loader latency (batch fetch)")
+    ab = study.ablations.get("loaders") or {}
+    for row in ab.get("rows", []):
+        s = _fetch_summary(row)
+        t.rows.append([row.get("arm"), row.get("format"), row.get("loader"),
+                       len(row.get("fetch_s", [])), *s, row.get("first_batch_s")])
+    t.notes += ab.get("notes", [])
+    return t
+
+
+def _pooled(study: Study, mode: str, which: str = "best") -> tuple[int, int]:
+    runs = [r for r in study.runs_of(mode) if r.posthoc]
+    return (sum(r.successes(which)[0] for r in runs), sum(r.successes(which)[1] for r in runs))
+
+
+def format_vs_loader_table(study: Study) -> Table:
+    """Which component explains a difference: the loader (format held fixed) or the format."""
+    t = Table("format_vs_loader", ["question", "A", "B", "varied", "held fixed", "A value",
+                                   "B value", "conclusion"],
+              title="Format vs loader: who gets the credit")
+    ab = study.ablations.get("loaders") or {}
+    arms = {r["arm"]: r for r in ab.get("rows", [])}
+    pairs = [
+        ("loader effect on batch fetch", "hdf5", "hdf5-knonik", "loader",
+         "format (raw HDF5 frames)"),
+        ("format effect on batch fetch", "hdf5-knonik", "lossless", "format",
+         "loader (Knonik sampler + cache + prefetch)"),
+        ("total (as the reference study measured)", "hdf5", "lossless", "format and loader", "-"),
+    ]
+    for q, a, b, varied, fixed in pairs:
+        if a in arms and b in arms:
+            c = compare_samples(arms[a]["fetch_s"], arms[b]["fetch_s"], names=(a, b))
+            t.rows.append([q, a, b, varied, fixed,
+                           f"{c['a_mean'] * 1e3:.1f} ms [{c['a_ci95'][0] * 1e3:.1f}, "
+                           f"{c['a_ci95'][1] * 1e3:.1f}]",
+                           f"{c['b_mean'] * 1e3:.1f} ms [{c['b_ci95'][0] * 1e3:.1f}, "
+                           f"{c['b_ci95'][1] * 1e3:.1f}]", c["conclusion"]])
+    ident = ab.get("identical_batches")
+    if ident:
+        same = bool(ident.get("identical"))
+        t.rows.append([
+            "format effect on what the policy sees", ident.get("a"), ident.get("b"), "format",
+            "loader, sampler seed", f"{ident.get('compared')} batches hashed",
+            "bit-identical" if same else f"{ident.get('differing')} differ",
+            "none: the batches are bit-identical, so the format cannot change quality"
+            if same else "batches differ: the format changes the frames",
+        ])
+    # Training-run comparisons (quality and throughput), when the control arm was trained.
+    qpairs = [("loader effect on success", "hdf5", "hdf5-knonik", "loader", "format (raw HDF5)"),
+              ("format effect on success", "hdf5-knonik", "lossless", "format", "loader"),
+              ("total effect on success", "hdf5", "lossless", "format and loader", "-"),
+              ("lossy format vs lossless", "lossless", "lossy", "format (codec)", "loader")]
+    for q, a, b, varied, fixed in qpairs:
+        ka, na = _pooled(study, a)
+        kb, nb = _pooled(study, b)
+        if not na or not nb:
+            continue
+        c = compare_rates(ka, na, kb, nb, names=(a, b))
+        t.rows.append([q, a, b, varied, fixed,
+                       f"{ka}/{na} [{c['a_wilson95'][0]:.2f}, {c['a_wilson95'][1]:.2f}]",
+                       f"{kb}/{nb} [{c['b_wilson95'][0]:.2f}, {c['b_wilson95'][1]:.2f}]",
+                       c["conclusion"]])
+    tpairs = [("loader effect on training throughput", "hdf5", "hdf5-knonik", "loader", "format"),
+              ("format effect on training throughput", "hdf5-knonik", "lossless", "format",
+               "loader")]
+    for q, a, b, varied, fixed in tpairs:
+        xa = [float(x) for x in (r.metrics.get("throughput_samples_per_s")
+                                 for r in study.runs_of(a)) if x]
+        xb = [float(x) for x in (r.metrics.get("throughput_samples_per_s")
+                                 for r in study.runs_of(b)) if x]
+        if len(xa) < 2 or len(xb) < 2:
+            continue
+        c = compare_samples(xa, xb, names=(a, b), lower_is_better=False, what="higher throughput")
+        t.rows.append([q, a, b, varied, fixed, f"{c['a_mean']:.1f} samples/s",
+                       f"{c['b_mean']:.1f} samples/s", c["conclusion"]])
+    t.notes.append("A/B: the compared arms (hdf5 = raw HDF5 + robomimic loader; hdf5-knonik = "
+                   "raw HDF5 frames through the Knonik sampler, cache and prefetch; lossless = "
+                   "Knonik lossless + the same Knonik loader)")
+    t.notes.append(f"'{NO_DIFFERENCE}': the 95% intervals overlap (means: normal interval; "
+                   "success: Wilson interval of the pooled rollouts)")
+    t.notes += [n for n in ab.get("notes", []) if n.startswith("conclusion")]
+    return t
+
+
+def resolution_table(study: Study) -> Table:
+    """Compression ratio of each preset against the camera resolution."""
+    t = Table("ablation_resolution", ["camera px", "episodes", "steps", "raw MB", "HDF5 MB",
+                                      "lossless MB", "lossless ratio", "lossy MB", "lossy ratio",
+                                      "camera raw MB"],
+              title="Ablation: compression ratio vs resolution")
+    ab = study.ablations.get("resolution") or {}
+    for row in ab.get("rows", []):
+        raw = row.get("raw_bytes")
+        t.rows.append([row.get("camera_size"), row.get("episodes"), row.get("steps"),
+                       _div(raw, MB), _div(row.get("hdf5_bytes"), MB),
+                       _div(row.get("lossless_bytes"), MB), _div(raw, row.get("lossless_bytes")),
+                       _div(row.get("lossy_bytes"), MB), _div(raw, row.get("lossy_bytes")),
+                       _div(row.get("camera_raw_bytes"), MB)])
+    t.notes += ab.get("notes", [])
+    return t
+
+
+# ---------------------------------------------------------------------------- matrix
+def success_matrix(study: Study, which: str = "best") -> tuple[np.ndarray, list[int], list[str]]:
+    """Success as an array ``[task, (mode, seed)]`` (NaN where missing) with its labels."""
+    cols = [(m, s) for m in study.modes if study.runs_of(m) for s in study.seeds]
+    tasks = study.tasks
+    arr = np.full((len(tasks), len(cols)), np.nan)
+    for i, task in enumerate(tasks):
+        for j, (m, s) in enumerate(cols):
+            r = study.run(m, task, s)
+            v = r.success_rate(which) if r is not None and r.complete else None
+            if v is not None:
+                arr[i, j] = v
+    return arr, tasks, [f"{m}\nseed {s}" for m, s in cols]
+
+
+def build_tables(study: Study) -> list[Table]:
+    """All tables, in report order."""
+    return [
+        footprint_table(study), success_table(study), per_task_table(study, "best"),
+        per_task_table(study, "latest"), per_task_seed_table(study), stability_table(study),
+        efficiency_table(study), convergence_table(study), success_per_gb_table(study),
+        format_vs_loader_table(study), loader_latency_table(study), cache_table(study),
+        zarr_table(study), resolution_table(study),
+    ]
+
+
+def write_study_tables(root: str | os.PathLike[str]) -> Path:
+    """Load the study at ``root`` and write ``tables/*.md``, ``*.csv`` and ``README.md``."""
+    study = load_study(root)
+    cfg = study.config
+    pre = []
+    if cfg:
+        pre.append(f"Scale `{cfg.get('scale')}`, modes {cfg.get('modes')}, tasks "
+                   f"{cfg.get('tasks')}, seeds {cfg.get('seeds')}.")
+        if cfg.get("command"):
+            pre += ["", "Command:", "", f"    {cfg['command']}"]
+        mach = cfg.get("machine")
+        if mach:
+            pre += ["", "Machine: " + ", ".join(f"{k}={v}" for k, v in mach.items())]
+    done = sum(r.complete for r in study.runs)
+    pre += ["", f"Runs complete: {done} (with post-hoc evaluation: "
+                f"{sum(1 for r in study.runs if r.complete and r.posthoc)})"]
+    return write_tables(build_tables(study), study.layout.tables_dir, preamble=pre,
+                        report_title="Study tables")

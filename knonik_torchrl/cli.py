@@ -266,7 +266,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--seed", type=int, default=0, help="seed of model, sampler and augmentation")
     p.add_argument("--loader", default="knonik", choices=list(LOADER_KINDS),
                    help="data path; all three yield identical batches with the same sampler")
-    p.add_argument("--num-workers", type=int, default=0, help="loader worker processes")
+    p.add_argument("--num-workers", type=int, default=None,
+                   help="loader workers (robomimic-hdf5: DataLoader processes, default 2; knonik: decode threads)")
     p.add_argument("--cache", default=None, choices=["ram", "mmap"],
                    help="Knonik decoded-episode cache (loader default when omitted)")
     p.add_argument("--max-active-episodes", type=int, default=None,

@@ -32,6 +32,7 @@ class StepTimer:
     Args:
         sync: called before reading the clock around a step (e.g.
             ``torch.cuda.synchronize``) so asynchronous devices are timed honestly.
+        clock: seconds counter (default ``time.perf_counter``).
 
     Examples:
         >>> timer = StepTimer()
@@ -45,8 +46,11 @@ class StepTimer:
         (3, 2)
     """
 
-    def __init__(self, sync: Callable[[], Any] | None = None) -> None:
+    def __init__(
+        self, sync: Callable[[], Any] | None = None, *, clock: Callable[[], float] | None = None
+    ) -> None:
         self.sync = sync
+        self.clock = clock or time.perf_counter
         self.fetch_times: list[float] = []
         self.step_times: list[float] = []
         self.gaps: list[float] = []
@@ -57,7 +61,7 @@ class StepTimer:
 
     def start(self) -> None:
         """Mark the start of training (time to first batch counts from here)."""
-        self.t0 = time.perf_counter()
+        self.t0 = self.clock()
 
     def exclude_next_gap(self) -> None:
         """Do not count the idle time until the next step (evaluation, checkpointing)."""
@@ -65,9 +69,9 @@ class StepTimer:
 
     @contextmanager
     def fetch(self) -> Iterator[None]:
-        t = time.perf_counter()
+        t = self.clock()
         yield
-        now = time.perf_counter()
+        now = self.clock()
         self.fetch_times.append(now - t)
         if self.first_batch_at is None:
             self.first_batch_at = now
@@ -76,13 +80,13 @@ class StepTimer:
     def step(self) -> Iterator[None]:
         if self.sync is not None:
             self.sync()
-        t = time.perf_counter()
+        t = self.clock()
         if self._last_end is not None:
             self.gaps.append(t - self._last_end)
         yield
         if self.sync is not None:
             self.sync()
-        end = time.perf_counter()
+        end = self.clock()
         self.step_times.append(end - t)
         self.step_ends.append(end - (self.t0 if self.t0 is not None else t))
         self._last_end = end

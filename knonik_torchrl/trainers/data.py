@@ -8,7 +8,7 @@ settings, so only the data path differs between runs.
 
 from __future__ import annotations
 
-import inspect
+import json
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -22,13 +22,10 @@ __all__ = ["TrainData", "LOADER_KINDS", "open_training_data", "policy_keys", "fo
 LOADER_KINDS = ("knonik", "robomimic-hdf5", "memmap")
 
 
+
 def policy_keys(config: PolicyConfig) -> list[str]:
-    """Stored paths a policy reads: its cameras, proprio keys and ``actions``."""
-    return [
-        *(f"obs/{k}" for k in config.image_keys),
-        *(f"obs/{k}" for k, _ in config.proprio_keys),
-        "actions",
-    ]
+    """Observation keys (under ``obs/``) a policy reads: its cameras and proprio keys."""
+    return [*config.image_keys, *(k for k, _ in config.proprio_keys)]
 
 
 @dataclass
@@ -49,6 +46,11 @@ class TrainData:
         if not self.dataset_bytes or not self.raw_bytes:
             return None
         return self.raw_bytes / self.dataset_bytes
+
+    def close(self) -> None:
+        fn = getattr(self.loader, "close", None)
+        if callable(fn):
+            fn()
 
     def state_dict(self) -> dict[str, Any] | None:
         """Sampler state of the loader, when it has one (for exact resumption)."""
@@ -110,37 +112,83 @@ def footprint(path: str | os.PathLike[str]) -> tuple[int | None, int | None]:
     return _dir_bytes(p), None
 
 
-def _instruction(path: Path, task: int) -> str | None:
+def _is_knonik(path: Path) -> bool:
+    return (path / "manifest.json").is_file()
+
+
+def _hdf5_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    return sorted(p for p in path.iterdir() if p.suffix in (".hdf5", ".h5"))
+
+
+def _task_name(task: int, suite: str) -> str | None:
     try:
         from knonik_torchrl.envs import task_info
 
-        return str(task_info(task)["language_instruction"])
+        return str(task_info(task, suite=suite)["name"])
     except Exception:
-        pass
-    if (path / "manifest.json").is_file():
-        try:
-            from knonik_torchrl.format import Dataset
-
-            ds = Dataset(path)
-            for i in range(len(ds)):
-                md = ds.episode(i).metadata
-                if int(md.get("task_id", task)) == task and md.get("language_instruction"):
-                    return str(md["language_instruction"])
-        except Exception:
-            return None
-    return None
-
-
-def _knonik_episodes(path: Path, task: int | None) -> list[int] | None:
-    if task is None:
         return None
+
+
+def _hdf5_task_file(path: Path, task: int | None, suite: str) -> Path:
+    """The HDF5 file of ``task`` in ``path`` (a file is taken as is)."""
+    from knonik_torchrl.errors import EpisodeNotFoundError
+
+    files = _hdf5_files(path)
+    if not files:
+        raise EpisodeNotFoundError(
+            f"{str(path)!r} holds no .hdf5 file; pass a LIBERO HDF5 file or folder, or a Knonik "
+            "dataset with --loader knonik"
+        )
+    if path.is_file() or task is None or len(files) == 1:
+        return files[0]
+    name = _task_name(task, suite)
+    for f in files:
+        if name is not None and f.stem in (name, f"{name}_demo"):
+            return f
+    raise EpisodeNotFoundError(
+        f"no HDF5 file for task {task} ({name!r}) in {str(path)!r}; files: "
+        f"{[f.name for f in files]}; pass the task's file with --data"
+    )
+
+
+def _hdf5_steps(file: Path) -> tuple[int, str | None]:
+    import h5py
+
+    steps, instruction = 0, None
+    with h5py.File(file, "r") as f:
+        data = f["data"]
+        for demo in data:
+            steps += int(data[demo]["actions"].shape[0])
+        raw = data.attrs.get("problem_info")
+        if raw is not None:
+            try:
+                info = json.loads(raw if isinstance(raw, str) else raw.decode())
+                instruction = info.get("language_instruction")
+            except (ValueError, AttributeError):
+                instruction = None
+    return steps, instruction
+
+
+def _knonik_selection(path: Path, task: int | None) -> tuple[list[int] | None, Any]:
     from knonik_torchrl.format import Dataset
 
     ds = Dataset(path)
-    ids = [i for i in range(len(ds)) if "task_id" in ds.episode(i).metadata]
+    if task is None:
+        return None, ds
+    metas = [ds.episode(i).metadata for i in range(len(ds))]
+    if not any("task_id" in m for m in metas):
+        return None, ds  # no task metadata: a single-task dataset
+    ids = [i for i, m in enumerate(metas) if "task_id" in m and int(m["task_id"]) == task]
     if not ids:
-        return None  # no task metadata: a single-task dataset
-    return [i for i in ids if int(ds.episode(i).metadata["task_id"]) == task]
+        from knonik_torchrl.errors import EpisodeNotFoundError
+
+        found = sorted({int(m["task_id"]) for m in metas if "task_id" in m})
+        raise EpisodeNotFoundError(
+            f"dataset {str(path)!r} has no episode of task {task}; it holds tasks {found}"
+        )
+    return ids, ds
 
 
 def open_training_data(
@@ -151,68 +199,76 @@ def open_training_data(
     batch_size: int,
     seq_len: int,
     seed: int,
-    keys: list[str],
-    num_workers: int = 0,
+    obs_keys: list[str],
+    num_workers: int | None = None,
+    suite: str = "libero_object",
     **loader_kwargs: Any,
 ) -> TrainData:
     """Open ``path`` with loader ``kind`` for one task.
 
     Args:
-        kind: ``"knonik"``, ``"robomimic-hdf5"`` or ``"memmap"``.
-        path: a Knonik dataset (``knonik``), a LIBERO/robomimic HDF5 file or folder.
+        kind: ``"knonik"`` (a Knonik dataset; episodes of ``task`` picked from their
+            metadata), ``"robomimic-hdf5"`` or ``"memmap"`` (LIBERO HDF5: the task's file
+            of a folder, or one file).
+        path: the dataset.
 
     Keyword Args:
         task: LIBERO task id whose episodes to train on (``None``: all).
         batch_size, seq_len, seed: sampler settings (identical across kinds).
-        keys: stored paths to load (:func:`policy_keys`).
-        num_workers: loader worker processes.
-        **loader_kwargs: passed through to the loader (cache mode, cap, ...).
+        obs_keys: observation keys under ``obs/`` the policy reads.
+        num_workers: loader workers / decode threads (loader default when ``None``).
+        suite: LIBERO suite (to find a task's HDF5 file by name).
+        **loader_kwargs: passed to :func:`knonik_torchrl.storages.baselines.make_loader`.
 
     Raises:
-        ValueError: unknown kind.
+        ValueError: unknown kind, or a source the kind cannot read.
     """
+    from knonik_torchrl.errors import KnonikError
+    from knonik_torchrl.storages.baselines import make_loader
+
     if kind not in LOADER_KINDS:
         raise ValueError(f"unknown loader {kind!r}; expected one of {list(LOADER_KINDS)}")
     p = Path(path)
-    try:
-        from knonik_torchrl.storages import make_loader  # type: ignore[attr-defined]
-    except ImportError:
-        make_loader = None
-    if make_loader is not None:
-        wanted: dict[str, Any] = {
-            "task": task,
-            "batch_size": batch_size,
-            "seq_len": seq_len,
-            "seed": seed,
-            "keys": keys,
-            "num_workers": num_workers,
-            **loader_kwargs,
-        }
-        params = inspect.signature(make_loader).parameters
-        if not any(v.kind is inspect.Parameter.VAR_KEYWORD for v in params.values()):
-            wanted = {k: v for k, v in wanted.items() if k in params}
-        loader = make_loader(kind, p, **wanted)
-    elif kind == "knonik":
-        from knonik_torchrl.storages import make_dataloader
+    if not p.exists():
+        from knonik_torchrl.errors import EpisodeNotFoundError
 
-        loader = make_dataloader(
-            p, batch_size=batch_size, seq_len=seq_len, seed=seed, keys=keys,
-            episodes=_knonik_episodes(p, task), num_workers=num_workers, **loader_kwargs,
-        )
+        raise EpisodeNotFoundError(f"training data {str(p)!r} does not exist")
+    common: dict[str, Any] = {
+        "batch_size": batch_size, "seq_len": seq_len, "seed": seed,
+        "obs_keys": tuple(obs_keys), "num_workers": num_workers, **loader_kwargs,
+    }
+    instruction: str | None = None
+    if _is_knonik(p):
+        ids, ds = _knonik_selection(p, task)
+        sel = list(range(len(ds))) if ids is None else ids
+        windows = int(sum(int(ds.episode_lengths[i]) for i in sel))
+        nbytes = int(sum(ds.episode(i).nbytes for i in sel))
+        raw = int(sum(ds.episode(i).raw_nbytes for i in sel))
+        for i in sel:
+            instruction = ds.episode(i).metadata.get("language_instruction") or instruction
+            if instruction:
+                break
+        if kind == "knonik":
+            loader = make_loader("knonik", p, episodes=ids, **common)
+        elif ids is None or len(ids) == len(ds):
+            loader = make_loader(kind, p, **common)
+        else:
+            raise KnonikError(
+                f"loader {kind!r} reads whole sources, but {str(p)!r} mixes tasks; pass the "
+                f"task's LIBERO HDF5 file with --data (or use --loader knonik)"
+            )
     else:
-        raise NotImplementedError(
-            f"loader {kind!r} needs knonik_torchrl.storages.make_loader, which this "
-            "installation lacks; use --loader knonik"
-        )
-    windows = None
-    dataset = getattr(loader, "dataset", None)
-    if dataset is not None and hasattr(dataset, "__len__"):
-        try:
-            windows = len(dataset)
-        except TypeError:
-            windows = None
-    nbytes, raw = footprint(p)
+        if kind == "knonik":
+            raise KnonikError(
+                f"--loader knonik needs a Knonik dataset, but {str(p)!r} is not one (no "
+                "manifest.json); convert it first: knonik convert SRC DST --preset lossless"
+            )
+        file = _hdf5_task_file(p, task, suite)
+        windows, instruction = _hdf5_steps(file)
+        nbytes, raw = footprint(file)
+        p = file
+        loader = make_loader(kind, str(file), **common)
     return TrainData(
         loader=loader, kind=kind, path=str(p), windows=windows, dataset_bytes=nbytes,
-        raw_bytes=raw, instruction=_instruction(p, task if task is not None else 0),
+        raw_bytes=raw, instruction=instruction,
     )

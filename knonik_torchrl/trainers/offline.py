@@ -1,7 +1,7 @@
 """The offline BC trainer: one policy, one task, one loader, and where the wall time goes.
 
 LIBERO's recipe: AdamW (lr 1e-4, betas 0.9/0.999, weight decay 1e-4), cosine
-annealing over the epochs down to 1e-5 (stepped once per epoch), gradient clipping
+annealing over the epochs down to 1e-5 (per epoch, :func:`cosine_lr`), gradient clipping
 at 100, batch 32 of 10-step windows, augmentation on. Every step is timed
 (:class:`~knonik_torchrl.metrics.StepTimer`) and a 2 Hz hardware monitor runs
 alongside; ``RUN_DIR`` receives ``metrics.json``, ``timings.npz``, ``hardware.jsonl``,
@@ -36,7 +36,7 @@ from knonik_torchrl.trainers.checkpoint import (
 from knonik_torchrl.trainers.data import TrainData, open_training_data, policy_keys
 from knonik_torchrl.trainers.report import build_metrics
 
-__all__ = ["TrainConfig", "train"]
+__all__ = ["TrainConfig", "cosine_lr", "train"]
 
 
 @dataclass
@@ -48,6 +48,7 @@ class TrainConfig:
         task: LIBERO task id (its episodes are trained on; its env is evaluated).
         out: run directory.
         policy: policy config name (``"paper"``, ``"cpu-small"``).
+        policy_overrides: :class:`~knonik_torchrl.policies.PolicyConfig` fields to change.
         language: ``"learned"`` task embedding or ``"minilm"`` sentence embedding.
         seed: seeds torch, numpy, python and the sampler.
         loader: ``"knonik"``, ``"robomimic-hdf5"`` or ``"memmap"``.
@@ -71,11 +72,12 @@ class TrainConfig:
     task: int = 0
     out: str = "runs/train"
     policy: str = "cpu-small"
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
     language: str = "learned"
     seed: int = 0
     loader: str = "knonik"
     loader_kwargs: dict[str, Any] = field(default_factory=dict)
-    num_workers: int = 0
+    num_workers: int | None = None
     epochs: int = 50
     batch_size: int = 32
     seq_len: int = 10
@@ -101,6 +103,21 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
         return d
+
+
+def cosine_lr(epoch: int, epochs: int, base: float, eta_min: float) -> float:
+    """LIBERO's schedule, ``CosineAnnealingLR(T_max=epochs, eta_min)`` stepped per epoch.
+
+    In closed form, so a resumed (or extended) run follows the curve of its ``epochs``.
+
+    Examples:
+        >>> cosine_lr(0, 50, 1e-4, 1e-5)
+        0.0001
+        >>> round(cosine_lr(25, 50, 1e-4, 1e-5), 10)
+        5.5e-05
+    """
+    t = max(1, epochs)
+    return eta_min + (base - eta_min) * (1 + math.cos(math.pi * epoch / t)) / 2
 
 
 def _device(name: str) -> torch.device:
@@ -180,7 +197,9 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     _seed_all(config.seed)
 
     resume_ckpt = load_checkpoint(config.resume) if config.resume else None
-    pcfg = get_policy_config(config.policy).replace(language=config.language, seq_len=config.seq_len)
+    pcfg = get_policy_config(config.policy).replace(
+        **{"language": config.language, "seq_len": config.seq_len, **config.policy_overrides}
+    )
     if resume_ckpt is not None:
         from knonik_torchrl.policies import PolicyConfig
 
@@ -195,13 +214,14 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     # Time to first batch counts from opening the data.
     timer = StepTimer(sync=torch.cuda.synchronize if device.type == "cuda" else None)
     timer.start()
+    owns_data = data is None
     if data is None:
         if config.data is None:
             raise ValueError("TrainConfig.data is None: pass a dataset path or data=TrainData(...)")
         data = open_training_data(
             config.loader, config.data, task=config.task, batch_size=config.batch_size,
-            seq_len=config.seq_len, seed=config.seed, keys=policy_keys(pcfg),
-            num_workers=config.num_workers, **config.loader_kwargs,
+            seq_len=config.seq_len, seed=config.seed, obs_keys=policy_keys(pcfg),
+            num_workers=config.num_workers, suite=config.suite, **config.loader_kwargs,
         )
     if not known and data.instruction and 0 <= config.task < pcfg.num_tasks:
         instructions[config.task] = data.instruction
@@ -209,9 +229,6 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
         policy.task_embedding.set_instructions(instructions)
     optimizer = torch.optim.AdamW(
         policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-    )
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimizer, T_max=max(1, config.epochs), eta_min=config.eta_min
     )
     if config.steps_per_epoch is not None:
         steps_per_epoch = int(config.steps_per_epoch)
@@ -232,7 +249,6 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     if resume_ckpt is not None:
         policy.load_state_dict(resume_ckpt["policy"])
         optimizer.load_state_dict(resume_ckpt["optimizer"])
-        scheduler.load_state_dict(resume_ckpt["scheduler"])
         st = resume_ckpt["trainer"]
         start_epoch = int(st["epoch"]) + 1
         history, evals = list(st["history"]), list(st["evals"])
@@ -256,7 +272,6 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
             out / name, policy,
             train_config=config.to_dict(),
             optimizer=optimizer.state_dict(),
-            scheduler=scheduler.state_dict(),
             trainer={
                 "epoch": epoch, "history": history, "evals": evals, "step_losses": step_losses,
                 "best_success": best_success, "train_time_s": train_time,
@@ -277,6 +292,8 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     try:
         for epoch in range(start_epoch, config.epochs):
             policy.train()
+            for group in optimizer.param_groups:
+                group["lr"] = cosine_lr(epoch, config.epochs, config.lr, config.eta_min)
             ep_t0 = time.perf_counter()
             losses: list[float] = []
             bar = tqdm(
@@ -304,7 +321,6 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
             epoch_time = time.perf_counter() - ep_t0
             train_time += epoch_time
             lr = optimizer.param_groups[0]["lr"]
-            scheduler.step()
             rec: dict[str, Any] = {
                 "epoch": epoch + 1, "loss": float(np.mean(losses)), "lr": lr,
                 "epoch_time_s": epoch_time, "train_time_s": train_time,
@@ -349,10 +365,6 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
         np.savez(out / "timings.npz", loss=np.asarray(step_losses), **timer.arrays())
         result = metrics(final=True)
         _write_json(out / "metrics.json", result)
-        closer = getattr(getattr(data.loader, "dataset", None), "storage", None)
-        if closer is not None and hasattr(closer, "close"):
-            try:
-                closer.close()
-            except Exception:
-                pass
+        if owns_data:
+            data.close()
     return result

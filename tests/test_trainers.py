@@ -1,0 +1,154 @@
+"""Offline trainer: tiny epochs on synthetic batches, metrics.json fields, resume, loaders."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from knonik_torchrl.errors import EpisodeNotFoundError, KnonikError
+from knonik_torchrl.format import DatasetWriter
+from knonik_torchrl.trainers import (
+    METRIC_FIELDS,
+    TrainConfig,
+    TrainData,
+    load_checkpoint,
+    load_policy,
+    train,
+)
+
+HAS_ROBOMIMIC = importlib.util.find_spec("robomimic") is not None
+
+TINY = {
+    "image_size": 16, "resnet_widths": (8, 16), "embed_size": 16, "language_dim": 8,
+    "language_hidden": 8, "transformer_layers": 1, "transformer_heads": 2,
+    "transformer_head_size": 8, "transformer_mlp": 16, "gmm_hidden": 16,
+}
+
+
+def synthetic_batches(n: int = 3, b: int = 4, t: int = 5, size: int = 16) -> list[TensorDict]:
+    g = torch.Generator().manual_seed(0)
+    out = []
+    for _ in range(n):
+        out.append(TensorDict({
+            "obs": {
+                "agentview_rgb": torch.randint(0, 256, (b, t, size, size, 3), dtype=torch.uint8,
+                                               generator=g),
+                "eye_in_hand_rgb": torch.randint(0, 256, (b, t, size, size, 3),
+                                                 dtype=torch.uint8, generator=g),
+                "joint_states": torch.randn(b, t, 7, generator=g),
+                "gripper_states": torch.randn(b, t, 2, generator=g),
+            },
+            "actions": torch.rand(b, t, 7, generator=g) * 1.6 - 0.8,
+            "mask": torch.ones(b, t, dtype=torch.bool),
+        }, batch_size=[b, t]))
+    return out
+
+
+def config(tmp_path, **kw) -> TrainConfig:
+    base = {"out": str(tmp_path / "run"), "policy_overrides": TINY, "batch_size": 4,
+            "seq_len": 5, "epochs": 2, "progress": False, "lr": 1e-3}
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_two_epochs_write_every_metric(tmp_path):
+    metrics = train(config(tmp_path), data=TrainData(loader=synthetic_batches()))
+    run = tmp_path / "run"
+    on_disk = json.loads((run / "metrics.json").read_text())
+    assert set(METRIC_FIELDS) <= set(on_disk)
+    assert on_disk["complete"] is True and metrics["epochs"] == 2 and metrics["steps"] == 6
+    for name in ("batch_fetch_s", "inter_step_gap_s", "step_time_s"):
+        assert set(on_disk[name]) >= {"mean", "p50", "p90", "p99", "max", "count"}
+    assert on_disk["inter_step_gap_s"]["count"] == 4  # the gap across the epoch end is excluded
+    assert 0.0 < on_disk["compute_utilisation"] <= 1.0
+    assert on_disk["compute_device"] == "cpu" and "CPU" in on_disk["utilisation_label"]
+    assert on_disk["peak_rss_bytes"] > 0 and on_disk["time_to_first_batch_s"] >= 0
+    assert on_disk["throughput_samples_per_s"] > 0 and on_disk["estimated_cost"] > 0
+    assert on_disk["success_rate"] is None  # no evaluation asked for
+    assert [p["epoch"] for p in on_disk["loss_curve"]] == [1, 2]
+    timings = np.load(run / "timings.npz")
+    assert timings["step_s"].shape == (6,) and timings["loss"].shape == (6,)
+    assert (run / "hardware.jsonl").read_text().strip()
+    assert len((run / "history.jsonl").read_text().splitlines()) == 2
+    assert (run / "best.pt").is_file() and (run / "latest.pt").is_file()
+
+
+def test_loss_falls(tmp_path):
+    batches = synthetic_batches(n=1)
+    metrics = train(config(tmp_path, epochs=5, steps_per_epoch=6, lr=3e-3),
+                    data=TrainData(loader=batches))
+    losses = [p["loss"] for p in metrics["loss_curve"]]
+    assert losses[-1] < losses[0] - 0.3
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path):
+    batches = synthetic_batches()
+    train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
+    ckpt = load_checkpoint(tmp_path / "run" / "latest.pt")
+    assert ckpt["trainer"]["epoch"] == 0
+    resumed = train(config(tmp_path, epochs=3, resume=str(tmp_path / "run" / "latest.pt")),
+                    data=TrainData(loader=batches))
+    assert [p["epoch"] for p in resumed["loss_curve"]] == [1, 2, 3]
+    assert resumed["steps"] == 9
+    policy, ckpt = load_policy(tmp_path / "run" / "latest.pt")
+    assert ckpt["trainer"]["epoch"] == 2 and not policy.training
+    # the same three epochs without interruption give the same weights
+    straight = tmp_path / "straight"
+    train(config(tmp_path, epochs=3, out=str(straight)), data=TrainData(loader=batches))
+    want = load_policy(straight / "latest.pt")[0].state_dict()
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(value, want[key], msg=key)
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    with pytest.raises(EpisodeNotFoundError, match=re.escape("checkpoint")):
+        load_checkpoint(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    torch.save({"x": 1}, bad)
+    with pytest.raises(KnonikError, match=re.escape("is not a knonik BC checkpoint")):
+        load_checkpoint(bad)
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory, episode_factory):
+    import h5py
+
+    root = tmp_path_factory.mktemp("train_sources")
+    episodes = [episode_factory(12 + 3 * i, size=16, seed=i) for i in range(3)]
+    with h5py.File(root / "task0.hdf5", "w") as f:
+        for i, arrays in enumerate(episodes):
+            group = f.create_group(f"data/demo_{i}")
+            group.attrs["num_samples"] = len(arrays["actions"])
+            for key, value in arrays.items():
+                group.create_dataset(key, data=value)
+    with DatasetWriter(root / "knk") as w:
+        for i, arrays in enumerate(episodes):
+            w.add_episode(arrays, metadata={"task_id": 0, "demo_id": i})
+        w.add_episode(episode_factory(10, size=16, seed=9), metadata={"task_id": 1})
+    return root
+
+
+@pytest.mark.parametrize("kind", ["knonik", "robomimic-hdf5", "memmap"],
+                         ids=["knonik", "robomimic-hdf5", "memmap"])
+def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
+    if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
+        pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
+    data = sources / "knk" if kind == "knonik" else sources / "task0.hdf5"
+    cfg = config(tmp_path, data=str(data), loader=kind, epochs=1, steps_per_epoch=2,
+                 num_workers=0, loader_kwargs={"cache_dir": str(sources / "cache")}
+                 if kind == "knonik" else {})
+    metrics = train(cfg)
+    assert metrics["steps"] == 2 and metrics["loader"]["kind"] == kind
+    assert metrics["loader"]["windows"] == 12 + 15 + 18  # task 0's steps only
+    assert metrics["dataset_bytes"] > 0 and metrics["compression_ratio"] > 0
+
+
+def test_knonik_loader_rejects_hdf5(sources, tmp_path):
+    with pytest.raises(KnonikError, match=re.escape("convert it first")):
+        train(config(tmp_path, data=str(sources / "task0.hdf5"), loader="knonik"))

@@ -50,6 +50,8 @@ def _nan(v: Any) -> bool:
 def mean_interval(values: Sequence[float], z: float = 1.959964) -> tuple[float, float, float]:
     """Mean and its normal-approximation 95% interval ``(mean, lo, hi)``.
 
+    The lower end is clipped at 0 when every value is non-negative (times, rates).
+
     Examples:
         >>> m, lo, hi = mean_interval([1.0, 2.0, 3.0, 4.0])
         >>> m, round(lo, 3), round(hi, 3)
@@ -62,7 +64,8 @@ def mean_interval(values: Sequence[float], z: float = 1.959964) -> tuple[float, 
     if arr.size < 2:
         return m, m, m
     half = z * float(arr.std(ddof=1)) / math.sqrt(arr.size)
-    return m, m - half, m + half
+    lo = max(0.0, m - half) if float(arr.min()) >= 0 else m - half
+    return m, lo, m + half
 
 
 def overlap(a: Sequence[float], b: Sequence[float]) -> bool:

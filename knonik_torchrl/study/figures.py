@@ -61,17 +61,20 @@ def footprint_bars(study: Study) -> Any:
     if not fmts:
         return _empty(fig, ax, "no datasets.json")
     names = list(fmts)
-    cam = np.array([fmts[n].get("camera_bytes", 0) / 1e6 for n in names])
-    low = np.array([fmts[n].get("lowdim_bytes", 0) / 1e6 for n in names])
-    ax.bar(names, cam, label="cameras")
-    ax.bar(names, low, bottom=cam, label="low-dim + states")
+    x = np.arange(len(names))
+    parts = [("total", "bytes"), ("cameras", "camera_bytes"), ("low-dim + states", "lowdim_bytes")]
+    width = 0.8 / len(parts)
+    for j, (label, key) in enumerate(parts):
+        vals = [max(fmts[n].get(key) or 0, 1) / 1e6 for n in names]
+        ax.bar(x + (j - 1) * width, vals, width, label=label)
+    ax.set_xticks(x, names)
     ax.set_yscale("log")
     ax.set_ylabel("MB on disk")
     hdf5 = fmts.get("hdf5", {}).get("bytes")
     for i, n in enumerate(names):
         b = fmts[n].get("bytes") or 1
         if hdf5:
-            ax.annotate(f"{hdf5 / b:.1f}x", (i, (cam[i] + low[i])), ha="center",
+            ax.annotate(f"{hdf5 / b:.1f}x", (x[i] - width, b / 1e6), ha="center",
                         va="bottom", fontsize=9)
     ax.set_title("Dataset footprint (ratio vs HDF5)")
     ax.legend(fontsize=8)
@@ -93,7 +96,9 @@ def latency_distributions(study: Study) -> Any:
     for r in zrows:
         if r.get("fetch_s"):
             data.append(np.asarray(r["fetch_s"]) * 1e3)
-            labels.append(f"{r['store']}\n{r['compressor'].split(' ')[0]} w{r['workers']}")
+            w = r["workers"] if isinstance(r["workers"], int) else 0
+            labels.append(f"{r['store']}\n{str(r['compressor']).split(' ')[0]}"
+                          + (f"\n{w} workers" if w else ""))
     if not data:
         return _empty(fig, ax, "no loader ablation")
     ax.boxplot(data, showfliers=True)

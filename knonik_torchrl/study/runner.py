@@ -13,7 +13,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,9 @@ class StudyConfig:
         command: the command line, recorded in ``study.json``.
         convert_workers: processes for ``knonik convert``.
         progress: progress bars in training and evaluation.
+        evaluate_fn: the post-hoc evaluator, ``fn(checkpoint, task, *, rollouts, workers,
+            seed, max_steps, progress) -> EvalResult`` (default
+            :func:`knonik_torchrl.trainers.evaluate`, the LIBERO simulator).
     """
 
     protocol: Protocol
@@ -66,6 +69,7 @@ class StudyConfig:
     command: str = ""
     convert_workers: int = 1
     progress: bool = False
+    evaluate_fn: Callable[..., Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -265,6 +269,7 @@ def posthoc_eval(cfg: StudyConfig, mode: str, task: int, seed: int) -> bool:
 
     from knonik_torchrl.trainers import evaluate
 
+    evaluate = cfg.evaluate_fn or evaluate
     p = cfg.protocol
     run_dir = cfg.layout.run_dir(mode, task, seed)
     out = cfg.layout.posthoc_json(mode, task, seed)

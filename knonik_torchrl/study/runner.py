@@ -24,7 +24,7 @@ from knonik_torchrl.study.results import read_json
 __all__ = ["StudyConfig", "run_study", "prepare_datasets", "run_cell", "posthoc_eval",
            "run_ablations", "task_files", "STAGES"]
 
-STAGES = ("prepare", "ablations", "train", "eval", "resolution", "tables", "figures")
+STAGES = ("prepare", "train", "eval", "ablations", "resolution", "tables", "figures")
 
 
 def _log(msg: str) -> None:
@@ -374,15 +374,15 @@ def run_study(cfg: StudyConfig) -> Path:
     if "prepare" in cfg.stages or info is None:
         _log("prepare datasets")
         info = prepare_datasets(cfg)
-    if "ablations" in cfg.stages:
-        run_ablations(cfg, info)
-        write_study_tables(layout.path)
     cells = [(m, t, s) for t in cfg.tasks for s in cfg.seeds for m in cfg.modes]
     for mode, task, seed in cells:
         if "train" in cfg.stages:
             run_cell(cfg, mode, task, seed, info)
         if "eval" in cfg.stages:
             posthoc_eval(cfg, mode, task, seed)
+        write_study_tables(layout.path)
+    if "ablations" in cfg.stages:
+        run_ablations(cfg, info)
         write_study_tables(layout.path)
     if "resolution" in cfg.stages and not layout.ablation("resolution").is_file():
         from knonik_torchrl.study.ablations import resolution_ablation, write_ablation

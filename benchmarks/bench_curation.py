@@ -7,7 +7,8 @@ agree with the scripted collector's own phase log?
 2. A copy is written with faults injected (``knonik_torchrl.curation.faults``): frozen
    cameras, dropped sensors (NaN runs), failed episodes, jittered actions corrupt chosen
    demos in place; exact and near duplicates of other demos are appended.
-3. ``score_dataset(write=True)`` scores the copy; recall = faulty episodes flagged with the
+3. ``score_dataset`` scores the copy (``write_scores`` then stores the scores and the
+   quarantine list, timed apart); recall = faulty episodes flagged with the
    fault's reason and quarantined; false positives = clean demos quarantined.
 4. Phases: ``segment_phases`` on every clean demo against its ``phase`` log, boundaries
    within 3 steps (also without actions: gripper state and height only); ``annotate_dataset``
@@ -43,6 +44,7 @@ from knonik_torchrl.curation import (
     phase_boundaries,
     score_dataset,
     segment_phases,
+    write_scores,
 )
 from knonik_torchrl.curation.faults import FAULTS
 from knonik_torchrl.format import Dataset, DatasetWriter
@@ -210,8 +212,11 @@ def main(argv: list[str] | None = None) -> int:
     build_s = time.perf_counter() - t
 
     t = time.perf_counter()
-    scores = score_dataset(faulty, write=True, workers=args.workers)
+    scores = score_dataset(faulty, workers=args.workers)
     score_s = time.perf_counter() - t
+    t = time.perf_counter()
+    write_scores(Dataset(faulty), scores)  # what --write adds: metadata + quarantine list
+    write_s = time.perf_counter() - t
     by_ep = {s.episode: s for s in scores}
 
     faults: dict[str, dict[str, Any]] = {}
@@ -224,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         f = faults.setdefault(entry["fault"], {"injected": 0, "caught": 0})
         f["injected"] += 1
         f["caught"] += caught
-        details.append({**entry, "caught": caught, "flags": sorted(s.flags),
+        details.append({**entry, "caught": caught, "only_its_reason": s.flags == {
+                        entry["expected_flag"]}, "flags": sorted(s.flags),
                         "score": round(s.score, 4), "reasons": s.reasons})
     clean_eps = [e["episode"] for e in truth if e["fault"] is None]
     fps = [{"episode": i, "flags": sorted(by_ep[i].flags), "reasons": by_ep[i].reasons}
@@ -256,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         "false_positives": len(fps),
         "false_positive_rate": len(fps) / len(clean_eps) if clean_eps else None,
         "per_fault": faults,
+        "faults_with_only_their_reason": sum(d["only_its_reason"] for d in details),
         "false_positive_episodes": fps,
         "faults": details,
         "clean_min_score": float(min(clean_scores)) if clean_scores else None,
@@ -264,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         "annotate_phase_agreement": {"matched": ann_m, "total": ann_t},
         "timing_s": {
             "convert": convert_s, "build_faulty": build_s, "score": score_s,
+            "write_scores": write_s,
             "score_per_episode": score_s / n_eps, "annotate": annotate_s,
             "score_500_episodes_estimate": 500 * score_s / n_eps,
             "duplicate_search": dup,
@@ -279,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'fault':<18}{'injected':>9}{'caught':>8}")
     for name, f in sorted(faults.items()):
         print(f"{name:<18}{f['injected']:>9}{f['caught']:>8}")
+    print(f"faults flagged with their own reason only: "
+          f"{result['faults_with_only_their_reason']}/{injected}")
     print(f"recall {caught}/{injected}; false positives {len(fps)}/{len(clean_eps)} clean; "
           f"lowest clean score {result['clean_min_score']:.3f}; nearest clean pair "
           f"{result['clean_min_duplicate_distance']} x the near-duplicate threshold")

@@ -26,7 +26,8 @@ def test_injectors_are_pure_and_deterministic(name):
 def test_near_duplicate_differs_slightly():
     ep = cached_episode(0)
     nd = near_duplicate(ep, trim=2)
-    assert len(nd["actions"]) == len(ep["actions"]) - 4
-    assert not np.array_equal(nd["obs/agentview_rgb"], ep["obs/agentview_rgb"][2:-2])
-    diff = np.abs(nd["obs/agentview_rgb"].astype(int) - ep["obs/agentview_rgb"][2:-2]).mean()
+    assert len(nd["actions"]) == len(ep["actions"]) - 2
+    assert nd["rewards"][-1] == ep["rewards"][-1] == 1
+    assert not np.array_equal(nd["obs/agentview_rgb"], ep["obs/agentview_rgb"][2:])
+    diff = np.abs(nd["obs/agentview_rgb"].astype(int) - ep["obs/agentview_rgb"][2:]).mean()
     assert 1 < diff < 8

@@ -41,7 +41,7 @@ def test_each_fault_is_caught_with_its_reason(clean, fault):
         eps[victim] = inject(clean[victim])  # corrupted in place
         bad = victim
     scores = score_episodes(eps)
-    assert flag in scores[bad].flags, scores[bad].reasons
+    assert scores[bad].flags == {flag}, scores[bad].reasons
     assert scores[bad].quarantined and scores[bad].score < 0.5
     assert all(not s.flags for i, s in enumerate(scores) if i != bad)
     if fault.endswith("duplicate"):

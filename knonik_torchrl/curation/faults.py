@@ -84,11 +84,12 @@ def exact_duplicate(ep: Episode) -> dict[str, np.ndarray]:
 def near_duplicate(ep: Episode, *, seed: int = 0, trim: int = 2, pixel_noise: float = 3.0,
                    brightness: float = 4.0, action_noise: float = 0.002,
                    sensor_noise: float = 1e-4) -> dict[str, np.ndarray]:
-    """The same demonstration recorded again: ``trim`` steps fewer at each end, pixel
-    noise and a brightness shift on every camera, tiny noise on actions and sensors."""
+    """The same demonstration recorded again: started ``trim`` steps later (it ends the
+    same, success included), with pixel noise and a brightness shift on every camera and
+    tiny noise on actions and sensors."""
     rng = np.random.default_rng(seed)
     length = len(next(iter(ep.values())))
-    sl = slice(trim, length - trim) if length > 2 * trim + 2 else slice(None)
+    sl = slice(trim, None) if length > trim + 2 else slice(None)
     out = {}
     for k, v in ep.items():
         v = np.array(v[sl], copy=True)

@@ -263,7 +263,9 @@ def zarr_ablation(
         f"the policy's keys of task {task}'s {len(episodes)} episodes; Zarr arrays chunked "
         f"{chunk_steps} steps along time, one group per episode; {batch_size} windows of "
         f"{seq_len} per batch, uniform over steps; parallel = torch DataLoader with "
-        f"{workers} worker processes; knonik bytes count the same keys only"]}
+        f"{workers} worker processes; knonik bytes count the same keys only",
+        "Zarr decodes the chunks of every window it reads; Knonik decodes each episode once "
+        "into its cache (cold at the start of each row), so its mean falls as the cache fills"]}
 
 
 def _codec_name(codecs: Any) -> str:

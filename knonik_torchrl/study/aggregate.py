@@ -333,8 +333,16 @@ def loader_latency_table(study: Study) -> Table:
     return t
 
 
-def _pooled(study: Study, mode: str, which: str = "best") -> tuple[int, int]:
-    runs = [r for r in study.runs_of(mode) if r.posthoc]
+def _common_cells(study: Study, a: str, b: str, *, evaluated: bool) -> set[tuple[int, int]]:
+    """(task, seed) cells both modes finished (and evaluated): comparisons use only these."""
+    def cells(mode: str) -> set[tuple[int, int]]:
+        return {(r.task, r.seed) for r in study.runs_of(mode) if r.posthoc or not evaluated}
+    return cells(a) & cells(b)
+
+
+def _pooled(study: Study, mode: str, cells: set[tuple[int, int]],
+            which: str = "best") -> tuple[int, int]:
+    runs = [r for r in study.runs_of(mode) if r.posthoc and (r.task, r.seed) in cells]
     return (sum(r.successes(which)[0] for r in runs), sum(r.successes(which)[1] for r in runs))
 
 
@@ -376,8 +384,9 @@ def format_vs_loader_table(study: Study) -> Table:
               ("total effect on success", "hdf5", "lossless", "format and loader", "-"),
               ("lossy format vs lossless", "lossless", "lossy", "format (codec)", "loader")]
     for q, a, b, varied, fixed in qpairs:
-        ka, na = _pooled(study, a)
-        kb, nb = _pooled(study, b)
+        common = _common_cells(study, a, b, evaluated=True)
+        ka, na = _pooled(study, a, common)
+        kb, nb = _pooled(study, b, common)
         if not na or not nb:
             continue
         c = compare_rates(ka, na, kb, nb, names=(a, b))
@@ -389,10 +398,11 @@ def format_vs_loader_table(study: Study) -> Table:
               ("format effect on training throughput", "hdf5-knonik", "lossless", "format",
                "loader")]
     for q, a, b, varied, fixed in tpairs:
+        common = _common_cells(study, a, b, evaluated=False)
         xa = [float(x) for x in (r.metrics.get("throughput_samples_per_s")
-                                 for r in study.runs_of(a)) if x]
+                                 for r in study.runs_of(a) if (r.task, r.seed) in common) if x]
         xb = [float(x) for x in (r.metrics.get("throughput_samples_per_s")
-                                 for r in study.runs_of(b)) if x]
+                                 for r in study.runs_of(b) if (r.task, r.seed) in common) if x]
         if len(xa) < 2 or len(xb) < 2:
             continue
         c = compare_samples(xa, xb, names=(a, b), lower_is_better=False, what="higher throughput")
@@ -401,6 +411,7 @@ def format_vs_loader_table(study: Study) -> Table:
     t.notes.append("A/B: the compared arms (hdf5 = raw HDF5 + robomimic loader; hdf5-knonik = "
                    "raw HDF5 frames through the Knonik sampler, cache and prefetch; lossless = "
                    "Knonik lossless + the same Knonik loader)")
+    t.notes.append("training-run rows compare only the (task, seed) cells both arms ran")
     t.notes.append(f"'{NO_DIFFERENCE}': the 95% intervals overlap (means: normal interval; "
                    "success: Wilson interval of the pooled rollouts)")
     t.notes += [n for n in ab.get("notes", []) if n.startswith("conclusion")]
@@ -467,5 +478,14 @@ def write_study_tables(root: str | os.PathLike[str]) -> Path:
     done = sum(r.complete for r in study.runs)
     pre += ["", f"Runs complete: {done} (with post-hoc evaluation: "
                 f"{sum(1 for r in study.runs if r.complete and r.posthoc)})"]
-    return write_tables(build_tables(study), study.layout.tables_dir, preamble=pre,
-                        report_title="Study tables")
+    readme = write_tables(build_tables(study), study.layout.tables_dir, preamble=pre,
+                          report_title="Study tables")
+    # The same report at the study's root, with the figures linked.
+    fig_dir = study.layout.figures_dir
+    figs = sorted(fig_dir.glob("*.png")) if fig_dir.is_dir() else []
+    text = readme.read_text()
+    if figs:
+        text += "\n## Figures\n\n" + "\n".join(
+            f"![{f.stem}](figures/{f.name})" for f in figs) + "\n"
+    (study.root / "README.md").write_text(text)
+    return readme

@@ -187,7 +187,7 @@ def _knonik_libero_env_class() -> type:
         return _ENV_CLASS
     import torch
     from tensordict import TensorDict
-    from torchrl.data.tensor_specs import Categorical, Composite, NonTensor, Unbounded
+    from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
     from torchrl.envs import LiberoEnv
 
     class KnonikLiberoEnv(LiberoEnv):
@@ -198,8 +198,17 @@ def _knonik_libero_env_class() -> type:
         (what the collector uses; evaluation keeps the fixed states).
         """
 
-        def __init__(self, *args: Any, random_placements: bool = False, **kwargs: Any):
+        def __init__(
+            self,
+            *args: Any,
+            random_placements: bool = False,
+            cycle_offset: int = 0,
+            cycle_stride: int = 1,
+            **kwargs: Any,
+        ):
             self.random_placements = bool(random_placements)
+            self.cycle_offset = int(cycle_offset)
+            self.cycle_stride = int(cycle_stride)
             self.last_raw_obs: dict[str, np.ndarray] | None = None
             super().__init__(*args, **kwargs)
 
@@ -214,14 +223,23 @@ def _knonik_libero_env_class() -> type:
             if self.random_placements:
                 self._current_init_state_index = None
                 return None
+            if self.init_state_mode == "cycle" and self.init_states is not None:
+                # worker i of W walks states i, i+W, ...: W workers cover each state once
+                index = (self.cycle_offset + self.cycle_stride * self._episode_count) % len(
+                    self.init_states
+                )
+                self._current_init_state_index = int(index)
+                return self.init_states[index]
             return super()._select_init_state()
 
         def _make_specs(self, env: Any) -> None:
-            super()._make_specs(env)
+            # as LiberoWrapper._make_specs (action, reward, done), with our observation
+            # entries, and one reset instead of two
             raw = env.reset()
-            obs = observation_from_raw(raw)
+            low, high = env.env.action_spec
+            self._action_dim = len(low)
             spec = Composite(shape=())
-            for key, value in obs.items():
+            for key, value in observation_from_raw(raw).items():
                 dtype = torch.uint8 if value.dtype == np.uint8 else torch.float64
                 spec[key] = Unbounded(shape=value.shape, dtype=dtype, device=self.device)
             self.observation_spec = Composite(
@@ -230,6 +248,20 @@ def _knonik_libero_env_class() -> type:
                     shape=(), example_data=self.instruction, device=self.device
                 ),
                 success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+                shape=(),
+            )
+            self.action_spec = Bounded(
+                low=torch.as_tensor(low, dtype=torch.float32),
+                high=torch.as_tensor(high, dtype=torch.float32),
+                shape=(self._action_dim,),
+                dtype=torch.float32,
+                device=self.device,
+            )
+            self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), device=self.device)
+            self.done_spec = Composite(
+                done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+                terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+                truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
                 shape=(),
             )
 
@@ -262,6 +294,8 @@ def _build_single(
     max_episode_steps: int,
     random_placements: bool,
     settle_steps: int,
+    worker: int = 0,
+    num_workers: int = 1,
 ) -> Any:
     _require_libero()
     cls = _knonik_libero_env_class()
@@ -276,6 +310,7 @@ def _build_single(
     }
     if init_state_id is None:
         kwargs["init_state_mode"] = "cycle"
+        kwargs["cycle_offset"], kwargs["cycle_stride"] = worker, num_workers
     else:
         kwargs["init_state_mode"] = "fixed"
         kwargs["init_state_id"] = int(init_state_id)
@@ -319,10 +354,11 @@ def make_libero_env(
         camera_size: height and width of both cameras.
         seed: seed of the simulator (and of init-state sampling).
         init_state_id: ``None`` walks through the task's fixed init states in order
-            (the 50-trial evaluation protocol); an int always resets to that state.
+            (the 50-trial evaluation protocol; with ``W`` workers, worker ``i`` resets
+            to states ``i, i+W, i+2W, ...`` so together they cover each state once);
+            an int always resets to that state.
         num_workers: ``> 1`` returns a :class:`torchrl.envs.ParallelEnv` of that
-            many processes (worker ``i`` seeded ``seed + i``, starting at init state
-            ``i`` when cycling is not used).
+            many processes (worker ``i`` seeded ``seed + i``).
         max_episode_steps: truncation horizon after the settle steps (280 is the
             common protocol for libero_object).
         random_placements: reset with the simulator's own seeded random placements
@@ -352,7 +388,12 @@ def make_libero_env(
         partial(
             _build_single, task_id, suite, camera_size, seed + i,
             init_state_id, max_episode_steps, random_placements, settle_steps,
+            i, num_workers,
         )
         for i in range(num_workers)
     ]
-    return ParallelEnv(num_workers, makers, mp_start_method="spawn")
+    # metadata_from_workers: the specs come from the workers, so no extra simulator is
+    # built in this process (as torchrl.envs.LiberoEnv does)
+    return ParallelEnv(
+        num_workers, makers, mp_start_method="spawn", metadata_from_workers=True
+    )

@@ -236,6 +236,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             epochs=args.epochs,
             steps_per_epoch=args.steps_per_epoch,
             rollouts=args.rollouts,
+            max_steps=args.max_steps,
             workers=args.workers,
             seed=args.seed,
             loaders=tuple(args.loaders.split(",")),
@@ -328,6 +329,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--epochs", type=int, default=2, help="training epochs per loader (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=12, help="batches per epoch (default 12)")
     p.add_argument("--rollouts", type=int, default=2, help="evaluation rollouts per run (default 2)")
+    p.add_argument("--max-steps", type=int, default=150,
+                   help="steps per evaluation rollout (default 150; LIBERO's protocol is 280)")
     p.add_argument("--workers", type=int, default=2, help="collector / evaluation processes")
     p.add_argument("--seed", type=int, default=0, help="seed of everything")
     p.add_argument("--loaders", default=",".join(LOADER_KINDS),

@@ -20,7 +20,10 @@ def _file_attrs(task: str = TASK) -> dict:
     return {
         "env_name": "Libero_Floor_Manipulation",
         "problem_info": json.dumps(
-            {"problem_name": "libero_floor_manipulation", "language_instruction": task.replace("_", " ")}
+            {
+                "problem_name": "libero_floor_manipulation",
+                "language_instruction": task.replace("_", " "),
+            }
         ),
         "bddl_file_name": f"/x/bddl_files/libero_object/{task}.bddl",
         "bddl_file_content": "(define (problem x))",
@@ -37,7 +40,8 @@ def libero_dir(tmp_path_factory, episode_factory):
         for i in range(2):
             ep = episode_factory(length=12 + i, size=32, seed=10 * f + i)
             ep["phase"] = (np.arange(len(ep["actions"])) % 5).astype(np.int8)
-            demos[f"demo_{i}"] = (ep, {"num_samples": np.int64(12 + i), "init_state": ep["states"][0]})
+            attrs = {"num_samples": np.int64(12 + i), "init_state": ep["states"][0]}
+            demos[f"demo_{i}"] = (ep, attrs)
         hdf5.write_demos(root / f"{task}_demo.hdf5", demos, file_attrs=_file_attrs(task))
     return root
 

@@ -19,7 +19,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,7 +88,7 @@ def run_scripted_episode(env: Any, *, max_steps: int = 400) -> tuple[bool, dict[
         push("robot_states", robot_state_from_raw(env.last_raw_obs))
         action, phase = policy(obs["ee_pos"].numpy())
         push("actions", action)
-        push("phase", np.int8(phase))
+        push("phase", np.asarray(phase, dtype=np.int8))
         td["action"] = torch.as_tensor(action, dtype=torch.float32)
         td = env.step(td)["next"]
         success = bool(td["success"].item())
@@ -207,9 +207,9 @@ class CollectReport:
 
 
 def _file_attrs(task_id: int, suite: str, camera_size: int) -> dict[str, Any]:
-    from knonik_torchrl.envs.libero import task_info
-
     from libero.libero.envs import bddl_utils
+
+    from knonik_torchrl.envs.libero import task_info
 
     info = task_info(task_id, suite=suite)
     problem = bddl_utils.get_problem_info(info["bddl_file"])
@@ -325,6 +325,7 @@ def collect_libero(
     bar = tqdm(total=len(jobs), desc="collect-libero", unit="demo", disable=not progress)
     ok = 0
     try:
+        results: Iterator[dict[str, Any]]
         if workers <= 1:
             results = map(_run_job, jobs)
             pool = None

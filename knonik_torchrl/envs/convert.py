@@ -153,7 +153,8 @@ def _knonik_sources(src: Path) -> Iterator[tuple[_Source, dict[str, Any], bool]]
         meta = dict(ds.episode(i).metadata)
         meta.setdefault("source_file", src.name)
         meta.setdefault("demo_id", i)
-        yield _Source("knonik", str(src), i, str(meta["source_file"]), int(meta["demo_id"])), meta, False
+        source = _Source("knonik", str(src), i, str(meta["source_file"]), int(meta["demo_id"]))
+        yield source, meta, False
 
 
 def _is_knonik(src: Path) -> bool:
@@ -186,7 +187,8 @@ def _encode_job(args: tuple[_Source, dict[str, Any], bool, str]) -> tuple[Any, f
     source, meta, with_attrs, preset = args
     t0 = time.perf_counter()
     if with_attrs:
-        meta = {**meta, _DEMO_ATTRS: attrs_to_json(hdf5.read_demo_attrs(source.path, str(source.item)))}
+        demo_attrs = hdf5.read_demo_attrs(source.path, str(source.item))
+        meta = {**meta, _DEMO_ATTRS: attrs_to_json(demo_attrs)}
     encoded = encode_episode(_read_arrays(source), preset=preset, metadata=meta)
     return encoded, time.perf_counter() - t0
 

@@ -63,7 +63,9 @@ def iter_hdf5_files(src: str | os.PathLike[str]) -> list[Path]:
     if p.is_file():
         return [p]
     if not p.is_dir():
-        raise EpisodeNotFoundError(f"{str(p)!r} does not exist; expected an HDF5 file or a directory")
+        raise EpisodeNotFoundError(
+            f"{str(p)!r} does not exist; expected an HDF5 file or a directory"
+        )
     files = sorted(f for f in p.iterdir() if f.suffix in (".hdf5", ".h5") and f.is_file())
     if not files:
         raise EpisodeNotFoundError(

@@ -257,10 +257,11 @@ class PickPlacePolicy:
         if phase == APPROACH:
             grasp = grasp_point(target, others)
             self._grasp = grasp
-            above = grasp.copy()
-            above[2] = max(grasp[2] + self.hover, ee[2] if self._sub == 0 else grasp[2])
-            if self._sub == 0:
-                above[2] = max(target.top + self.hover, max(o.top for o in others + [target]) + 0.02)
+            if self._sub == 0:  # above the grasp, clear of every object
+                tallest = max(o.top for o in [target, *others])
+                above = np.array(
+                    [grasp[0], grasp[1], max(target.top + self.hover, tallest + 0.02)]
+                )
                 if np.linalg.norm((above - ee)[:2]) < self.tol:
                     self._sub = 1
                 return delta_action(ee, above, -1.0), APPROACH
@@ -281,8 +282,7 @@ class PickPlacePolicy:
             # lift, move above the basket, lower to just above its rim
             bc = basket.center
             obj_below = ee[2] - target.lo[2]  # hanging length of the object
-            carry_z = max(basket.top, max([o.top for o in others] + [basket.top])) + obj_below
-            carry_z += 0.03
+            carry_z = max(o.top for o in [basket, *others]) + obj_below + 0.03
             if self._sub == 0:
                 goal = np.array([ee[0], ee[1], carry_z])
                 if ee[2] > carry_z - 0.02:

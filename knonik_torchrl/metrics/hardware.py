@@ -44,7 +44,7 @@ class _NVML:
     def __init__(self, index: int = 0) -> None:
         self.handle: Any = None
         try:
-            import pynvml  # type: ignore[import-not-found]
+            import pynvml
 
             pynvml.nvmlInit()
             if pynvml.nvmlDeviceGetCount() > index:
@@ -156,7 +156,7 @@ class HardwareMonitor:
         energy = None
         if len(power) >= 2:
             energy = sum(
-                (t1 - t0) * (p0 + p1) / 2 for (t0, p0), (t1, p1) in zip(power, power[1:])
+                (t1 - t0) * (p0 + p1) / 2 for (t0, p0), (t1, p1) in zip(power, power[1:], strict=False)
             )
         cpu = [r["cpu_pct"] for r in s]
         return {

@@ -40,6 +40,9 @@ class BasicBlock(nn.Module):
 class SpatialProjection(nn.Module):
     """Spatial softmax over ``num_kp = out // 2`` keypoint maps, then a linear layer."""
 
+    pos_x: torch.Tensor
+    pos_y: torch.Tensor
+
     def __init__(self, in_ch: int, height: int, width: int, out_dim: int) -> None:
         super().__init__()
         self.num_kp = out_dim // 2

@@ -14,6 +14,8 @@ __all__ = ["SinusoidalPositionEncoding", "TemporalTransformer", "temporal_mask"]
 class SinusoidalPositionEncoding(nn.Module):
     """``[sin(t w), cos(t w)]`` with ``w_k = 1 / 10^(2k / d)`` (LIBERO's ``inv_freq_factor=10``)."""
 
+    inv_freq: torch.Tensor
+
     def __init__(self, size: int, inv_freq_factor: float = 10.0) -> None:
         super().__init__()
         channels = int(math.ceil(size / 2) * 2)

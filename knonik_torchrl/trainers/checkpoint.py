@@ -38,7 +38,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def save_checkpoint(path: str | os.PathLike[str], policy: BCTransformerPolicy, **extra: Any) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike[str], policy: BCTransformerPolicy, **extra: Any
+) -> Path:
     """Write ``policy`` (config + weights) and ``extra`` entries atomically to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -242,8 +242,8 @@ def open_training_data(
         ids, ds = _knonik_selection(p, task)
         sel = list(range(len(ds))) if ids is None else ids
         windows = int(sum(int(ds.episode_lengths[i]) for i in sel))
-        nbytes = int(sum(ds.episode(i).nbytes for i in sel))
-        raw = int(sum(ds.episode(i).raw_nbytes for i in sel))
+        nbytes: int | None = int(sum(ds.episode(i).nbytes for i in sel))
+        raw: int | None = int(sum(ds.episode(i).raw_nbytes for i in sel))
         for i in sel:
             instruction = ds.episode(i).metadata.get("language_instruction") or instruction
             if instruction:

@@ -362,7 +362,8 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     finally:
         hist_fh.close()
         monitor.stop()
-        np.savez(out / "timings.npz", loss=np.asarray(step_losses), **timer.arrays())
+        arrays = {"loss": np.asarray(step_losses), **timer.arrays()}
+        np.savez(out / "timings.npz", **arrays)  # type: ignore[arg-type]
         result = metrics(final=True)
         _write_json(out / "metrics.json", result)
         if owns_data:

@@ -50,13 +50,12 @@ def test_lru_cap_holds(mode, tmp_path):
 @pytest.mark.parametrize("mode", ["ram", "mmap"])
 def test_prefetch_decodes_in_background_within_the_cap(mode, tmp_path):
     src, cache = make(mode, tmp_path, capacity=3, num_workers=2)
-    cache.prefetch([5, 6, 7, 8, 9])  # only the first 3 fit
-    cache.wait()
+    cache.prefetch([5, 6, 7, 8, 9])  # only the first 3 are considered
+    cache.wait()  # decodes chain: a decode in flight counts as two episodes
     assert sorted(cache.resident()) == [5, 6, 7]
-    cache.prefetch([7, 8])  # 7 is kept (marked recently used), 8 evicts the oldest
+    cache.prefetch([7, 8])  # 7 is kept; 5 and 6 go to make room for decoding 8
     cache.wait()
-    assert set(cache.resident()) == {6, 7, 8} or set(cache.resident()) == {5, 7, 8}
-    assert len(cache) <= 3
+    assert sorted(cache.resident()) == [7, 8]
     got = cache.get_many([1, 2])
     assert sorted(got) == [1, 2] and got[2]["obs/b"][0, 0] == 2
     cache.close()

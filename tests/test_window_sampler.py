@@ -206,3 +206,14 @@ def test_picklable():
     sampler.sample(storage, 4)
     clone = pickle.loads(pickle.dumps(sampler))
     assert torch.equal(clone.sample(storage, 8)[0], sampler.sample(storage, 8)[0])
+
+
+def test_pool_ramps_up_so_the_first_batch_needs_one_episode():
+    storage = FakeStorage(LENGTHS)
+    sampler = KnonikWindowSampler(4, seed=0, pool_size=4)
+    first, _ = sampler.sample(storage, 8)
+    assert len({owner(s) for s in first[:, 0].tolist()}) <= 2  # one, or its successor
+    assert len(storage.prefetched[0]) == 4 + 2  # the whole pool is decoding meanwhile
+    for _ in range(6):
+        batch, _ = sampler.sample(storage, 64)
+    assert len({owner(s) for s in batch[:, 0].tolist()}) >= 3

@@ -46,7 +46,9 @@ class KnonikWindowSampler(Sampler):
       permutation, windows are drawn from the pool in proportion to episode length and
       without replacement inside an episode, an episode retires once it has yielded all
       its windows (the first pool is staggered so retirements are spread out), and the
-      next one, already decoded in the background, takes its place.
+      next one, already decoded in the background, takes its place. The first batches
+      ramp up (batch ``i`` draws from the first ``i + 1`` pool episodes) so the first
+      batch waits for one decode, not a whole pool.
 
     Args:
         seq_len: steps from the anchor on (robomimic's ``seq_length``).
@@ -122,6 +124,7 @@ class KnonikWindowSampler(Sampler):
         self._pool: list[list[int]] = []  # [sub_episode, entry_epoch, share, position]
         self._queue_epoch = 0
         self._queue_pos = 0
+        self._pool_batches = 0
         self._ran_out = False
         self._geometry_sig: tuple[int, int] | None = None
         self._index: WindowIndex | None = None
@@ -276,9 +279,14 @@ class KnonikWindowSampler(Sampler):
         self._prefetch(storage, depth)
         sub_eps = np.empty(batch_size, dtype=np.int64)
         windows = np.empty(batch_size, dtype=np.int64)
+        # Ramp up: batch i draws from the first i + 1 pool episodes only, so the first batch
+        # waits for one decode while the rest of the pool decodes in the background.
+        active = min(len(self._pool), 1 + self._pool_batches)
+        self._pool_batches += 1
         for i in range(batch_size):
-            weights = self._sub.counts[[entry[0] for entry in self._pool]].astype(np.float64)
-            j = int(self._np_rng.choice(len(self._pool), p=weights / weights.sum()))
+            live = min(active, len(self._pool))
+            weights = self._sub.counts[[entry[0] for entry in self._pool[:live]]].astype(np.float64)
+            j = int(self._np_rng.choice(live, p=weights / weights.sum()))
             entry = self._pool[j]
             sub_eps[i] = entry[0]
             windows[i] = self._order(entry[0], entry[1])[entry[3]]
@@ -340,6 +348,7 @@ class KnonikWindowSampler(Sampler):
             "pool": [list(map(int, entry)) for entry in self._pool],
             "queue_epoch": self._queue_epoch,
             "queue_pos": self._queue_pos,
+            "pool_batches": self._pool_batches,
             "ran_out": self._ran_out,
             "geometry": list(self._geometry_sig) if self._geometry_sig else None,
         }
@@ -362,6 +371,7 @@ class KnonikWindowSampler(Sampler):
         self._pool = [list(entry) for entry in state_dict["pool"]]
         self._queue_epoch = int(state_dict["queue_epoch"])
         self._queue_pos = int(state_dict["queue_pos"])
+        self._pool_batches = int(state_dict.get("pool_batches", 0))
         self._ran_out = bool(state_dict["ran_out"])
         geometry = state_dict.get("geometry")
         # The geometry is rebuilt from the storage on the next sample, and checked.

@@ -21,6 +21,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 
@@ -93,7 +94,10 @@ class EpisodeCache:
         self._entries: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._pending: dict[int, Future] = {}
         self._lock = threading.Lock()
+        self._wanted: list[int] = []
         self._pool: ThreadPoolExecutor | None = None
+        if capacity is not None:
+            bound_malloc_retention()
         self.decodes = 0  # episodes decoded by this cache (not found on disk)
         self.loads = 0  # episodes brought into the cache (decoded or mapped)
 
@@ -122,37 +126,66 @@ class EpisodeCache:
     def prefetch(self, episodes: Iterable[int], *, _force: bool = False) -> None:
         """Decode ``episodes`` in the background (a hint; the cap is never exceeded).
 
-        ``episodes`` is in priority order. Those already resident are marked recently
-        used so they stay; only the first ``capacity`` of them are considered, so the
-        decodes started here evict only episodes that were not asked for.
+        ``episodes`` is in priority order; only the first ``capacity`` are considered.
+        Those resident are marked recently used; a decode starts only once episodes
+        not asked for have been evicted to make room (a decode in flight counts as two
+        episodes: output + transient buffers), so memory stays within ``capacity``
+        decoded episodes.
         """
         with self._lock:
-            slots = 0
+            wanted: list[int] = []
+            episodes = [int(e) for e in episodes]
+            if not _force:
+                self._wanted = episodes  # resumed as each background decode finishes
             for episode in episodes:
                 episode = int(episode)
-                slots += 1
-                if self.capacity is not None and not _force and slots > self.capacity:
+                if self.capacity is not None and not _force and len(wanted) >= self.capacity:
                     break
+                wanted.append(episode)
                 if episode in self._entries:
                     self._entries.move_to_end(episode)
                     continue
                 if episode in self._pending:
                     continue
+                if self.capacity is not None and not self._make_room(set(wanted)) and not _force:
+                    break
                 if self._pool is None:
                     self._pool = ThreadPoolExecutor(
                         self.num_workers, thread_name_prefix="knonik-decode"
                     )
                 self._pending[episode] = self._pool.submit(self._background, episode)
 
+    def _make_room(self, keep: set[int]) -> bool:
+        """Evict least recently used episodes not in ``keep`` until one more decode fits.
+
+        A decode in flight counts twice against the cap: its output plus the decoder's
+        transient buffers (about as large). One decode may always start when none runs.
+        """
+        assert self.capacity is not None
+
+        def fits() -> bool:
+            return len(self._entries) + _PENDING_WEIGHT * (len(self._pending) + 1) <= self.capacity
+
+        while not fits():
+            victim = next((e for e in self._entries if e not in keep), None)
+            if victim is None:
+                break
+            del self._entries[victim]
+        return fits() or not self._pending
+
     def _background(self, episode: int) -> dict[str, np.ndarray]:
         try:
             arrays = self._load(episode)
+            trim_malloc()
             with self._lock:
                 self._insert(episode, arrays)
-            return arrays
         finally:
             with self._lock:
                 self._pending.pop(episode, None)
+                wanted = self._wanted
+        if wanted:  # carry on with the hint (not after a failure: get() reports those)
+            self.prefetch(wanted)
+        return arrays
 
     def _insert(self, episode: int, arrays: dict[str, np.ndarray]) -> None:
         self._entries[episode] = arrays
@@ -198,11 +231,17 @@ class EpisodeCache:
             return list(self._pending)
 
     def wait(self) -> None:
-        """Block until every background decode has finished."""
-        with self._lock:
-            futures = list(self._pending.values())
-        for future in futures:
-            future.result()
+        """Block until every background decode (including those queued meanwhile) finished."""
+        while True:
+            with self._lock:
+                futures = list(self._pending.values())
+            if not futures:
+                return
+            for future in futures:
+                try:
+                    future.result()
+                except Exception:
+                    pass
 
     def clear(self) -> None:
         """Drop every resident episode (mmap files stay on disk)."""
@@ -218,6 +257,43 @@ class EpisodeCache:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+def _libc() -> Any:
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt, libc.malloc_trim  # noqa: B018 - glibc only
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
+_MALLOC_BOUNDED = False
+_PENDING_WEIGHT = 2  # a decode in flight holds its output + about as much transient memory
+
+
+def bound_malloc_retention() -> bool:
+    """Make glibc return large freed blocks to the OS at once (``M_MMAP_THRESHOLD`` = 1 MiB).
+
+    glibc raises its mmap threshold each time a large block is freed, after which decoded
+    episodes come from the heap and evicted ones stay in the process's RSS (measured
+    here: 300 MiB instead of 130 MiB with 8 LIBERO episodes resident). Called by caches
+    with a ``capacity``; costs a page fault per 4 KiB of each new large allocation (the
+    batches). Returns whether the setting was applied (False off glibc).
+    """
+    global _MALLOC_BOUNDED
+    if not _MALLOC_BOUNDED and _LIBC is not None:
+        _MALLOC_BOUNDED = bool(_LIBC.mallopt(-3, 1 << 20))  # M_MMAP_THRESHOLD
+    return _MALLOC_BOUNDED
+
+
+def trim_malloc() -> None:
+    """Give freed decoder buffers (in every thread's malloc arena) back to the OS."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def _write_npy_atomic(path: str, array: np.ndarray) -> None:

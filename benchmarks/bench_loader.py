@@ -1,0 +1,388 @@
+# ruff: noqa: E501
+"""Loader benchmark: Knonik vs raw HDF5 + stock DataLoader vs TorchRL's own storages.
+
+One run, one machine, the same LIBERO data, batches of 32 windows x 10 steps with both
+cameras, proprio (gripper + joint states) and actions, in the common batch format of
+:func:`knonik_torchrl.storages.baselines.make_loader`:
+
+* A ``robomimic-hdf5``: robomimic 0.3.0 ``SequenceDataset`` as LIBERO configures it
+  (``seq_length=10``, pads on, ``hdf5_cache_mode="low_dim"``) through
+  ``torch.utils.data.DataLoader`` (``RandomSampler``, 2 workers = the cores here);
+* B ``memmap``: TorchRL ``LazyMemmapStorage`` + ``SliceSampler``;
+* C ``compressed``: TorchRL ``CompressedListStorage`` (zstd) + ``SliceSampler``;
+* Knonik lossless / lossy x ``cache="ram" | "mmap"`` x ``max_active_episodes`` None / 8,
+  plus the lossless ``ram``, cap-8 configuration on half of the episodes (memory must not
+  grow with dataset size).
+
+Every configuration runs in a fresh subprocess (so peak RSS, taken with psutil over the
+process tree every 10 ms, is its own) and reports: time to first batch (loader
+construction included; B/C also report the time to build their storage), a cold pass
+(the first ``--cold-batches`` batches, decoding included; default one epoch of
+windows), a warm pass (``--warm-batches`` more), batch-fetch mean / p50 / p99 ms,
+windows/s, peak RSS above the process's own baseline, bytes on disk. Knonik ``mmap``
+configurations also report the time to first batch of a restarted process that finds
+the decoded-episode files of the first one.
+
+Usage::
+
+    python benchmarks/bench_loader.py --hdf5 data/libero_object
+    python benchmarks/bench_loader.py --hdf5 data/libero_object --quick   # fewer batches
+
+Converted Knonik datasets are kept in ``--work`` (default ``/tmp/knonik-bench``) and
+reused by later runs. Prints a table and writes ``benchmarks/results/bench_loader.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+KEYS = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/gripper_states", "obs/joint_states", "actions"]
+BATCH, SEQ = 32, 10
+
+
+# ----------------------------------------------------------------------------- data
+def _encode(args: tuple[str, str, str]) -> Any:
+    import h5py
+
+    from knonik_torchrl.format import encode_episode
+
+    file, demo, preset = args
+    with h5py.File(file, "r") as f:
+        group = f[f"data/{demo}"]
+        arrays = {}
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                arrays[name] = obj[()]
+
+        group.visititems(visit)
+        language = f["data"].attrs.get("language_instruction", "")
+    arrays = {k: v for k, v in arrays.items() if k in KEYS}
+    return encode_episode(arrays, preset=preset), (str(language), demo)
+
+
+def hdf5_files(src: str) -> list[str]:
+    files = sorted(glob.glob(os.path.join(src, "*.hdf5")))
+    if not files:
+        raise SystemExit(f"{src}: no .hdf5 files (LIBERO layout); collect them first (knonik collect-libero).")
+    return files
+
+
+def convert(src: str, dst: str, preset: str, workers: int) -> str:
+    """LIBERO HDF5 directory -> Knonik dataset (the benchmark's keys), reused when complete."""
+    import h5py
+
+    from knonik_torchrl.format import Dataset, DatasetWriter
+
+    files = hdf5_files(src)
+    jobs = []
+    for file in files:
+        with h5py.File(file, "r") as f:
+            demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[-1]))
+        jobs += [(file, demo) for demo in demos]
+    done: set[tuple[str, int]] = set()
+    if os.path.exists(os.path.join(dst, "manifest.json")):  # append what is missing
+        ds = Dataset(dst)
+        done = {(ds.episode(i).metadata["source_file"], ds.episode(i).metadata["demo_id"]) for i in range(len(ds))}
+    todo = [(file, demo) for file, demo in jobs if (os.path.basename(file), int(demo.split("_")[-1])) not in done]
+    if not todo:
+        return dst
+    t0 = time.time()
+    with ProcessPoolExecutor(workers) as pool, DatasetWriter(dst, preset=preset, append=bool(done)) as writer:
+        results = pool.map(_encode, [(file, demo, preset) for file, demo in todo])
+        for (file, demo), (encoded, (language, _)) in zip(todo, results):
+            writer.add_encoded(encoded, metadata={
+                "task": os.path.basename(file).removesuffix("_demo.hdf5"), "suite": "libero_object",
+                "language_instruction": language, "demo_id": int(demo.split("_")[-1]),
+                "source_file": os.path.basename(file)})
+    print(f"converted {len(todo)} episodes to {preset} in {time.time() - t0:.0f} s -> {dst}", flush=True)
+    return dst
+
+
+def dir_bytes(path: str) -> int:
+    if os.path.isfile(path):
+        return os.path.getsize(path)
+    return sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(path) for f in fs)
+
+
+# ---------------------------------------------------------------------- one config
+class RSSMonitor:
+    """Peak RSS of this process and its children, sampled every 10 ms."""
+
+    def __init__(self) -> None:
+        import psutil
+
+        self.proc = psutil.Process()
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def rss(self) -> int:
+        total = 0
+        for p in [self.proc, *self.proc.children(recursive=True)]:
+            try:
+                total += p.memory_info().rss
+            except Exception:
+                pass
+        return total
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self.rss())
+            time.sleep(0.01)
+
+    def __enter__(self) -> RSSMonitor:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.rss())
+
+
+def stats(times: list[float]) -> dict[str, float]:
+    a = np.asarray(times) * 1e3
+    return {"mean_ms": float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)), "windows_per_s": float(BATCH / (a.mean() / 1e3)),
+            "total_s": float(a.sum() / 1e3), "batches": int(a.size)}
+
+
+def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    import torch  # noqa: F401
+    import torchrl  # noqa: F401
+
+    from knonik_torchrl.storages.baselines import make_loader
+
+    torch.set_num_threads(1)
+    monitor = RSSMonitor()
+    baseline = monitor.rss()
+    kind = cfg["kind"]
+    kw: dict[str, Any] = {"batch_size": BATCH, "seq_len": SEQ, "seed": 0}
+    if kind == "knonik":
+        kw.update(cache=cfg["cache"], max_active_episodes=cfg["cap"], cache_dir=cfg["cache_dir"],
+                  episodes=cfg.get("episodes"))
+    elif kind == "robomimic-hdf5":
+        kw.update(num_workers=cfg.get("num_workers", 2))
+    elif kind == "memmap":
+        kw.update(scratch_dir=cfg["scratch_dir"])
+    out: dict[str, Any] = {}
+    with monitor:
+        t0 = time.perf_counter()
+        loader = make_loader(kind, cfg["source"], **kw)
+        out["setup_s"] = time.perf_counter() - t0
+        it = iter(loader)
+        t1 = time.perf_counter()
+        next(it)
+        now = time.perf_counter()
+        out["ttfb_s"] = now - t0
+        cold = [now - t1]
+        for _ in range(cfg["cold_batches"] - 1):
+            t = time.perf_counter()
+            next(it)
+            cold.append(time.perf_counter() - t)
+        warm = []
+        for _ in range(cfg["warm_batches"]):
+            t = time.perf_counter()
+            next(it)
+            warm.append(time.perf_counter() - t)
+        if kind == "memmap":
+            out["disk_bytes"] = dir_bytes(cfg["scratch_dir"])
+        elif kind == "compressed":
+            out["disk_bytes"] = None
+            out["ram_bytes"] = int(loader.info["storage"].bytes())
+        loader.close()
+    out.update(cold=stats(cold), warm=stats(warm), peak_rss=monitor.peak, baseline_rss=baseline,
+               rss_above_baseline=monitor.peak - baseline)
+    if kind == "knonik" and cfg["cache"] == "mmap":  # a restarted process finds the files
+        t0 = time.perf_counter()
+        again = make_loader(kind, cfg["source"], **kw)
+        next(iter(again))
+        out["ttfb_restart_s"] = time.perf_counter() - t0
+        again.close()
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+def machine() -> dict[str, Any]:
+    import psutil
+    import torch
+    import torchrl
+
+    model = ""
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"platform": platform.platform(), "cpu": model, "cpu_count": os.cpu_count(),
+            "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
+            "load_average_at_start": os.getloadavg(), "python": platform.python_version(),
+            "torch": torch.__version__, "torchrl": torchrl.__version__}
+
+
+def decoded_episode_bytes(path: str) -> float:
+    from knonik_torchrl.format import Dataset
+
+    ds = Dataset(path)
+    per_step = 0
+    for key in KEYS:
+        spec = ds.schema[key]
+        itemsize = 4 if np.dtype(spec.dtype).kind == "f" else np.dtype(spec.dtype).itemsize
+        per_step += itemsize * int(np.prod(spec.shape))
+    return float(per_step * ds.episode_lengths.mean())
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--hdf5", default="data/libero_object", help="directory of LIBERO HDF5 task files")
+    parser.add_argument("--work", default="/tmp/knonik-bench", help="converted datasets, caches, scratch")
+    parser.add_argument("--cold-batches", type=int, default=None, help="cold pass length (default: one epoch of windows)")
+    parser.add_argument("--warm-batches", type=int, default=100, help="warm pass length")
+    parser.add_argument("--quick", action="store_true", help="cold 40 and warm 40 batches")
+    parser.add_argument("--only", nargs="*", help="run only these configuration names")
+    parser.add_argument("--encode-workers", type=int, default=2, help="processes converting episodes")
+    parser.add_argument("--out", default="benchmarks/results/bench_loader.json")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        print("RESULT " + json.dumps(run_config(json.loads(args.worker))), flush=True)
+        return
+
+    os.makedirs(args.work, exist_ok=True)
+    datasets = {p: convert(args.hdf5, os.path.join(args.work, p), p, args.encode_workers) for p in ("lossless", "lossy")}
+    from knonik_torchrl.format import Dataset
+
+    n_eps = len(Dataset(datasets["lossless"]))
+    steps = int(Dataset(datasets["lossless"]).num_steps)
+    cold = args.cold_batches or (40 if args.quick else max(1, steps // BATCH))
+    warm = 40 if args.quick else args.warm_batches
+    scratch = tempfile.mkdtemp(prefix="bench-", dir=args.work)
+    configs = [
+        ("A robomimic-hdf5", {"kind": "robomimic-hdf5", "source": args.hdf5}),
+        ("B memmap+SliceSampler", {"kind": "memmap", "source": args.hdf5, "scratch_dir": os.path.join(scratch, "memmap")}),
+        ("C CompressedListStorage", {"kind": "compressed", "source": args.hdf5}),
+    ]
+    for preset in ("lossless", "lossy"):
+        for cache in ("ram", "mmap"):
+            for cap in (None, 8):
+                configs.append((f"K {preset} {cache} cap={cap}", {
+                    "kind": "knonik", "source": datasets[preset], "cache": cache, "cap": cap,
+                    "cache_dir": os.path.join(scratch, f"cache-{preset}-{cache}-{cap}")}))
+    configs.append((f"K lossless ram cap=8 half ({n_eps // 2} eps)", {
+        "kind": "knonik", "source": datasets["lossless"], "cache": "ram", "cap": 8,
+        "cache_dir": os.path.join(scratch, "cache-half"), "episodes": list(range(n_eps // 2))}))
+    if args.only:
+        configs = [c for c in configs if c[0] in args.only]
+
+    results: dict[str, Any] = {}
+    for name, cfg in configs:
+        cfg = dict(cfg, cold_batches=cold, warm_batches=warm)
+        proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)],
+                              capture_output=True, text=True)
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+        if line is None:
+            print(f"{name}: FAILED\n{proc.stderr[-3000:]}", flush=True)
+            results[name] = {"error": proc.stderr[-3000:]}
+            continue
+        res = json.loads(line[len("RESULT "):])
+        if cfg["kind"] == "knonik":
+            res["disk_bytes"] = Dataset(cfg["source"]).nbytes
+        elif cfg["kind"] == "robomimic-hdf5":
+            res["disk_bytes"] = dir_bytes(args.hdf5)
+        results[name] = dict(res, config={k: v for k, v in cfg.items() if k != "episodes"})
+        print(f"{name}: warm {res['warm']['mean_ms']:.1f} ms, cold {res['cold']['total_s']:.1f} s, ttfb {res['ttfb_s']:.2f} s", flush=True)
+    shutil.rmtree(scratch, ignore_errors=True)
+
+    episode_bytes = decoded_episode_bytes(datasets["lossless"])
+    print_table(results)
+    verdict = acceptance(results, episode_bytes)
+    for line in verdict["lines"]:
+        print(line)
+    doc = {"machine": machine(), "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
+           "episodes": n_eps, "steps": steps, "batch_size": BATCH, "seq_len": SEQ, "keys": KEYS,
+           "cold_batches": cold, "warm_batches": warm, "decoded_episode_bytes": episode_bytes,
+           "results": results, "acceptance": verdict}
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(doc, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+def _mb(x: Any) -> str:
+    return "-" if x is None else f"{x / 2**20:.0f}"
+
+
+def print_table(results: dict[str, Any]) -> None:
+    head = (f"{'configuration':<34} {'warm mean':>9} {'p50':>6} {'p99':>6} {'win/s':>7} {'cold pass':>9} "
+            f"{'cold mean':>9} {'TTFB':>6} {'restart':>7} {'RSS+':>6} {'disk':>6}")
+    print(head)
+    print(f"{'':<34} {'ms':>9} {'ms':>6} {'ms':>6} {'':>7} {'s':>9} {'ms':>9} {'s':>6} {'s':>7} {'MiB':>6} {'MiB':>6}")
+    for name, r in results.items():
+        if "error" in r:
+            print(f"{name:<34} FAILED")
+            continue
+        w, c = r["warm"], r["cold"]
+        restart = f"{r['ttfb_restart_s']:.2f}" if "ttfb_restart_s" in r else "-"
+        disk = r.get("disk_bytes")
+        print(f"{name:<34} {w['mean_ms']:>9.1f} {w['p50_ms']:>6.1f} {w['p99_ms']:>6.1f} {w['windows_per_s']:>7.0f} "
+              f"{c['total_s']:>9.1f} {c['mean_ms']:>9.1f} {r['ttfb_s']:>6.2f} {restart:>7} "
+              f"{_mb(r['rss_above_baseline']):>6} {_mb(disk):>6}")
+
+
+def acceptance(results: dict[str, Any], episode_bytes: float) -> dict[str, Any]:
+    lines, checks = [], {}
+
+    def get(name: str) -> dict[str, Any] | None:
+        r = results.get(name)
+        return None if r is None or "error" in r else r
+
+    a, b = get("A robomimic-hdf5"), get("B memmap+SliceSampler")
+    best = min((r for n, r in results.items() if n.startswith("K lossless") and "half" not in n and "error" not in r),
+               key=lambda r: r["warm"]["mean_ms"], default=None)
+    ks = {n: r for n, r in results.items() if n.startswith("K lossless") and "error" not in r and "half" not in n}
+    if a and ks:
+        for n, r in ks.items():
+            speed = a["warm"]["mean_ms"] / r["warm"]["mean_ms"]
+            checks[f"warm >= 5x A: {n}"] = {"ratio": speed, "ok": speed >= 5}
+            cold_ok = r["cold"]["total_s"] < a["cold"]["total_s"]
+            checks[f"cold pass < A: {n}"] = {"knonik_s": r["cold"]["total_s"], "a_s": a["cold"]["total_s"], "ok": cold_ok}
+    if b and ks:
+        for n, r in ks.items():
+            ratio = r["warm"]["mean_ms"] / b["warm"]["mean_ms"]
+            checks[f"warm <= 1.25x B: {n}"] = {"ratio": ratio, "ok": ratio <= 1.25}
+    for n, r in results.items():
+        if n.startswith("K") and "error" not in r:
+            checks[f"TTFB <= 1 s: {n}"] = {"ttfb_s": r["ttfb_s"], "restart_s": r.get("ttfb_restart_s"), "ok": r["ttfb_s"] <= 1.0}
+    budget = 1.5 * 8 * episode_bytes
+    full, half = get("K lossless ram cap=8"), next((r for n, r in results.items() if "half" in n and "error" not in r), None)
+    if full:
+        checks["RSS cap=8 <= 1.5 x 8 decoded episodes + baseline"] = {
+            "rss_above_baseline_mib": full["rss_above_baseline"] / 2**20, "budget_mib": budget / 2**20,
+            "ok": full["rss_above_baseline"] <= budget}
+    if full and half:
+        growth = full["rss_above_baseline"] / max(1, half["rss_above_baseline"])
+        checks["RSS cap=8 does not grow with dataset size (full / half)"] = {"ratio": growth, "ok": growth <= 1.15}
+    for name, c in checks.items():
+        detail = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in c.items() if k != "ok")
+        lines.append(f"[{'PASS' if c['ok'] else 'FAIL'}] {name}: {detail}")
+    if best is not None:
+        lines.append(f"best Knonik lossless warm fetch: {best['warm']['mean_ms']:.1f} ms")
+    return {"checks": checks, "lines": lines}
+
+
+if __name__ == "__main__":
+    main()

@@ -104,7 +104,7 @@ def convert(src: str, dst: str, preset: str, workers: int) -> str:
     t0 = time.time()
     with ProcessPoolExecutor(workers) as pool, DatasetWriter(dst, preset=preset, append=bool(done)) as writer:
         results = pool.map(_encode, [(file, demo, preset) for file, demo in todo])
-        for (file, demo), (encoded, (language, _)) in zip(todo, results):
+        for (file, demo), (encoded, (language, _)) in zip(todo, results, strict=True):
             writer.add_encoded(encoded, metadata={
                 "task": os.path.basename(file).removesuffix("_demo.hdf5"), "suite": "libero_object",
                 "language_instruction": language, "demo_id": int(demo.split("_")[-1]),
@@ -255,6 +255,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="cold 40 and warm 40 batches")
     parser.add_argument("--only", nargs="*", help="run only these configuration names")
     parser.add_argument("--encode-workers", type=int, default=2, help="processes converting episodes")
+    parser.add_argument("--prepare-only", action="store_true", help="only convert the HDF5 files (incrementally)")
     parser.add_argument("--out", default="benchmarks/results/bench_loader.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -264,6 +265,8 @@ def main(argv: list[str] | None = None) -> None:
 
     os.makedirs(args.work, exist_ok=True)
     datasets = {p: convert(args.hdf5, os.path.join(args.work, p), p, args.encode_workers) for p in ("lossless", "lossy")}
+    if args.prepare_only:
+        return
     from knonik_torchrl.format import Dataset
 
     n_eps = len(Dataset(datasets["lossless"]))

@@ -36,19 +36,29 @@ def test_every_loader_yields_the_common_format(kind, sources):
     if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
         pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
     source = sources["knonik"] if kind in ("knonik", "compressed") else sources["hdf5"]
-    loader = make_loader(kind, source, batch_size=4, seq_len=5, num_workers=0, cache_dir=sources["cache"])
+    loader = make_loader(
+        kind, source, batch_size=4, seq_len=5, num_workers=0, cache_dir=sources["cache"]
+    )
     try:
         batch = next(iter(loader))
     finally:
         loader.close()
     assert batch.batch_size == torch.Size([4, 5])
     assert sorted(map(str, batch.keys(True, True))) == [
-        "('obs', 'agentview_rgb')", "('obs', 'eye_in_hand_rgb')", "('obs', 'gripper_states')",
-        "('obs', 'joint_states')", "actions", "mask",
+        "('obs', 'agentview_rgb')",
+        "('obs', 'eye_in_hand_rgb')",
+        "('obs', 'gripper_states')",
+        "('obs', 'joint_states')",
+        "actions",
+        "mask",
     ]
     assert batch["obs", "agentview_rgb"].shape == (4, 5, 16, 16, 3)
     assert batch["obs", "agentview_rgb"].dtype == torch.uint8
-    assert batch["obs", "joint_states"].dtype == torch.float32 and batch["actions"].shape == (4, 5, 7)
+    assert batch["obs", "joint_states"].dtype == torch.float32 and batch["actions"].shape == (
+        4,
+        5,
+        7,
+    )
     assert batch["mask"].dtype == torch.bool
 
 

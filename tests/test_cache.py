@@ -31,7 +31,9 @@ class Source:
 
 def make(mode, tmp_path, **kw):
     src = Source()
-    cache = EpisodeCache(src.decode, src.token, ["a", "obs/b"], mode=mode, cache_dir=str(tmp_path), **kw)
+    cache = EpisodeCache(
+        src.decode, src.token, ["a", "obs/b"], mode=mode, cache_dir=str(tmp_path), **kw
+    )
     return src, cache
 
 
@@ -64,11 +66,13 @@ def test_prefetch_decodes_in_background_within_the_cap(mode, tmp_path):
 def test_mmap_files_are_reused_across_instances(tmp_path):
     src, cache = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
     first = cache.get(4)
-    assert isinstance(first["a"], np.memmap) and first["a"].dtype == np.float32
+    assert isinstance(first["a"].base.base, memoryview) and first["a"].dtype == np.float32  # mapped
     assert not first["a"].flags.writeable
     files = sorted(os.listdir(tmp_path / "tok4"))
     assert files == ["a.f32.npy", "obs_b.f32.npy"]
-    src2, cache2 = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
+    src2, cache2 = make(
+        "mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32"
+    )
     assert np.array_equal(cache2.get(4)["obs/b"], first["obs/b"])
     assert src2.calls == [] and cache2.decodes == 0  # mapped, not decoded
     # a partial entry (one key missing) decodes only that key
@@ -86,9 +90,13 @@ def test_ram_cache_never_writes_files(tmp_path):
 
 
 def test_errors_and_defaults(tmp_path, monkeypatch):
-    with pytest.raises(ValueError, match=re.escape("cache='disk' is not a cache mode; use one of ('ram', 'mmap').")):
+    with pytest.raises(
+        ValueError, match=re.escape("cache='disk' is not a cache mode; use one of ('ram', 'mmap').")
+    ):
         make("disk", tmp_path)
-    with pytest.raises(ValueError, match=re.escape("max_active_episodes must be >= 1 or None, got 0.")):
+    with pytest.raises(
+        ValueError, match=re.escape("max_active_episodes must be >= 1 or None, got 0.")
+    ):
         make("ram", tmp_path, capacity=0)
     monkeypatch.setenv("KNONIK_CACHE_DIR", str(tmp_path / "c"))
     assert default_cache_dir() == str(tmp_path / "c")

@@ -19,19 +19,25 @@ def test_dataset_items_are_padded_windows(dataset_path, decoded):  # noqa: F811
     assert item.batch_size == torch.Size([10])
     assert item["mask"].tolist() == [True] * 4 + [False] * 6
     assert item["step"].tolist() == [3, 4, 5, 6] + [6] * 6
-    assert np.array_equal(item["obs", "agentview_rgb"][5].numpy(), decoded[1]["obs/agentview_rgb"][6])
+    assert np.array_equal(
+        item["obs", "agentview_rgb"][5].numpy(), decoded[1]["obs/agentview_rgb"][6]
+    )
     batch = ds.__getitems__([0, 5, LENGTHS[0] + 3])
     assert batch.batch_size == torch.Size([3, 10])
     assert torch.equal(batch[2]["actions"], item["actions"])
     with pytest.raises(IndexError, match=re.escape(f"window {len(ds)} is out of range")):
         ds[len(ds)]
-    with pytest.raises(TypeError, match=re.escape("storage options ['cache'] apply only when a path is given")):
+    with pytest.raises(
+        TypeError, match=re.escape("storage options ['cache'] apply only when a path is given")
+    ):
         KnonikDataset(ds.storage, cache="ram")
 
 
 @pytest.mark.parametrize("cap", [None, 2], ids=["uncapped", "cap2"])
 def test_dataloader_batches_and_resume(dataset_path, tmp_path, cap):  # noqa: F811
-    kw = dict(batch_size=4, seq_len=5, seed=0, cache="mmap", cache_dir=tmp_path, max_active_episodes=cap)
+    kw = dict(
+        batch_size=4, seq_len=5, seed=0, cache="mmap", cache_dir=tmp_path, max_active_episodes=cap
+    )
     loader = make_dataloader(dataset_path, **kw)
     assert len(loader) == sum(LENGTHS) // 4
     it = iter(loader)
@@ -50,12 +56,21 @@ def test_dataloader_batches_and_resume(dataset_path, tmp_path, cap):  # noqa: F8
 
 
 def test_spawned_workers_load_batches(dataset_path, tmp_path):  # noqa: F811
-    storage = KnonikStorage(dataset_path, cache="mmap", cache_dir=tmp_path, keys=["obs/agentview_rgb", "actions"])
-    loader = make_dataloader(storage, batch_size=8, seq_len=4, seed=0, num_workers=1,
-                             multiprocessing_context="spawn", num_batches=3)
+    storage = KnonikStorage(
+        dataset_path, cache="mmap", cache_dir=tmp_path, keys=["obs/agentview_rgb", "actions"]
+    )
+    loader = make_dataloader(
+        storage,
+        batch_size=8,
+        seq_len=4,
+        seed=0,
+        num_workers=1,
+        multiprocessing_context="spawn",
+        num_batches=3,
+    )
     batches = list(loader)
     assert [b.batch_size for b in batches] == [torch.Size([8, 4])] * 3
     inline = list(make_dataloader(storage, batch_size=8, seq_len=4, seed=0, num_batches=3))
-    for a, b in zip(batches, inline):
+    for a, b in zip(batches, inline, strict=True):
         assert torch.equal(a["obs", "agentview_rgb"], b["obs", "agentview_rgb"])
         assert torch.equal(a["actions"], b["actions"])

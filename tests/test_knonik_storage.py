@@ -41,19 +41,30 @@ def test_len_lengths_and_single_step(storage, decoded):  # noqa: F811
     assert step["episode"].item() == 1 and step["step"].item() == 1
     assert np.array_equal(step["obs", "agentview_rgb"].numpy(), decoded[1]["obs/agentview_rgb"][1])
     assert step["actions"].dtype == torch.float32
-    assert np.array_equal(storage[-1]["actions"].numpy(), expected_step(decoded, len(storage) - 1, "actions"))
+    assert np.array_equal(
+        storage[-1]["actions"].numpy(), expected_step(decoded, len(storage) - 1, "actions")
+    )
 
 
 @pytest.mark.parametrize(
     "index",
-    [slice(3, 30, 4), [0, 11, 12, 40], np.array([[5, 6, 7], [30, 30, 31]]), torch.tensor([[70, 71], [1, 0]]),
-     range(10, 14)],
+    [
+        slice(3, 30, 4),
+        [0, 11, 12, 40],
+        np.array([[5, 6, 7], [30, 30, 31]]),
+        torch.tensor([[70, 71], [1, 0]]),
+        range(10, 14),
+    ],
     ids=["slice", "list", "ndarray-2d", "tensor-2d", "range"],
 )
 def test_get_any_index_matches_the_format_layer(storage, decoded, index):  # noqa: F811
     out = storage.get(index)
-    flat = np.asarray(range(len(storage))[index] if isinstance(index, slice) else np.asarray(index)).reshape(-1)
-    assert out.batch_size == torch.Size(np.asarray(flat if isinstance(index, (slice, range, list)) else index).shape)
+    flat = np.asarray(
+        range(len(storage))[index] if isinstance(index, slice) else np.asarray(index)
+    ).reshape(-1)
+    assert out.batch_size == torch.Size(
+        np.asarray(flat if isinstance(index, (slice, range, list)) else index).shape
+    )
     images = out["obs", "eye_in_hand_rgb"].reshape(-1, 16, 16, 3).numpy()
     actions = out["actions"].reshape(-1, 7).numpy()
     for i, step in enumerate(flat):
@@ -63,7 +74,10 @@ def test_get_any_index_matches_the_format_layer(storage, decoded, index):  # noq
 
 def test_index_errors_are_explicit(storage):
     n = len(storage)
-    with pytest.raises(IndexError, match=re.escape(f"step index {n} is out of range for a KnonikStorage of {n} steps.")):
+    with pytest.raises(
+        IndexError,
+        match=re.escape(f"step index {n} is out of range for a KnonikStorage of {n} steps."),
+    ):
         storage[n]
     with pytest.raises(TypeError, match=re.escape("KnonikStorage cannot be indexed with float")):
         storage[1.5]
@@ -72,7 +86,9 @@ def test_index_errors_are_explicit(storage):
 
 
 def test_plain_replay_buffer_call_samples_windows(storage, decoded):  # noqa: F811
-    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(10, seed=0), batch_size=32)
+    rb = TensorDictReplayBuffer(
+        storage=storage, sampler=KnonikWindowSampler(10, seed=0), batch_size=32
+    )
     batch = rb.sample()
     assert batch.batch_size == torch.Size([32, 10])
     assert batch["obs", "agentview_rgb"].dtype == torch.uint8
@@ -82,8 +98,12 @@ def test_plain_replay_buffer_call_samples_windows(storage, decoded):  # noqa: F8
         ep = int(batch["episode"][b, 0])
         assert (batch["episode"][b] == ep).all()
         steps = batch["step"][b].numpy()
-        assert np.array_equal(batch["actions"][b].numpy(), as_float32(decoded[ep]["actions"][steps]))
-        assert batch["mask"][b].tolist() == [s < LENGTHS[ep] for s in range(steps[0], steps[0] + 10)]
+        assert np.array_equal(
+            batch["actions"][b].numpy(), as_float32(decoded[ep]["actions"][steps])
+        )
+        assert batch["mask"][b].tolist() == [
+            s < LENGTHS[ep] for s in range(steps[0], steps[0] + 10)
+        ]
     plain = ReplayBuffer(storage=storage, sampler=KnonikWindowSampler(10, seed=0), batch_size=4)
     assert plain.sample().batch_size == torch.Size([4, 10])
     assert len(rb) == len(storage)
@@ -92,7 +112,9 @@ def test_plain_replay_buffer_call_samples_windows(storage, decoded):  # noqa: F8
 @pytest.mark.parametrize("cache", CACHES, ids=CACHES)
 def test_max_active_episodes_caps_the_cache(dataset_path, tmp_path, cache):  # noqa: F811
     storage = KnonikStorage(dataset_path, cache=cache, cache_dir=tmp_path, max_active_episodes=2)
-    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(10, seed=1), batch_size=8)
+    rb = TensorDictReplayBuffer(
+        storage=storage, sampler=KnonikWindowSampler(10, seed=1), batch_size=8
+    )
     seen = set()
     for _ in range(30):
         batch = rb.sample()
@@ -111,12 +133,18 @@ def test_episode_subset_quarantine_and_selection(tmp_path, episode_factory):
             w.add_episode(episode_factory(5 + i, size=8, seed=i), metadata={"task_id": i % 2})
     Dataset(path).set_quarantine([2])
     assert episodes_where(Dataset(path), task_id=0) == [0, 2]
-    assert episodes_where(str(path), task_id=[0, 1], predicate=lambda m: m["task_id"] == 1) == [1, 3]
+    assert episodes_where(str(path), task_id=[0, 1], predicate=lambda m: m["task_id"] == 1) == [
+        1,
+        3,
+    ]
     s = KnonikStorage(path, cache="ram", episodes=episodes_where(path, task_id=0))
     assert s.episode_ids.tolist() == [0] and len(s) == 5  # episode 2 is quarantined
     s = KnonikStorage(path, cache="ram", episodes=[3, 2, 1], exclude_quarantined=False)
     assert s.episode_ids.tolist() == [3, 2, 1] and s[0]["episode"].item() == 3
-    assert KnonikStorage(path, cache="ram", keys=["obs/ee_pos", "actions"]).keys == ["obs/ee_pos", "actions"]
+    assert KnonikStorage(path, cache="ram", keys=["obs/ee_pos", "actions"]).keys == [
+        "obs/ee_pos",
+        "actions",
+    ]
     with pytest.raises(KeyError, match=re.escape("key 'obs/depth' is not in the dataset")):
         KnonikStorage(path, keys=[("obs", "depth")])
     with pytest.raises(IndexError, match=re.escape("episodes=[9] are not in the dataset")):
@@ -126,7 +154,10 @@ def test_episode_subset_quarantine_and_selection(tmp_path, episode_factory):
 def test_read_only_storage_refuses_writes(storage):
     rb = TensorDictReplayBuffer(storage=storage, batch_size=2)
     data = TensorDict({"actions": torch.zeros(3, 7)}, [3])
-    message = f"KnonikStorage({storage.path!r}) is read-only: it cannot store 3 new step(s). Open it with KnonikStorage(path, writable=True) to append whole episodes."
+    message = (
+        f"KnonikStorage({storage.path!r}) is read-only: it cannot store 3 new step(s). Open it "
+        "with KnonikStorage(path, writable=True) to append whole episodes."
+    )
     with pytest.raises(ReadOnlyDatasetError, match=re.escape(message)):
         rb.extend(data)
     with pytest.raises(PermissionError, match=re.escape("cannot be emptied")):
@@ -149,7 +180,9 @@ def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
     path = tmp_path / "w"
     storage = KnonikStorage(path, writable=True, cache="ram", preset="lossless")
     assert len(storage) == 0
-    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(4, seed=0), batch_size=2)
+    rb = TensorDictReplayBuffer(
+        storage=storage, sampler=KnonikWindowSampler(4, seed=0), batch_size=2
+    )
     two = torch.cat([episode_td(episode_factory, 6, 0), episode_td(episode_factory, 5, 1)])
     rb.extend(two)
     assert storage.episode_lengths.tolist() == [6, 5] and len(rb) == 11
@@ -162,12 +195,18 @@ def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
     ds = Dataset(path)
     original = episode_factory(5, size=8, seed=1)
     assert np.array_equal(ds.read_episode(1)["obs/agentview_rgb"], original["obs/agentview_rgb"])
-    assert np.array_equal(storage[6:11]["obs", "agentview_rgb"].numpy(), original["obs/agentview_rgb"])
+    assert np.array_equal(
+        storage[6:11]["obs", "agentview_rgb"].numpy(), original["obs/agentview_rgb"]
+    )
     partial = episode_td(episode_factory, 5, 3)
     partial[("next", "done")][-1] = False
-    with pytest.raises(ValueError, match=re.escape("extend() got 5 step(s) after the last done flag")):
+    with pytest.raises(
+        ValueError, match=re.escape("extend() got 5 step(s) after the last done flag")
+    ):
         rb.extend(partial)
-    with pytest.raises(ReadOnlyDatasetError, match=re.escape("is append-only: stored steps cannot be overwritten")):
+    with pytest.raises(
+        ReadOnlyDatasetError, match=re.escape("is append-only: stored steps cannot be overwritten")
+    ):
         storage[0] = episode_td(episode_factory, 1, 0)
 
 
@@ -183,12 +222,17 @@ def test_state_dict_and_checkpoint_round_trip(dataset_path, tmp_path):  # noqa: 
     rb.sample()
     rb.dumps(tmp_path / "ckpt")
     expected = rb.sample()
-    rb2 = TensorDictReplayBuffer(storage=KnonikStorage(dataset_path, cache="ram"),
-                                 sampler=KnonikWindowSampler(5), batch_size=4)
+    rb2 = TensorDictReplayBuffer(
+        storage=KnonikStorage(dataset_path, cache="ram"),
+        sampler=KnonikWindowSampler(5),
+        batch_size=4,
+    )
     rb2.loads(tmp_path / "ckpt")
     assert rb2.storage.episode_ids.tolist() == [4, 1, 2]
     got = rb2.sample()
-    assert torch.equal(got["index"], expected["index"]) and torch.equal(got["actions"], expected["actions"])
+    assert torch.equal(got["index"], expected["index"]) and torch.equal(
+        got["actions"], expected["actions"]
+    )
     bad = dict(state, checksums=["0" * 8] * 3)
     with pytest.raises(ValueError, match=re.escape("whose content changed since it was saved")):
         other.load_state_dict(bad)
@@ -198,6 +242,10 @@ def test_pickling_reopens_files(storage):
     storage[0:3]  # warm the cache: it must not travel
     clone = pickle.loads(pickle.dumps(storage))
     assert clone._cache_obj is None and len(clone) == len(storage)
-    assert torch.equal(clone[[5, 40]]["obs", "agentview_rgb"], storage[[5, 40]]["obs", "agentview_rgb"])
-    rb = TensorDictReplayBuffer(storage=clone, sampler=KnonikWindowSampler(10, seed=0), batch_size=2)
+    assert torch.equal(
+        clone[[5, 40]]["obs", "agentview_rgb"], storage[[5, 40]]["obs", "agentview_rgb"]
+    )
+    rb = TensorDictReplayBuffer(
+        storage=clone, sampler=KnonikWindowSampler(10, seed=0), batch_size=2
+    )
     assert pickle.loads(pickle.dumps(rb)).sample().batch_size == torch.Size([2, 10])

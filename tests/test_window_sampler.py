@@ -84,9 +84,9 @@ def test_windows_never_cross_episodes(mode):
     storage = FakeStorage(LENGTHS)
     for _ in range(20):
         index, info = sampler.sample(storage, 16)
-        for row, mask in zip(index.tolist(), info["mask"].tolist()):
+        for row, mask in zip(index.tolist(), info["mask"].tolist(), strict=True):
             assert len({owner(s) for s in row}) == 1
-            valid = [s for s, m in zip(row, mask) if m]
+            valid = [s for s, m in zip(row, mask, strict=True) if m]
             assert valid == list(range(valid[0], valid[0] + len(valid)))
 
 
@@ -147,8 +147,10 @@ def test_deterministic_and_resumable(mode, tmp_path):
     state = a.state_dict()
     a.dumps(tmp_path / "s")
     expected = [a.sample(storage, 8)[0] for _ in range(40)]
-    for restored in (KnonikWindowSampler(10, seed=0, **MODES[mode]),
-                     KnonikWindowSampler(10, **MODES[mode])):
+    for restored in (
+        KnonikWindowSampler(10, seed=0, **MODES[mode]),
+        KnonikWindowSampler(10, **MODES[mode]),
+    ):
         restored.load_state_dict(state)
         assert all(torch.equal(x, restored.sample(storage, 8)[0]) for x in expected)
     loaded = KnonikWindowSampler(10, **MODES[mode])
@@ -188,13 +190,17 @@ def test_errors_are_explicit():
     with pytest.raises(ValueError, match=re.escape("no window of seq_len=50")):
         KnonikWindowSampler(50, pad=False).sample(FakeStorage(LENGTHS), 2)
     state = KnonikWindowSampler(10, seed=1).state_dict()
-    with pytest.raises(ValueError, match=re.escape("saved with seq_len=10 but this sampler has seq_len=5")):
+    with pytest.raises(
+        ValueError, match=re.escape("saved with seq_len=10 but this sampler has seq_len=5")
+    ):
         KnonikWindowSampler(5).load_state_dict(state)
     sampler = KnonikWindowSampler(10, seed=1)
     sampler.sample(FakeStorage(LENGTHS), 2)
     restored = KnonikWindowSampler(10)
     restored.load_state_dict(sampler.state_dict())
-    with pytest.raises(ValueError, match=re.escape("saved for a storage of 8 episodes / 109 steps")):
+    with pytest.raises(
+        ValueError, match=re.escape("saved for a storage of 8 episodes / 109 steps")
+    ):
         restored.sample(FakeStorage(LENGTHS[:3]), 2)
 
 

@@ -113,7 +113,7 @@ class KnonikWindowSampler(Sampler):
         self.prefetch_depth = prefetch_depth
         self.rank = int(rank)
         self.world_size = int(world_size)
-        self.seed = int(np.random.SeedSequence().entropy % (2**63)) if seed is None else int(seed)
+        self.seed = int(seed) if seed is not None else int(np.random.default_rng().integers(2**63))
         self._reset()
 
     # ------------------------------------------------------------------ state
@@ -354,8 +354,15 @@ class KnonikWindowSampler(Sampler):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        for name in ("seq_len", "frame_stack", "pad", "shuffle", "without_replacement",
-                     "rank", "world_size"):
+        for name in (
+            "seq_len",
+            "frame_stack",
+            "pad",
+            "shuffle",
+            "without_replacement",
+            "rank",
+            "world_size",
+        ):
             if state_dict[name] != getattr(self, name):
                 raise ValueError(
                     f"KnonikWindowSampler.load_state_dict: the state was saved with "

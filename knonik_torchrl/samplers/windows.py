@@ -16,7 +16,9 @@ import numpy as np
 __all__ = ["window_counts", "first_anchor", "window_steps", "WindowIndex"]
 
 
-def window_counts(lengths: np.ndarray, seq_len: int, *, frame_stack: int = 1, pad: bool = True) -> np.ndarray:
+def window_counts(
+    lengths: np.ndarray, seq_len: int, *, frame_stack: int = 1, pad: bool = True
+) -> np.ndarray:
     """Number of windows each episode yields.
 
     Examples:
@@ -88,7 +90,9 @@ class WindowIndex:
         (3, [1, 1], [0, 2])
     """
 
-    def __init__(self, lengths: np.ndarray, seq_len: int, *, frame_stack: int = 1, pad: bool = True):
+    def __init__(
+        self, lengths: np.ndarray, seq_len: int, *, frame_stack: int = 1, pad: bool = True
+    ):
         self.lengths = np.asarray(lengths, dtype=np.int64)
         self.seq_len = int(seq_len)
         self.frame_stack = int(frame_stack)

@@ -44,7 +44,7 @@ DEFAULT_OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "gripper_states", "joint
 def _hdf5_files(source: str | os.PathLike | Sequence[str | os.PathLike]) -> list[str]:
     if isinstance(source, (list, tuple)):
         return [os.fspath(s) for s in source]
-    path = Path(source)
+    path = Path(os.fspath(source))  # type: ignore[arg-type]
     if path.is_dir():
         files = sorted(str(p) for p in path.iterdir() if p.suffix in (".hdf5", ".h5"))
         if not files:
@@ -54,7 +54,9 @@ def _hdf5_files(source: str | os.PathLike | Sequence[str | os.PathLike]) -> list
 
 
 def _is_knonik(source: Any) -> bool:
-    return not isinstance(source, (list, tuple)) and os.path.exists(os.path.join(source, "manifest.json"))
+    return not isinstance(source, (list, tuple)) and os.path.exists(
+        os.path.join(source, "manifest.json")
+    )
 
 
 def read_source_episodes(
@@ -88,20 +90,30 @@ def _episode_td(arrays: dict[str, np.ndarray], episode: int) -> TensorDict:
     return td
 
 
-def to_common(batch: Any, kind: str, *, batch_size: int, seq_len: int,
-              obs_keys: Sequence[str] = DEFAULT_OBS_KEYS) -> TensorDict:
+def to_common(
+    batch: Any,
+    kind: str,
+    *,
+    batch_size: int,
+    seq_len: int,
+    obs_keys: Sequence[str] = DEFAULT_OBS_KEYS,
+) -> TensorDict:
     """Convert one batch of loader ``kind`` to the common ``[B, T]`` TensorDict."""
     if kind == "robomimic-hdf5":
         obs = batch["obs"]
         out = TensorDict(
-            {"obs": {k: obs[k] if k in IMAGE_KEYS else obs[k].float() for k in obs_keys},
-             "actions": batch["actions"].float(),
-             "mask": obs["pad_mask"].reshape(obs["pad_mask"].shape[:2]).bool()},
+            {
+                "obs": {k: obs[k] if k in IMAGE_KEYS else obs[k].float() for k in obs_keys},
+                "actions": batch["actions"].float(),
+                "mask": obs["pad_mask"].reshape(obs["pad_mask"].shape[:2]).bool(),
+            },
             batch_size=batch["actions"].shape[:2],
         )
         return out
     if not isinstance(batch, TensorDictBase):
-        raise TypeError(f"to_common: a {kind!r} batch should be a TensorDict, got {type(batch).__name__}.")
+        raise TypeError(
+            f"to_common: a {kind!r} batch should be a TensorDict, got {type(batch).__name__}."
+        )
     if kind in ("memmap", "compressed"):
         batch = batch.reshape(batch_size, seq_len)
         mask = torch.ones(batch_size, seq_len, dtype=torch.bool)
@@ -178,23 +190,46 @@ def make_loader(
         from knonik_torchrl.samplers import KnonikWindowSampler
         from knonik_torchrl.storages.knonik_storage import KnonikStorage
 
+        if not isinstance(source, (str, os.PathLike)):
+            raise TypeError("make_loader('knonik', ...) takes one Knonik dataset directory.")
         storage = KnonikStorage(
-            source, cache=cache, max_active_episodes=max_active_episodes, cache_dir=cache_dir,
-            keys=[f"obs/{k}" for k in obs_keys] + ["actions"], num_workers=num_workers,
+            source,
+            cache=cache,
+            max_active_episodes=max_active_episodes,
+            cache_dir=cache_dir,
+            keys=[f"obs/{k}" for k in obs_keys] + ["actions"],
+            num_workers=num_workers,
             episodes=episodes,
         )
-        rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(seq_len, seed=seed),
-                                    batch_size=batch_size, prefetch=prefetch)
-        return _Loader(kind, lambda: to_common(rb.sample(), kind, batch_size=batch_size, seq_len=seq_len,
-                                               obs_keys=obs_keys), storage.close, storage=storage, buffer=rb)
+        rb = TensorDictReplayBuffer(
+            storage=storage,
+            sampler=KnonikWindowSampler(seq_len, seed=seed),
+            batch_size=batch_size,
+            prefetch=prefetch,
+        )
+        return _Loader(
+            kind,
+            lambda: to_common(
+                rb.sample(), kind, batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys
+            ),
+            storage.close,
+            storage=storage,
+            buffer=rb,
+        )
     if kind == "robomimic-hdf5":
-        return _robomimic_loader(source, batch_size, seq_len, obs_keys, seed, 2 if num_workers is None else num_workers)
+        return _robomimic_loader(
+            source, batch_size, seq_len, obs_keys, seed, 2 if num_workers is None else num_workers
+        )
     if kind in ("memmap", "compressed"):
-        return _torchrl_loader(kind, source, batch_size, seq_len, obs_keys, seed, scratch_dir, prefetch)
+        return _torchrl_loader(
+            kind, source, batch_size, seq_len, obs_keys, seed, scratch_dir, prefetch
+        )
     raise ValueError(f"make_loader: unknown kind {kind!r}; use one of {LOADER_KINDS}.")
 
 
-def robomimic_dataset(file: str, seq_len: int = 10, obs_keys: Sequence[str] = DEFAULT_OBS_KEYS) -> Any:
+def robomimic_dataset(
+    file: str, seq_len: int = 10, obs_keys: Sequence[str] = DEFAULT_OBS_KEYS
+) -> Any:
     """robomimic ``SequenceDataset`` of one LIBERO task file, as LIBERO's ``get_dataset``."""
     try:
         import robomimic.utils.obs_utils as ObsUtils
@@ -204,29 +239,46 @@ def robomimic_dataset(file: str, seq_len: int = 10, obs_keys: Sequence[str] = DE
             "the robomimic-hdf5 loader needs robomimic 0.3.0: pip install --no-deps "
             "robomimic==0.3.0 termcolor (without --no-deps it pulls torchvision and a CUDA torch)"
         ) from e
-    modality = {"rgb": [k for k in obs_keys if k in IMAGE_KEYS],
-                "low_dim": [k for k in obs_keys if k not in IMAGE_KEYS]}
+    modality = {
+        "rgb": [k for k in obs_keys if k in IMAGE_KEYS],
+        "low_dim": [k for k in obs_keys if k not in IMAGE_KEYS],
+    }
     ObsUtils.initialize_obs_utils_with_obs_specs({"obs": modality})
     return SequenceDataset(
-        hdf5_path=file, obs_keys=list(obs_keys), dataset_keys=["actions"], load_next_obs=False,
-        frame_stack=1, seq_length=seq_len, pad_frame_stack=True, pad_seq_length=True,
-        get_pad_mask=True, goal_mode=None, hdf5_cache_mode="low_dim", hdf5_use_swmr=False,
-        hdf5_normalize_obs=None, filter_by_attribute=None,
+        hdf5_path=file,
+        obs_keys=list(obs_keys),
+        dataset_keys=["actions"],
+        load_next_obs=False,
+        frame_stack=1,
+        seq_length=seq_len,
+        pad_frame_stack=True,
+        pad_seq_length=True,
+        get_pad_mask=True,
+        goal_mode=None,
+        hdf5_cache_mode="low_dim",
+        hdf5_use_swmr=False,
+        hdf5_normalize_obs=None,
+        filter_by_attribute=None,
     )
 
 
-def _robomimic_loader(source: Any, batch_size: int, seq_len: int, obs_keys: Sequence[str],
-                      seed: int, num_workers: int) -> _Loader:
+def _robomimic_loader(
+    source: Any, batch_size: int, seq_len: int, obs_keys: Sequence[str], seed: int, num_workers: int
+) -> _Loader:
     import contextlib
     import io
 
     with contextlib.redirect_stdout(io.StringIO()):  # robomimic prints progress bars
         datasets = [robomimic_dataset(f, seq_len, obs_keys) for f in _hdf5_files(source)]
-    dataset = torch.utils.data.ConcatDataset(datasets)
+    dataset: torch.utils.data.ConcatDataset = torch.utils.data.ConcatDataset(datasets)
     generator = torch.Generator().manual_seed(seed)
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, sampler=torch.utils.data.RandomSampler(dataset, generator=generator),
-        num_workers=num_workers, persistent_workers=num_workers > 0, drop_last=True,
+        dataset,
+        batch_size=batch_size,
+        sampler=torch.utils.data.RandomSampler(dataset, generator=generator),
+        num_workers=num_workers,
+        persistent_workers=num_workers > 0,
+        drop_last=True,
     )
     state: dict[str, Any] = {"it": None}
 
@@ -239,7 +291,9 @@ def _robomimic_loader(source: Any, batch_size: int, seq_len: int, obs_keys: Sequ
             except StopIteration:
                 state["it"] = None
                 continue
-            return to_common(raw, "robomimic-hdf5", batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys)
+            return to_common(
+                raw, "robomimic-hdf5", batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys
+            )
 
     def close() -> None:
         it = state.pop("it", None)
@@ -249,12 +303,22 @@ def _robomimic_loader(source: Any, batch_size: int, seq_len: int, obs_keys: Sequ
     return _Loader("robomimic-hdf5", next_batch, close, dataset=dataset, loader=loader)
 
 
-def _torchrl_loader(kind: str, source: Any, batch_size: int, seq_len: int, obs_keys: Sequence[str],
-                    seed: int, scratch_dir: Any, prefetch: int | None) -> _Loader:
+def _torchrl_loader(
+    kind: str,
+    source: Any,
+    batch_size: int,
+    seq_len: int,
+    obs_keys: Sequence[str],
+    seed: int,
+    scratch_dir: Any,
+    prefetch: int | None,
+) -> _Loader:
     from torchrl.data import CompressedListStorage, LazyMemmapStorage, TensorDictReplayBuffer
     from torchrl.data.replay_buffers.samplers import SliceSampler
 
-    episodes = [_episode_td(arrays, i) for i, arrays in enumerate(read_source_episodes(source, obs_keys))]
+    episodes = [
+        _episode_td(arrays, i) for i, arrays in enumerate(read_source_episodes(source, obs_keys))
+    ]
     total = sum(e.shape[0] for e in episodes)
     tmp = None
     if kind == "memmap":
@@ -272,13 +336,26 @@ def _torchrl_loader(kind: str, source: Any, batch_size: int, seq_len: int, obs_k
     # Tuned as a careful user of a static dataset would: boundaries given up front (never
     # read back from the storage), and no truncated/is_init flags (which re-read the
     # sampled rows, images included, from the storage).
-    sampler = SliceSampler(slice_len=seq_len, trajectories=ids, strict_length=True, cache_values=True,
-                           truncated_key=None, init_key=None)
-    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size * seq_len,
-                                prefetch=prefetch, generator=torch.Generator().manual_seed(seed))
+    sampler = SliceSampler(
+        slice_len=seq_len,
+        trajectories=ids,
+        strict_length=True,
+        cache_values=True,
+        truncated_key=None,
+        init_key=None,
+    )
+    rb = TensorDictReplayBuffer(
+        storage=storage,
+        sampler=sampler,
+        batch_size=batch_size * seq_len,
+        prefetch=prefetch,
+        generator=torch.Generator().manual_seed(seed),
+    )
 
     def next_batch() -> TensorDict:
-        return to_common(rb.sample(), kind, batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys)
+        return to_common(
+            rb.sample(), kind, batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys
+        )
 
     def close() -> None:
         if tmp is not None:

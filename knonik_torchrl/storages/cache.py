@@ -14,6 +14,7 @@ processes racing to decode one episode never see a partial file.
 
 from __future__ import annotations
 
+import mmap
 import os
 import re
 import tempfile
@@ -161,10 +162,11 @@ class EpisodeCache:
         A decode in flight counts twice against the cap: its output plus the decoder's
         transient buffers (about as large). One decode may always start when none runs.
         """
-        assert self.capacity is not None
+        capacity = self.capacity
+        assert capacity is not None
 
         def fits() -> bool:
-            return len(self._entries) + _PENDING_WEIGHT * (len(self._pending) + 1) <= self.capacity
+            return len(self._entries) + _PENDING_WEIGHT * (len(self._pending) + 1) <= capacity
 
         while not fits():
             victim = next((e for e in self._entries if e not in keep), None)
@@ -201,14 +203,16 @@ class EpisodeCache:
             self.decodes += 1
             return self._decoded(episode, self.keys)
         directory = os.path.join(self.cache_dir, _safe(self._token(episode)))
-        paths = {key: os.path.join(directory, f"{_safe(key)}{self._suffix}.npy") for key in self.keys}
+        paths = {
+            key: os.path.join(directory, f"{_safe(key)}{self._suffix}.npy") for key in self.keys
+        }
         missing = [key for key, path in paths.items() if not os.path.exists(path)]
         if missing:
             self.decodes += 1
             os.makedirs(directory, exist_ok=True)
             for key, array in self._decoded(episode, missing).items():
                 _write_npy_atomic(paths[key], array)
-        return {key: np.load(path, mmap_mode="r") for key, path in paths.items()}
+        return {key: _map_npy(path) for key, path in paths.items()}
 
     def _decoded(self, episode: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
         arrays = self._decode(episode, keys)
@@ -294,6 +298,32 @@ def trim_malloc() -> None:
     """Give freed decoder buffers (in every thread's malloc arena) back to the OS."""
     if _LIBC is not None:
         _LIBC.malloc_trim(0)
+
+
+def _map_npy(path: str) -> np.ndarray:
+    """Map a ``.npy`` file read-only with its page tables populated up front.
+
+    ``MAP_POPULATE`` takes the page faults here (in the decode thread that prefetches)
+    instead of in the batch copy; the pages are the page cache's, shared by every process.
+    """
+    flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, fortran, dtype = read_header(f)
+        offset = f.tell()
+        if fortran or dtype.hasobject:
+            return np.load(path, mmap_mode="r")
+        size = os.fstat(f.fileno()).st_size
+        if size == offset:  # empty array: nothing to map
+            return np.zeros(shape, dtype)
+        buffer = mmap.mmap(f.fileno(), size, flags=flags, prot=mmap.PROT_READ)
+    count = int(np.prod(shape))
+    return np.frombuffer(buffer, dtype=dtype, count=count, offset=offset).reshape(shape)
 
 
 def _write_npy_atomic(path: str, array: np.ndarray) -> None:

@@ -65,7 +65,9 @@ class KnonikDataset(torch.utils.data.Dataset):
             )
         self.storage = storage
         self.seq_len, self.frame_stack, self.pad = seq_len, frame_stack, pad
-        self.windows = WindowIndex(storage.episode_lengths, seq_len, frame_stack=frame_stack, pad=pad)
+        self.windows = WindowIndex(
+            storage.episode_lengths, seq_len, frame_stack=frame_stack, pad=pad
+        )
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -73,7 +75,9 @@ class KnonikDataset(torch.utils.data.Dataset):
     def _check(self, ids: np.ndarray) -> None:
         if ids.size and (ids.min() < 0 or ids.max() >= len(self.windows)):
             bad = int(ids.min() if ids.min() < 0 else ids.max())
-            raise IndexError(f"window {bad} is out of range for a KnonikDataset of {len(self)} windows.")
+            raise IndexError(
+                f"window {bad} is out of range for a KnonikDataset of {len(self)} windows."
+            )
 
     def __getitems__(self, ids: Sequence[int]) -> TensorDict:
         hint = getattr(ids, "prefetch", ())

@@ -33,8 +33,9 @@ def nested_of(path: str) -> tuple[str, ...]:
     return tuple(path.split("/"))
 
 
-def select_keys(available: Iterable[str], keys: Sequence[str | tuple[str, ...]] | None, *,
-                where: str) -> list[str]:
+def select_keys(
+    available: Iterable[str], keys: Sequence[str | tuple[str, ...]] | None, *, where: str
+) -> list[str]:
     """Stored paths selected by ``keys`` (each a path, nested tuple, or path prefix)."""
     available = list(available)
     if keys is None:

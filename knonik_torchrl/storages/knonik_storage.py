@@ -110,7 +110,9 @@ class KnonikStorage(TensorStorage):
         self.cache_mode = cache
         self.max_active_episodes = max_active_episodes
         self.cache_dir = None if cache_dir is None else os.fspath(cache_dir)
-        self.keys_requested = None if keys is None else [k if isinstance(k, str) else tuple(k) for k in keys]
+        self.keys_requested = (
+            None if keys is None else [k if isinstance(k, str) else tuple(k) for k in keys]
+        )
         self.num_workers = num_workers
         self.device = torch.device(device)
         self.episodes_requested = None if episodes is None else [int(e) for e in episodes]
@@ -155,7 +157,11 @@ class KnonikStorage(TensorStorage):
     def _set_view(self, ids: np.ndarray, lengths: np.ndarray, schema: dict[str, Any]) -> None:
         self._ids = ids
         self._lengths = lengths
-        self._starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if lengths.size else np.zeros(0, dtype=np.int64)
+        self._starts = (
+            np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+            if lengths.size
+            else np.zeros(0, dtype=np.int64)
+        )
         self._num_steps = int(lengths.sum())
         self._schema = schema
         self._keys = select_keys(schema, self.keys_requested, where=self.path) if schema else []
@@ -280,7 +286,8 @@ class KnonikStorage(TensorStorage):
             )
         if not isinstance(data, TensorDict) and not hasattr(data, "batch_size"):
             raise TypeError(
-                f"{where}: extend() takes a TensorDict of whole episodes, got {type(data).__name__}."
+                f"{where}: extend() takes a TensorDict of whole episodes, "
+                f"got {type(data).__name__}."
             )
         from knonik_torchrl.format import DatasetWriter
 

@@ -45,6 +45,7 @@ __all__ = [
     "format_vs_loader_table",
     "resolution_table",
     "loss_epochs_to_fraction",
+    "format_vs_loader_conclusion",
     "success_matrix",
 ]
 
@@ -415,7 +416,53 @@ def format_vs_loader_table(study: Study) -> Table:
     t.notes.append(f"'{NO_DIFFERENCE}': the 95% intervals overlap (means: normal interval; "
                    "success: Wilson interval of the pooled rollouts)")
     t.notes += [n for n in ab.get("notes", []) if n.startswith("conclusion")]
+    summary = format_vs_loader_conclusion(t)
+    if summary:
+        t.notes.insert(0, summary)
     return t
+
+
+def format_vs_loader_conclusion(table: Table) -> str:
+    """One plain sentence from the rows of :func:`format_vs_loader_table`.
+
+    Examples:
+        >>> t = Table("f", ["question", "conclusion"], [
+        ...     ["loader effect on batch fetch", "hdf5-knonik faster (3.00x)"],
+        ...     ["format effect on batch fetch", "no significant difference"],
+        ...     ["format effect on what the policy sees", "none: the batches are bit-identical"],
+        ...     ["total effect on success", "no significant difference"]])
+        >>> import textwrap
+        >>> print(textwrap.fill(format_vs_loader_conclusion(t), 88))
+        Conclusion: batch fetch - the loader matters (hdf5-knonik faster (3.00x)), the format
+        does not (no significant difference); the format cannot change quality: the policy sees
+        bit-identical batches, so any success difference between raw HDF5 and Knonik lossless
+        belongs to the loader; success, hdf5 vs lossless: no significant difference.
+    """
+    rows = {r[0]: r[-1] for r in table.rows}
+    parts = []
+    loader = rows.get("loader effect on batch fetch")
+    fmt = rows.get("format effect on batch fetch")
+    if loader and fmt:
+        def says(c: str) -> str:
+            return "does not" if c.startswith(NO_DIFFERENCE) else "does"
+        lpart = (f"the loader {'matters' if says(loader) == 'does' else 'does not matter'} "
+                 f"({loader})")
+        fpart = f"the format {says(fmt)} ({fmt})"
+        parts.append(f"batch fetch - {lpart}, {fpart}")
+    seen = rows.get("format effect on what the policy sees", "")
+    if seen.startswith("none"):
+        parts.append("the format cannot change quality: the policy sees bit-identical batches, "
+                     "so any success difference between raw HDF5 and Knonik lossless belongs "
+                     "to the loader")
+    elif seen:
+        parts.append(f"frames: {seen}")
+    for key, name in (("loader effect on success", "success, loader only"),
+                      ("format effect on success", "success, format only"),
+                      ("total effect on success", "success, hdf5 vs lossless"),
+                      ("lossy format vs lossless", "success, lossy vs lossless")):
+        if key in rows:
+            parts.append(f"{name}: {rows[key]}")
+    return ("Conclusion: " + "; ".join(parts) + ".") if parts else ""
 
 
 def resolution_table(study: Study) -> Table:

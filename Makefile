@@ -17,6 +17,9 @@ $(STAMP): pyproject.toml
 	# torch==2.13.0 first: it is the CPU wheel on local disk; a bare torch would pull CUDA.
 	$(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e '.[libero,dev,bench,notebooks]'
+	# robomimic 0.3.0 is the HDF5 baseline loader; its declared deps pull torchvision
+	# (which breaks torch 2.13), and SequenceDataset needs none of them.
+	$(PIP) install -q --no-deps robomimic==0.3.0
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -86,15 +86,22 @@ def test_collect_convert_export_roundtrip_bit_exact(collected, tmp_path):
 
 
 @pytest.mark.libero
-def test_stored_frame_matches_env_render_of_stored_state(collected):
-    """Orientation check: the env renders the stored state exactly as stored."""
+def test_seeded_reset_reproduces_demo_start_and_orientation(collected):
+    """Determinism (a demo's seed gives back its first state) and image orientation
+    (the env renders a stored state exactly as the collector stored it)."""
     from knonik_torchrl.envs import hdf5, make_libero_env, observation_from_raw
 
     _, report = collected
-    demo = hdf5.read_demo(report.files[0], "demo_0", keys=["states", "obs/agentview_rgb"])
+    path = report.files[0]
+    demo = hdf5.read_demo(path, "demo_0", keys=["states", "obs/agentview_rgb"])
+    seed = int(hdf5.read_demo_attrs(path, "demo_0")["collector_seed"])
     env = make_libero_env(0, camera_size=64, random_placements=True)
     try:
-        env.reset()
+        env.set_seed(seed)
+        td = env.reset()
+        np.testing.assert_array_equal(env._env.get_sim_state(), demo["states"][0])
+        first = demo["obs/agentview_rgb"][0]
+        np.testing.assert_array_equal(td["obs", "agentview_rgb"].numpy(), first)
         raw = env._env.regenerate_obs_from_state(demo["states"][5])
         frame = observation_from_raw(raw)["agentview_rgb"]
         diff = np.abs(frame.astype(int) - demo["obs/agentview_rgb"][5].astype(int))

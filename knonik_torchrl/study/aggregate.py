@@ -166,6 +166,7 @@ EFFICIENCY_COLUMNS = [
     "mode", "runs", "throughput samples/s", "throughput std", "batch fetch ms (mean)",
     "batch fetch ms (p99)", "inter-step gap ms", "step ms", "utilisation %", "data wait %",
     "stalls/run", "first batch s", "wall time s", "train time s", "peak RSS MB",
+    "machine CPU %",
 ]
 
 
@@ -198,11 +199,13 @@ def efficiency_table(study: Study) -> Table:
             mean("step_time_s", "mean", 1e3), mean("compute_utilisation", scale=100),
             mean("data_wait_fraction", scale=100), mean("stall_count"),
             mean("time_to_first_batch_s"), mean("total_wall_time_s"), mean("train_time_s"),
-            mean("peak_rss_bytes", scale=1 / MB),
+            mean("peak_rss_bytes", scale=1 / MB), mean("hardware", "mean_cpu_pct"),
         ])
     if label:
         t.notes.append(f"utilisation: {label}")
     t.notes.append("stall: a batch fetch over 2x the run's mean fetch time")
+    t.notes.append("machine CPU %: all processes on the host during the run (2 Hz monitor); "
+                   "near 100 % means other work shared the cores, which inflates step times")
     return t
 
 

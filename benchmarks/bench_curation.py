@@ -79,14 +79,14 @@ def machine() -> dict[str, Any]:
     }
 
 
-def convert_clean(src: str, dst: str, preset: str, workers: int) -> float:
-    """Convert the LIBERO HDF5 demos once; returns seconds spent (0 when reused)."""
+def convert_clean(src: str, dst: str, preset: str, workers: int) -> float | None:
+    """Convert the LIBERO HDF5 demos once; returns seconds spent (``None`` when reused)."""
     from knonik_torchrl.envs.convert import convert
 
     if os.path.exists(os.path.join(dst, "manifest.json")):
         n_src = sum(1 for _ in _hdf5_demos(src))
         if len(Dataset(dst)) >= n_src:
-            return 0.0
+            return None
     t = time.perf_counter()
     convert(src, dst, preset=preset, workers=workers, progress=False)
     return time.perf_counter() - t

@@ -376,7 +376,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:  # type: ignore
     score.add_argument("--near-duplicate-path", type=float, metavar="M",
                        help="RMS end-effector distance (metres) of aligned episodes below "
                        "which, with actions and frame hashes close too, they are near "
-                       "duplicates (default 0.001)")
+                       "duplicates (default 0.0005)")
     score.add_argument(
         "--set", action="append", default=[], metavar="NAME=VALUE",
         help="any other threshold of knonik_torchrl.curation.ScoreThresholds, e.g. "

@@ -200,10 +200,11 @@ def find_duplicates(
     if not have:
         return matches, nearest
     mat = np.stack([c for c in coarse if c is not None]).reshape(len(have), _COARSE_POINTS, -1)
-    # cheap pass: fixed-length resampled paths within 10x the threshold (plus the error a
-    # shift of duplicate_shift steps adds at the typical speed)
+    # cheap pass: paths resampled to a fixed length within 5 cm (what a shift of
+    # duplicate_shift steps can add at a few cm per step), or actions within 10x threshold
     with_path = prints[have[0]].path is not None  # a dataset has one schema
-    loose = 10 * th.near_duplicate_path + 0.02 if with_path else 10 * th.near_duplicate_action
+    loose = max(0.05, 10 * th.near_duplicate_path) if with_path else max(
+        0.5, 10 * th.near_duplicate_action)
     for row, i in enumerate(have):
         if i in matches or row == 0:
             continue

@@ -60,9 +60,10 @@ class ScoreThresholds:
         near_duplicate_action: ... RMS action distance ...
         near_duplicate_frame: ... and mean perceptual-hash distance (fraction of bits) of their
             frames below which (all three) they are near duplicates; the later one is flagged.
-            Distinct scripted LIBERO-Object demos of one task measured at least 3.8 mm,
-            0.024 and 0.022 apart; a re-recorded copy with sensor noise about 0.2 mm, 0.005
-            and 0.02.
+            The collector's random placements vary by millimetres only: distinct scripted
+            LIBERO-Object demos of one task came as close as 1.4 mm, 0.008 and 0.039 (so
+            the path decides); a re-recorded copy with 0.1 mm sensor noise measured 0.17 mm,
+            0.005 and 0.034.
         hash_frames: frames per camera sampled for the perceptual hashes.
         quarantine: flag names that quarantine an episode (default: every flag).
     """
@@ -86,7 +87,7 @@ class ScoreThresholds:
     max_timestamp_gap: float = 2.5
     min_length: int = 10
     duplicate_shift: int = 6
-    near_duplicate_path: float = 0.001
+    near_duplicate_path: float = 0.0005
     near_duplicate_action: float = 0.015
     near_duplicate_frame: float = 0.06
     hash_frames: int = 16

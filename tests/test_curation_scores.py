@@ -148,3 +148,13 @@ def test_quarantined_episodes_are_never_sampled(tmp_path, clean):
     assert storage.episode_lengths.tolist() == [len(eps[i]["actions"]) for i in (0, 2, 3)]
     everything = KnonikStorage(path, cache="memory", exclude_quarantined=False)
     assert len(everything.episode_lengths) == 4
+
+
+def test_degenerate_episodes():
+    assert score_episodes([]) == []
+    one = {"actions": np.zeros((1, 7)), "obs/ee_pos": np.zeros((1, 3)), "rewards": np.ones(1)}
+    flags = [s.flags for s in score_episodes([one, {k: v.copy() for k, v in one.items()}])]
+    assert flags == [{"too_short"}, {"too_short", "exact_duplicate"}]
+    dead = {"actions": np.full((12, 7), np.nan), "obs/ee_pos": np.full((12, 3), np.nan),
+            "rewards": np.ones(12)}
+    assert score_episodes([dead])[0].flags == {"nan_values"}

@@ -142,7 +142,7 @@ def _compare(a: Fingerprint, b: Fingerprint, th: ScoreThresholds) -> DuplicateMa
     for off in sorted(range(-th.duplicate_shift, th.duplicate_shift + 1), key=abs):
         sa, sb = max(0, off), max(0, -off)
         n = min(a.length - sa, b.length - sb)
-        if n < max(2, int(0.8 * shortest)):
+        if n < max(1, int(0.8 * shortest)):
             continue
         if a.path is not None and b.path is not None:
             path = _rms(a.path[sa : sa + n], b.path[sb : sb + n])

@@ -92,6 +92,8 @@ def _onset(arrays: Mapping[str, np.ndarray], start: int, stop: int, *, lift: boo
         return None
     if "obs/ee_pos" in arrays:
         z = np.asarray(arrays["obs/ee_pos"], dtype=np.float64)[:, 2]
+        if not np.isfinite(z).any():
+            return None
         z = np.nan_to_num(z, nan=float(np.nanmedian(z)))
         dz = np.diff(z[start : stop + 1]) if stop < len(z) else np.diff(z[start:stop])
         if dz.size == 0 or dz.max() <= rise / 4:

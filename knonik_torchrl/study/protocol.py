@@ -79,13 +79,13 @@ PROTOCOLS: dict[str, Protocol] = {
         eval_every=10, eval_rollouts=20, posthoc_rollouts=200, max_steps=280,
         eval_workers=4, num_workers=4, bench_batches=500,
     ),
-    # Fits a shared 2-core machine: 18 runs of a few minutes each (16 optimiser steps
-    # of batch 8; one post-hoc rollout of at most 50 steps, shorter than a demo). At
-    # this scale success is 0 by construction; the point is the pipeline, the
+    # Fits a shared, overloaded 2-core machine: 18 runs of 2-3 minutes each (3 epochs
+    # x 2 optimiser steps of batch 8; one post-hoc rollout of at most 30 steps). Success
+    # is 0 by construction at this scale; the point is the pipeline end to end, the
     # footprint, loader and efficiency metrics, and that every table is produced.
     "cpu": Protocol(
-        name="cpu", demos=5, policy="cpu-small", epochs=4, steps_per_epoch=4,
-        batch_size=8, eval_every=0, eval_rollouts=0, posthoc_rollouts=1, max_steps=50,
+        name="cpu", demos=5, policy="cpu-small", epochs=3, steps_per_epoch=2,
+        batch_size=8, eval_every=0, eval_rollouts=0, posthoc_rollouts=1, max_steps=30,
         eval_workers=1, num_workers=1, num_threads=2, bench_batches=30,
         resolutions=(128, 256, 480), resolution_demos=1,
     ),

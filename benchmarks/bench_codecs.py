@@ -10,7 +10,9 @@ low-dimensional key is coded with every exactly invertible array chain.
 
 Speeds are per core: every codec runs one thread, and frames/s is measured against
 the CPU time of the calling thread (``time.thread_time``), so other processes on a
-shared machine do not distort it; wall-clock rates are recorded too.
+shared machine do not distort it; wall-clock rates are recorded too. (libx265 and
+SVT-AV1 encode in their own worker thread even when limited to one, so their *encode*
+CPU rates overstate; use the wall-clock rates in the JSON for those.)
 
 Usage::
 
@@ -51,17 +53,20 @@ from knonik_torchrl.format.presets import ARRAY_CANDIDATES
 
 CAMERA_CANDIDATES = [
     ("zstd-19", (Bytes(), Zstd(19))),
-    ("ycocg-r+x264 qp0 veryslow", (YCOCGX264(preset="veryslow"),)),
+    ("ycocg-r+x264 qp0 [lossless]", (YCOCGX264(preset="veryslow"),)),
     ("x264rgb qp0 veryslow", (X264RGB(preset="veryslow"),)),
     ("ffv1 bgr0", (FFV1(),)),
     ("x264 444 crf18", (X264(crf=18, pix_fmt_name="yuv444p", preset="veryslow"),)),
     ("x264 444 crf20", (X264(crf=20, pix_fmt_name="yuv444p", preset="veryslow"),)),
-    ("x264 444 crf22", (X264(crf=22, pix_fmt_name="yuv444p", preset="veryslow"),)),
     ("x264 420 crf18", (X264(crf=18, pix_fmt_name="yuv420p", preset="veryslow"),)),
     ("x264 420 crf26", (X264(crf=26, pix_fmt_name="yuv420p", preset="veryslow"),)),
+    ("x264 444 crf23 psnr [lossy]", (X264(crf=23, pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),)),
+    ("x264 420 crf28 psnr", (X264(crf=28, pix_fmt_name="yuv420p", preset="veryslow", tune="psnr"),)),
     ("x265 444 crf20", (X265(crf=20, pix_fmt_name="yuv444p", preset="slow"),)),
-    ("svtav1 crf35", (SVTAV1(crf=35, preset=4),)),
-    ("svtav1 crf40", (SVTAV1(crf=40, preset=4),)),
+    ("x265 444 crf22 psnr", (X265(crf=22, pix_fmt_name="yuv444p", preset="slow", tune="psnr"),)),
+    ("svtav1 crf35 p4", (SVTAV1(crf=35, preset=4),)),
+    ("svtav1 crf40 p4", (SVTAV1(crf=40, preset=4),)),
+    ("svtav1 crf45 p2 [ultra]", (SVTAV1(crf=45, preset=2),)),
 ]
 
 
@@ -229,13 +234,14 @@ def bench_candidates(
     for label, chain in CAMERA_CANDIDATES:
         for cam in cams:
             raw = disk = 0
-            enc_cpu = dec_cpu = 0.0
+            enc_cpu = dec_cpu = enc_wall = dec_wall = 0.0
             frames = 0
             psnrs, ssims, exact = [], [], True
             for ep in episodes:
                 a = ep[cam]
-                data, _, ec = _timed(encode_chain, chain, a)
-                back, _, dc = _timed(decode_chain, chain, data, ArraySpec.of(a))
+                data, ew, ec = _timed(encode_chain, chain, a)
+                back, dw, dc = _timed(decode_chain, chain, data, ArraySpec.of(a))
+                enc_wall, dec_wall = enc_wall + ew, dec_wall + dw
                 raw, disk, frames = raw + a.nbytes, disk + len(data), frames + len(a)
                 enc_cpu, dec_cpu = enc_cpu + ec, dec_cpu + dc
                 exact &= back.tobytes() == a.tobytes()
@@ -251,11 +257,13 @@ def bench_candidates(
                     "ratio": raw / disk,
                     "encode_fps_cpu": frames / enc_cpu,
                     "decode_fps_cpu": frames / dec_cpu,
+                    "encode_fps_wall": frames / enc_wall,
+                    "decode_fps_wall": frames / dec_wall,
                     "psnr_db": float(np.mean(psnrs)),
                     "ssim": float(np.mean(ssims)),
                 }
             )
-            print(f"  {label:28s} {cam:24s} {rows[-1]['ratio']:7.2f}x  dec {rows[-1]['decode_fps_cpu']:7.0f} f/s"
+            print(f"  {label:30s} {cam:24s} {rows[-1]['ratio']:7.2f}x  dec {rows[-1]['decode_fps_cpu']:7.0f} f/s"
                   f"  {rows[-1]['psnr_db']:6.2f} dB", file=sys.stderr)  # fmt: skip
     return rows
 
@@ -293,6 +301,17 @@ def machine() -> dict[str, Any]:
         "ffmpeg_libraries": {k: ".".join(map(str, v)) for k, v in av.library_versions.items()},
         "threads_per_codec": 1,
     }
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no infinity: lossless PSNR (inf) is written as null."""
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -387,9 +406,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             ])  # fmt: skip
         print(f"\nCamera codecs alone ({len(sub)} episodes; frames/s per core)")
         print(_table(crow))
+    result["machine"]["load_average_end"] = os.getloadavg()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump(result, f, indent=1, default=float)
+        json.dump(_finite(result), f, indent=1, default=float)
     print(f"\nwrote {args.out}", file=sys.stderr)
     return 0
 

@@ -17,7 +17,7 @@ FAST = Preset(
 
 @pytest.fixture
 def dataset(tmp_path, episode_factory):
-    path = tmp_path / "ds"
+    path = tmp_path / "ds.knk"  # dataset directories may be named like episode files
     with DatasetWriter(path, preset=FAST) as w:
         for seed in range(2):
             w.add_episode(episode_factory(length=5, size=16, seed=seed))
@@ -56,6 +56,9 @@ def test_usage_errors(tmp_path, capsys):
     assert main(["verify", str(tmp_path)]) == 2
     assert "no manifest.json" in capsys.readouterr().err
     assert main(["info", str(tmp_path / "missing")]) == 2
+    (tmp_path / "empty.knk").mkdir()
+    assert main(["verify", str(tmp_path / "empty.knk")]) == 2
+    assert main(["info", str(tmp_path / "empty.knk")]) == 2
     with pytest.raises(SystemExit) as exc:
         main(["verify"])
     assert exc.value.code == 2

@@ -8,10 +8,18 @@ from dataclasses import dataclass
 from typing import Any
 
 from knonik_torchrl.errors import KnonikError
-from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
-from knonik_torchrl.format.io import get_filesystem
+from knonik_torchrl.format.dataset import MANIFEST, Dataset, verify_episode_bytes
+from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 
 __all__ = ["dataset_info", "format_info", "verify_path", "VerifyReport"]
+
+
+def _is_episode_file(fs: FileSystem, path: str) -> bool:
+    """A lone ``.knk`` file (a dataset directory may also be named ``*.knk``)."""
+    local = fs.local_path(path)
+    if local is not None:
+        return os.path.isfile(local)
+    return path.endswith(".knk") and not fs.exists(join(path, MANIFEST))
 
 
 def _ratio(raw: int, disk: int) -> float:
@@ -33,7 +41,7 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         (1, 8, {'bytes+zstd': 1})
     """
     fs, p = get_filesystem(path)
-    if p.endswith(".knk") and not fs.exists(os.path.join(p, "manifest.json")):
+    if _is_episode_file(fs, p):
         data = fs.read_bytes(p)
         header = verify_episode_bytes(p, data)
         keys = {
@@ -158,7 +166,7 @@ def verify_path(path: str | os.PathLike[str], *, deep: bool = False) -> VerifyRe
         EpisodeNotFoundError: ``path`` is neither a dataset nor an episode file.
     """
     fs, p = get_filesystem(path)
-    if p.endswith(".knk") and fs.exists(p) and not fs.exists(os.path.join(p, "manifest.json")):
+    if _is_episode_file(fs, p):
         try:
             verify_episode_bytes(p, fs.read_bytes(p), deep=deep)
         except KnonikError as exc:

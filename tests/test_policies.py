@@ -20,6 +20,15 @@ from knonik_torchrl.policies import (
 )
 from knonik_torchrl.policies.transformer import temporal_mask
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: one torch thread is faster, and much faster on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 TINY = get_policy_config("cpu-small").replace(
     image_size=16, resnet_widths=(8, 16), embed_size=16, language_dim=8, language_hidden=8,
     transformer_layers=1, transformer_heads=2, transformer_head_size=8, transformer_mlp=16,

@@ -52,7 +52,7 @@ def synthetic_batches(n: int = 3, b: int = 4, t: int = 5, size: int = 16) -> lis
 
 def config(tmp_path, **kw) -> TrainConfig:
     base = {"out": str(tmp_path / "run"), "policy_overrides": TINY, "batch_size": 4,
-            "seq_len": 5, "epochs": 2, "progress": False, "lr": 1e-3}
+            "seq_len": 5, "epochs": 2, "progress": False, "lr": 1e-3, "num_threads": 1}
     base.update(kw)
     return TrainConfig(**base)
 
@@ -81,7 +81,7 @@ def test_two_epochs_write_every_metric(tmp_path):
 
 def test_loss_falls(tmp_path):
     batches = synthetic_batches(n=1)
-    metrics = train(config(tmp_path, epochs=5, steps_per_epoch=6, lr=3e-3),
+    metrics = train(config(tmp_path, epochs=4, steps_per_epoch=5, lr=3e-3),
                     data=TrainData(loader=batches))
     losses = [p["loss"] for p in metrics["loss_curve"]]
     assert losses[-1] < losses[0] - 0.3

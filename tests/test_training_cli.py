@@ -30,6 +30,7 @@ def test_train_command_writes_metrics(tmp_path, episode_factory, capsys):
     code = main([
         "train", "--data", str(data), "--task", "0", "--epochs", "1", "--steps-per-epoch", "1",
         "--batch-size", "2", "--seq-len", "4", "--out", str(out), "--no-progress",
+        "--threads", "1",
     ])
     assert code == 0
     printed = capsys.readouterr().out

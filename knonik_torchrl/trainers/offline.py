@@ -62,7 +62,8 @@ class TrainConfig:
             ``eval_max_steps`` steps each.
         max_train_time_s: stop after the epoch during which this much training time passed.
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``...
-        num_threads: torch intra-op threads (``None``: torch's default).
+        num_threads: torch intra-op threads during the run (``None``: torch's default).
+            On a shared, oversubscribed CPU, 1 thread can be several times faster.
         hourly_rate: price of the machine per hour, for the cost estimate.
         resume: checkpoint to continue from (``latest.pt`` of an earlier run).
         progress: progress bars.
@@ -187,13 +188,23 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     Returns:
         The metrics dict written to ``metrics.json``.
     """
-    from tqdm.auto import tqdm
-
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     device = _device(config.device)
+    threads_before = torch.get_num_threads()
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
+    try:
+        return _train(config, data, out, device)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(
+    config: TrainConfig, data: TrainData | None, out: Path, device: torch.device
+) -> dict[str, Any]:
+    from tqdm.auto import tqdm
+
     _seed_all(config.seed)
 
     resume_ckpt = load_checkpoint(config.resume) if config.resume else None

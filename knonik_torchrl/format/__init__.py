@@ -24,7 +24,13 @@ from knonik_torchrl.format.codecs import (
     register_codec,
     registered_codecs,
 )
-from knonik_torchrl.format.dataset import MANIFEST, Dataset, DatasetWriter, EpisodeInfo
+from knonik_torchrl.format.dataset import (
+    MANIFEST,
+    Dataset,
+    DatasetWriter,
+    EpisodeInfo,
+    read_episode_file,
+)
 from knonik_torchrl.format.encode import encode_episode
 from knonik_torchrl.format.episode import (
     FORMAT_VERSION,
@@ -45,6 +51,7 @@ __all__ = [
     "Dataset",
     "DatasetWriter",
     "EpisodeInfo",
+    "read_episode_file",
     "EncodedEpisode",
     "EncodedArray",
     "EpisodeHeader",

@@ -121,6 +121,12 @@ class EpisodeCache:
     def get_many(self, episodes: Iterable[int]) -> dict[int, dict[str, np.ndarray]]:
         """Decoded arrays of several episodes, decoding the missing ones in parallel."""
         episodes = list(dict.fromkeys(int(e) for e in episodes))
+        if self.capacity is not None:
+            with self._lock:  # make room for the decodes this batch waits on
+                missing = [e for e in episodes if e not in self._entries and e not in self._pending]
+                keep = set(episodes) | set(self._wanted)
+                for _ in missing:
+                    self._make_room(keep)
         self.prefetch(episodes, _force=True)
         return {e: self.get(e) for e in episodes}
 

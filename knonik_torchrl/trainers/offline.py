@@ -361,6 +361,11 @@ def _train(
                     best_success = ev["success_rate"]
                     save("best.pt", epoch)
             history.append(rec)
+            msg = (f"epoch {epoch + 1}/{config.epochs}: loss {rec['loss']:.4f}, "
+                   f"{epoch_time:.0f} s, training {train_time / 60:.1f} min")
+            if "success_rate" in rec:
+                msg += f", success {100 * rec['success_rate']:.0f}%"
+            tqdm.write(msg)
             hist_fh.write(json.dumps(rec) + "\n")
             hist_fh.flush()
             save("latest.pt", epoch)

@@ -308,7 +308,7 @@ def convert(
                 report.episodes += 1
                 report.raw_bytes += int(encoded.raw_nbytes)
                 bar.update(1)
-                bar.set_postfix(MBps=f"{report.raw_bytes / 1e6 / (time.perf_counter() - t0):.0f}")
+                bar.set_postfix(MBps=f"{report.raw_bytes / 1e6 / (time.perf_counter() - t0):.2f}")
         if pool is not None:
             pool.close()
             pool.join()

@@ -234,6 +234,8 @@ class PickPlacePolicy:
     retreat_steps: int = 10
     tol: float = 0.012
     stall_steps: int = 8
+    max_depth: float = 0.035
+    release_push: float = 0.0
 
     def __post_init__(self) -> None:
         self.phase = APPROACH
@@ -255,7 +257,7 @@ class PickPlacePolicy:
         target, basket, others = self._boxes()
         phase = self.phase
         if phase == APPROACH:
-            grasp = grasp_point(target, others)
+            grasp = grasp_point(target, others, max_depth=self.max_depth)
             self._grasp = grasp
             if self._sub == 0:  # above the grasp, clear of every object
                 tallest = max(o.top for o in [target, *others])
@@ -299,7 +301,8 @@ class PickPlacePolicy:
             self._count += 1
             if self._count >= self.open_steps:
                 self.phase, self._count = RETREAT, 0
-            return delta_action(ee, ee, -1.0), RELEASE
+            push = np.array([0.0, 0.0, -self.release_push])
+            return delta_action(ee, ee + push, -1.0), RELEASE
         # RETREAT
         self._count += 1
         if self._count >= self.retreat_steps:

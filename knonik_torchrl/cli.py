@@ -268,7 +268,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--loader", default="knonik", choices=list(LOADER_KINDS),
                    help="data path; all three yield identical batches with the same sampler")
     p.add_argument("--num-workers", type=int, default=None,
-                   help="loader workers (robomimic-hdf5: DataLoader processes, default 2; knonik: decode threads)")
+                   help="loader workers (robomimic-hdf5: DataLoader processes, default 2; "
+                   "knonik: decode threads)")
     p.add_argument("--cache", default=None, choices=["ram", "mmap"],
                    help="Knonik decoded-episode cache (loader default when omitted)")
     p.add_argument("--max-active-episodes", type=int, default=None,
@@ -283,7 +284,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
                    help="evaluate every N epochs and keep the best checkpoint (0: never)")
     p.add_argument("--eval-rollouts", type=int, default=20, help="rollouts per online evaluation")
     p.add_argument("--eval-workers", type=int, default=1, help="simulator processes for evaluation")
-    p.add_argument("--max-steps", type=int, default=280, help="steps per rollout (LIBERO-Object: 280)")
+    p.add_argument("--max-steps", type=int, default=280,
+                   help="steps per rollout (LIBERO-Object: 280)")
     p.add_argument("--suite", default="libero_object", help="LIBERO suite of the task")
     p.add_argument("--max-train-minutes", type=float, default=None,
                    help="stop after the epoch in which this much training time has passed")
@@ -328,7 +330,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--demos", type=int, default=3, help="scripted demos per task (default 3)")
     p.add_argument("--epochs", type=int, default=2, help="training epochs per loader (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=12, help="batches per epoch (default 12)")
-    p.add_argument("--rollouts", type=int, default=2, help="evaluation rollouts per run (default 2)")
+    p.add_argument("--rollouts", type=int, default=2,
+                   help="evaluation rollouts per run (default 2)")
     p.add_argument("--max-steps", type=int, default=150,
                    help="steps per evaluation rollout (default 150; LIBERO's protocol is 280)")
     p.add_argument("--workers", type=int, default=2, help="collector / evaluation processes")

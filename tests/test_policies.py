@@ -20,6 +20,7 @@ from knonik_torchrl.policies import (
 )
 from knonik_torchrl.policies.transformer import temporal_mask
 
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Small tensors: one torch thread is faster, and much faster on a busy machine."""

@@ -155,9 +155,8 @@ class HardwareMonitor:
         power = [(r["t"], r["gpu_power_w"]) for r in s if r.get("gpu_power_w") is not None]
         energy = None
         if len(power) >= 2:
-            energy = sum(
-                (t1 - t0) * (p0 + p1) / 2 for (t0, p0), (t1, p1) in zip(power, power[1:], strict=False)
-            )
+            pairs = zip(power, power[1:], strict=False)
+            energy = sum((t1 - t0) * (p0 + p1) / 2 for (t0, p0), (t1, p1) in pairs)
         cpu = [r["cpu_pct"] for r in s]
         return {
             "samples": len(s),

@@ -398,9 +398,28 @@ def format_vs_loader_table(study: Study) -> Table:
                        f"{ka}/{na} [{c['a_wilson95'][0]:.2f}, {c['a_wilson95'][1]:.2f}]",
                        f"{kb}/{nb} [{c['b_wilson95'][0]:.2f}, {c['b_wilson95'][1]:.2f}]",
                        c["conclusion"]])
+    for q, a, b, varied, fixed in (
+            ("loader effect on in-training batch fetch", "hdf5", "hdf5-knonik", "loader",
+             "format"),
+            ("format effect on in-training batch fetch", "hdf5-knonik", "lossless", "format",
+             "loader"),
+            ("total effect on in-training batch fetch", "hdf5", "lossless",
+             "format and loader", "-")):
+        common = _common_cells(study, a, b, evaluated=False)
+        fa = [r.timings().get("fetch_s") for r in study.runs_of(a) if (r.task, r.seed) in common]
+        fb = [r.timings().get("fetch_s") for r in study.runs_of(b) if (r.task, r.seed) in common]
+        ta = np.concatenate([f for f in fa if f is not None]) if fa else np.zeros(0)
+        tb = np.concatenate([f for f in fb if f is not None]) if fb else np.zeros(0)
+        if ta.size < 2 or tb.size < 2:
+            continue
+        c = compare_samples(ta.tolist(), tb.tolist(), names=(a, b))
+        t.rows.append([q, a, b, varied, fixed, f"{c['a_mean'] * 1e3:.1f} ms ({ta.size} steps)",
+                       f"{c['b_mean'] * 1e3:.1f} ms ({tb.size} steps)", c["conclusion"]])
     tpairs = [("loader effect on training throughput", "hdf5", "hdf5-knonik", "loader", "format"),
               ("format effect on training throughput", "hdf5-knonik", "lossless", "format",
-               "loader")]
+               "loader"),
+              ("total effect on training throughput", "hdf5", "lossless", "format and loader",
+               "-")]
     for q, a, b, varied, fixed in tpairs:
         common = _common_cells(study, a, b, evaluated=False)
         xa = [float(x) for x in (r.metrics.get("throughput_samples_per_s")

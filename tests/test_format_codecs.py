@@ -265,3 +265,48 @@ def test_video_corrupt_blob():
         CodecError, match=re.escape("codec 'x264rgb': not a video blob (magic b'XX', version 1)")
     ):
         X264RGB().decode(b"XX" + data[2:], spec)
+
+
+# -- decode memory ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "codec",
+    [YCOCGX264(preset="ultrafast"), X264RGB(preset="ultrafast"), FFV1(), X264(preset="ultrafast")],
+    ids=str,
+)
+def test_video_decode_allocates_about_one_output(codec):
+    """Frames go straight into one preallocated output (odd sizes cropped on the way).
+
+    tracemalloc sees numpy's buffers, not FFmpeg's; the decoded frames are recycled by
+    the decoder's pool one at a time, which a real-episode RSS measurement confirms.
+    """
+    import tracemalloc
+
+    frames = _frames(120, 33, 35)
+    data = encode_chain((codec,), frames)
+    spec = ArraySpec.of(frames)
+    tracemalloc.start()
+    try:
+        back = decode_chain((codec,), data, spec)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert back.shape == frames.shape
+    assert peak <= 1.5 * frames.nbytes, f"decode peaked at {peak / frames.nbytes:.2f}x the output"
+
+
+def test_ycocg_r_inverse_into_output():
+    rgb = _frames(9, 5, 7)
+    planes = ycocg_r_forward(rgb)
+    kept = planes.copy()
+    out = np.zeros_like(rgb)
+    assert ycocg_r_inverse(planes, chunk=4, out=out) is out
+    assert np.array_equal(out, rgb) and np.array_equal(planes, kept)
+
+
+def test_decode_chain_leaves_a_writable_input_alone():
+    x = np.cumsum(np.arange(12, dtype=np.int64)).reshape(6, 2)
+    chain = (Delta(), Bytes())
+    data = bytearray(encode_chain(chain, x))
+    kept = bytes(data)
+    back = decode_chain(chain, data, ArraySpec.of(x))
+    assert np.array_equal(back, x) and bytes(data) == kept

@@ -95,9 +95,16 @@ class Shuffle(Codec):
     def decode(self, data: bytes, spec: ArraySpec) -> np.ndarray:
         _check_size(data, spec, self.name)
         size = spec.np_dtype.itemsize
-        planes = np.frombuffer(data, dtype=np.uint8).reshape(size, -1)
-        flat = np.ascontiguousarray(planes.T).view(spec.np_dtype.newbyteorder("<")).reshape(-1)
-        return _from_columns(flat, spec, self.order).astype(spec.np_dtype, copy=False)
+        planes = np.frombuffer(data, dtype=np.uint8).reshape(size, -1)  # a view, no copy
+        out = np.empty(spec.shape, dtype=spec.np_dtype.newbyteorder("<"))
+        if self.order == "F" and len(spec.shape) > 1:
+            # planes[b, f * T + t] is byte b of element (t, f): one pass into C order
+            t = spec.shape[0]
+            dst = out.reshape(t, -1).view(np.uint8).reshape(t, -1, size)
+            dst[...] = planes.reshape(size, -1, t).transpose(2, 1, 0)
+        else:
+            out.reshape(-1).view(np.uint8).reshape(-1, size)[...] = planes.T
+        return out.astype(spec.np_dtype, copy=False)
 
 
 _UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
@@ -137,12 +144,17 @@ class Delta(Codec):
         return out.view(data.dtype)
 
     def decode(self, data: np.ndarray, spec: ArraySpec) -> np.ndarray:
-        bits = np.ascontiguousarray(data).view(_UINT[data.dtype.itemsize])
+        return self.decode_in_place(np.array(data, order="C"), spec)
+
+    def decode_in_place(self, data: np.ndarray, spec: ArraySpec) -> np.ndarray:
+        if not (data.flags.c_contiguous and data.flags.writeable):
+            data = np.array(data, order="C")
+        bits = data.view(_UINT[data.dtype.itemsize])
         if self.op == "sub":
-            out = np.cumsum(bits, axis=0, dtype=bits.dtype)
+            np.cumsum(bits, axis=0, dtype=bits.dtype, out=bits)
         else:
-            out = np.bitwise_xor.accumulate(bits, axis=0)
-        return out.view(spec.np_dtype)
+            np.bitwise_xor.accumulate(bits, axis=0, out=bits)
+        return bits.view(spec.np_dtype)
 
 
 @register_codec
@@ -168,6 +180,9 @@ class Zstd(Codec):
         return zstandard.ZstdCompressor(level=self.level).compress(data)
 
     def decode(self, data: bytes, spec: ArraySpec) -> bytes:
+        # One-shot decompression writes straight into a bytes object of the frame's
+        # recorded content size: no second buffer (a streaming reader would add zstd's
+        # window buffer on top of the output).
         try:
             return zstandard.ZstdDecompressor().decompress(data)
         except zstandard.ZstdError as exc:

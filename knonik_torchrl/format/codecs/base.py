@@ -56,6 +56,14 @@ class Codec:
     def decode(self, data: Any, spec: ArraySpec) -> Any:
         raise NotImplementedError
 
+    def decode_in_place(self, data: Any, spec: ArraySpec) -> Any:
+        """Like :meth:`decode`, but may overwrite ``data``, which the caller gives up.
+
+        :func:`decode_chain` calls it on intermediates it owns, so that array->array
+        codecs (e.g. delta) need no second full-size buffer. Defaults to :meth:`decode`.
+        """
+        return self.decode(data, spec)
+
     def to_json(self) -> dict[str, Any]:
         config = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
         return {"name": self.name, "configuration": config}
@@ -164,8 +172,15 @@ def decode_chain(chain: Sequence[Codec], data: bytes, spec: ArraySpec) -> np.nda
     for codec in reversed(post):
         out = codec.decode(out, spec)
     array = a2b.decode(out, spec)
+    del out  # drop the decompressed bytes before the array->array stages run
+    # ``array`` is ours to overwrite unless it is a view of the caller's ``data``
+    owned = not np.may_share_memory(array, np.frombuffer(data, dtype=np.uint8))
     for codec in reversed(pre):
-        array = codec.decode(array, spec)
+        if owned:
+            array = codec.decode_in_place(array, spec)
+        else:
+            previous, array = array, codec.decode(array, spec)
+            owned = not np.may_share_memory(array, previous)
     if array.shape != spec.shape or array.dtype != spec.np_dtype:
         raise CodecError(
             f"codec chain {[str(c) for c in chain]} decoded shape {array.shape} dtype "

@@ -3,8 +3,11 @@
 Encoded with PyAV codec contexts directly, without a container: the blob is a small
 header (frame count, coded size, decoder extradata) followed by the raw packets and
 their sizes. Frames with odd sizes are padded to even by repeating the last row/column
-and cropped on decode. Encoders and decoders run with one thread per stream, so
-throughput scales with processes, and PyAV releases the GIL while coding.
+and cropped on decode. Decoding writes each frame into one preallocated ``(T, H, W, C)``
+output as the decoder produces it (colour transforms through small reused scratch
+buffers), so a decode holds about one output plus a few frames. Encoders and decoders
+run with one thread per stream, so throughput scales with processes, and PyAV releases
+the GIL while coding.
 
 Lossless codecs: :class:`YCOCGX264` (reversible YCoCg-R colour transform into 10-bit
 4:4:4 planes + x264 qp 0), :class:`X264RGB` (x264 qp 0 on G,B,R planes) and
@@ -61,26 +64,52 @@ def ycocg_r_forward(rgb: np.ndarray) -> np.ndarray:
     return np.stack([y, co + 256, cg + 256]).astype(np.uint16)
 
 
-def ycocg_r_inverse(planes: np.ndarray, *, chunk: int = 4) -> np.ndarray:
+def ycocg_r_inverse(
+    planes: np.ndarray, *, chunk: int = 4, out: np.ndarray | None = None
+) -> np.ndarray:
     """Inverse of :func:`ycocg_r_forward`: ``(3, ...)`` planes -> ``(..., 3)`` uint8.
 
-    Works in place on int16 views, ``chunk`` frames at a time so the temporaries stay
-    in cache (about 25 us per 128x128 frame on one core).
+    Works ``chunk`` frames at a time on int16 scratch buffers that stay in cache (about
+    25 us per 128x128 frame on one core), writing into ``out`` (``(..., 3)`` uint8,
+    allocated if ``None``). ``planes`` is left unchanged.
     """
-    planes = np.ascontiguousarray(planes, dtype=np.uint16)
+    planes = np.asarray(planes)
     lead = planes.shape[1:]
-    flat = planes.reshape(3, lead[0] if len(lead) > 1 else 1, -1).view(np.int16)
-    out = np.empty((flat.shape[1], flat.shape[2], 3), dtype=np.uint8)
+    flat = planes.reshape(3, lead[0] if len(lead) > 1 else 1, -1)
+    if out is None:
+        out = np.empty((*lead, 3), dtype=np.uint8)
+    dst = out.reshape(flat.shape[1], flat.shape[2], 3)
+    scratch = _InverseScratch(chunk, flat.shape[2])
     for s in range(0, flat.shape[1], chunk):
-        block = flat[:, s : s + chunk]
-        y, co, cg = block[0], block[1] - 256, block[2] - 256
-        t = y - (cg >> 1)
+        scratch.apply(flat[:, s : s + chunk], dst[s : s + chunk])
+    return out
+
+
+class _InverseScratch:
+    """Reusable int16 buffers for the inverse YCoCg-R of up to ``frames`` frames."""
+
+    def __init__(self, frames: int, pixels: int) -> None:
+        self.planes = np.empty((3, frames, pixels), dtype=np.int16)
+        self.tmp = np.empty((frames, pixels), dtype=np.int16)
+
+    def apply(self, block: np.ndarray, dst: np.ndarray) -> None:
+        """``block``: ``(3, k, pixels)`` Y, Co+256, Cg+256 planes; ``dst``: ``(k, pixels, 3)``."""
+        np.copyto(self.planes[:, : block.shape[1]], block, casting="unsafe")  # fits int16
+        self.run(block.shape[1], dst)
+
+    def run(self, k: int, dst: np.ndarray) -> None:
+        """Inverse transform of the first ``k`` frames of :attr:`planes` into ``dst``."""
+        planes, t = self.planes[:, :k], self.tmp[:k]
+        y, co, cg = planes
+        co -= 256
+        cg -= 256
+        np.right_shift(cg, 1, out=t)
+        np.subtract(y, t, out=t)  # t = y - (cg >> 1)
         cg += t  # g
-        t -= co >> 1  # b
+        np.right_shift(co, 1, out=y)
+        t -= y  # b
         co += t  # r
-        o = out[s : s + chunk]
-        o[..., 0], o[..., 1], o[..., 2] = co, cg, t
-    return out.reshape(*lead, 3)
+        dst[..., 0], dst[..., 1], dst[..., 2] = co, cg, t
 
 
 def _av() -> Any:
@@ -148,9 +177,12 @@ class _Video(Codec):
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
         raise NotImplementedError
 
-    def from_frames(
-        self, frames: list[Any], spec: ArraySpec, height: int, width: int
-    ) -> np.ndarray:
+    def frame_writer(self, out: np.ndarray, height: int, width: int) -> _FrameWriter:
+        """An object whose ``write(t, frame)`` stores decoded frame ``t`` into ``out``.
+
+        ``out`` has the shape of the original stream; ``height``/``width`` are the coded
+        (even) sizes, so writers crop as they copy.
+        """
         raise NotImplementedError
 
     def color_range(self) -> int | None:
@@ -209,6 +241,13 @@ class _Video(Codec):
             raise CodecError(
                 f"codec {self.name!r}: packet table does not match blob size {len(data)}"
             )
+        if frames != spec.shape[0]:
+            raise CodecError(
+                f"codec {self.name!r}: blob holds {frames} frames, expected {spec.shape[0]}"
+            )
+        out = np.empty(spec.shape, dtype=spec.np_dtype)
+        writer = self.frame_writer(out, height, width)
+        count = 0
         try:
             dc = av.CodecContext.create(self.decoder, "r")
             dc.thread_count = 1
@@ -216,21 +255,121 @@ class _Video(Codec):
                 dc.width, dc.height = width, height
             if extradata:
                 dc.extradata = extradata
-            decoded: list[Any] = []
-            for size in sizes:
-                decoded.extend(dc.decode(av.Packet(bytes(view[pos : pos + int(size)]))))
-                pos += int(size)
-            decoded.extend(dc.decode(None))
+            # Each frame goes straight into ``out`` and is dropped, so the decoder's
+            # buffer pool recycles it: peak memory is the output plus a few frames.
+            for size in [*sizes, None]:
+                if size is None:
+                    decoded = dc.decode(None)
+                else:
+                    decoded = dc.decode(av.Packet(bytes(view[pos : pos + int(size)])))
+                    pos += int(size)
+                for frame in decoded:
+                    if count < frames:
+                        writer.write(count, frame)
+                    count += 1
+                del decoded
+            writer.flush()
         except (av.FFmpegError, ValueError) as exc:
             raise CodecError(
                 f"codec {self.name!r} ({self.decoder}): cannot decode: {exc}"
             ) from None
-        if len(decoded) != frames:
-            raise CodecError(
-                f"codec {self.name!r}: decoded {len(decoded)} frames, expected {frames}"
-            )
-        out = self.from_frames(decoded, spec, height, width)
-        return np.ascontiguousarray(out[:, : spec.shape[1], : spec.shape[2]]).reshape(spec.shape)
+        if count != frames:
+            raise CodecError(f"codec {self.name!r}: decoded {count} frames, expected {frames}")
+        return out
+
+
+class _FrameWriter:
+    """Copies decoded frames into a preallocated output, cropping odd sizes."""
+
+    def __init__(self, out: np.ndarray, height: int, width: int) -> None:
+        self.out = out
+        self.height, self.width = height, width  # coded (even) size
+        self.h, self.w = out.shape[1], out.shape[2]  # output size
+
+    def write(self, t: int, frame: Any) -> None:
+        raise NotImplementedError
+
+    def flush(self) -> None:
+        """Called once after the last frame."""
+
+
+class _YCoCgWriter(_FrameWriter):
+    """10-bit Y, Co, Cg planes -> RGB, inverse YCoCg-R every ``chunk`` frames."""
+
+    chunk = 4
+
+    def __init__(self, out: np.ndarray, height: int, width: int) -> None:
+        super().__init__(out, height, width)
+        self.scratch = _InverseScratch(self.chunk, self.h * self.w)
+        self.start, self.pending = 0, 0
+
+    def write(self, t: int, frame: Any) -> None:
+        if self.pending == self.chunk:
+            self.flush()
+        if self.pending == 0:
+            self.start = t
+        planes = self.scratch.planes[:, self.pending].reshape(3, self.h, self.w)
+        for c in range(3):
+            plane = _plane(frame, c, np.uint16, self.height, self.width)
+            np.copyto(planes[c], plane[: self.h, : self.w], casting="unsafe")  # <= 1023
+        self.pending += 1
+
+    def flush(self) -> None:
+        if self.pending:
+            k, s = self.pending, self.start
+            self.scratch.run(k, self.out[s : s + k].reshape(k, self.h * self.w, 3))
+            self.pending = 0
+
+
+class _GBRPWriter(_FrameWriter):
+    """x264rgb: G, B, R planes (or anything swscale turns into rgb24)."""
+
+    def write(self, t: int, frame: Any) -> None:
+        dst = self.out[t]
+        if frame.format.name != "gbrp":
+            dst[...] = frame.to_ndarray(format="rgb24")[: self.h, : self.w]
+            return
+        for c, rgb in ((0, 1), (1, 2), (2, 0)):  # planes are G, B, R
+            dst[:, :, rgb] = _plane(frame, c, np.uint8, self.height, self.width)[: self.h, : self.w]
+
+
+class _BGR0Writer(_FrameWriter):
+    def write(self, t: int, frame: Any) -> None:
+        bgr0 = _plane(frame, 0, np.uint8, self.height, self.width, channels=4)
+        self.out[t] = bgr0[: self.h, : self.w, 2::-1]
+
+
+class _GrayWriter(_FrameWriter):
+    """One gray8 / gray16le plane per frame into ``(T, H, W)``."""
+
+    def write(self, t: int, frame: Any) -> None:
+        plane = _plane(frame, 0, self.out.dtype.type, self.height, self.width)
+        self.out[t] = plane[: self.h, : self.w]
+
+
+class _RGBWriter(_FrameWriter):
+    """YUV -> rgb24 through swscale (one thread, BT.601), then into ``out``."""
+
+    def __init__(self, out: np.ndarray, height: int, width: int, color_range: int | None) -> None:
+        from av.video.reformatter import VideoReformatter
+
+        super().__init__(out, height, width)
+        self.reformatter = VideoReformatter()
+        self.color_range = color_range
+
+    def write(self, t: int, frame: Any) -> None:
+        rgb = self.reformatter.reformat(
+            frame,
+            format="rgb24",
+            src_colorspace=_BT601,
+            dst_colorspace=_BT601,
+            src_color_range=self.color_range,
+            dst_color_range=2,
+            threads=1,
+        )
+        self.out[t] = _plane(rgb, 0, np.uint8, self.height, self.width, channels=3)[
+            : self.h, : self.w
+        ]
 
 
 @register_codec
@@ -260,14 +399,8 @@ class YCOCGX264(_Video):
             frames.append(frame)
         return frames
 
-    def from_frames(
-        self, frames: list[Any], spec: ArraySpec, height: int, width: int
-    ) -> np.ndarray:
-        planes = np.empty((3, len(frames), height, width), dtype=np.uint16)
-        for t, frame in enumerate(frames):
-            for c in range(3):
-                planes[c, t] = _plane(frame, c, np.uint16, height, width)
-        return ycocg_r_inverse(planes)
+    def frame_writer(self, out: np.ndarray, height: int, width: int) -> _FrameWriter:
+        return _YCoCgWriter(out, height, width)
 
 
 @register_codec
@@ -295,17 +428,8 @@ class X264RGB(_Video):
         av = _av()
         return [av.VideoFrame.from_ndarray(np.ascontiguousarray(a), format="rgb24") for a in array]
 
-    def from_frames(
-        self, frames: list[Any], spec: ArraySpec, height: int, width: int
-    ) -> np.ndarray:
-        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
-        for t, frame in enumerate(frames):
-            if frame.format.name != "gbrp":
-                out[t] = frame.to_ndarray(format="rgb24")
-                continue
-            for c, rgb in ((0, 1), (1, 2), (2, 0)):  # planes are G, B, R
-                out[t, :, :, rgb] = _plane(frame, c, np.uint8, height, width)
-        return out
+    def frame_writer(self, out: np.ndarray, height: int, width: int) -> _FrameWriter:
+        return _GBRPWriter(out, height, width)
 
 
 @register_codec
@@ -357,20 +481,10 @@ class FFV1(_Video):
             frames.append(frame)
         return frames
 
-    def from_frames(
-        self, frames: list[Any], spec: ArraySpec, height: int, width: int
-    ) -> np.ndarray:
-        if len(spec.shape) == 4 and spec.shape[3] == 3:
-            out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
-            for t, frame in enumerate(frames):
-                bgr0 = _plane(frame, 0, np.uint8, height, width, channels=4)
-                out[t] = bgr0[..., 2::-1]
-            return out
-        dtype = np.uint8 if spec.dtype == "uint8" else np.uint16
-        out = np.empty((len(frames), height, width), dtype=dtype)
-        for t, frame in enumerate(frames):
-            out[t] = _plane(frame, 0, dtype, height, width)
-        return out
+    def frame_writer(self, out: np.ndarray, height: int, width: int) -> _FrameWriter:
+        if out.ndim == 4 and out.shape[3] == 3:
+            return _BGR0Writer(out, height, width)
+        return _GrayWriter(out.reshape(out.shape[:3]), height, width)
 
 
 class _LossyVideo(_Video):
@@ -418,25 +532,8 @@ class _LossyVideo(_Video):
             )
         return frames
 
-    def from_frames(
-        self, frames: list[Any], spec: ArraySpec, height: int, width: int
-    ) -> np.ndarray:
-        from av.video.reformatter import VideoReformatter
-
-        reformatter = VideoReformatter()
-        out = np.empty((len(frames), height, width, 3), dtype=np.uint8)
-        for i, frame in enumerate(frames):
-            rgb = reformatter.reformat(
-                frame,
-                format="rgb24",
-                src_colorspace=_BT601,
-                dst_colorspace=_BT601,
-                src_color_range=self.color_range(),
-                dst_color_range=2,
-                threads=1,
-            )
-            out[i] = rgb.to_ndarray()
-        return out
+    def frame_writer(self, out: np.ndarray, height: int, width: int) -> _FrameWriter:
+        return _RGBWriter(out, height, width, self.color_range())
 
 
 @register_codec

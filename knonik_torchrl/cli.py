@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from knonik_torchrl.errors import KnonikError
 
@@ -216,7 +217,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         suite=args.suite,
         camera_size=args.camera_size,
-        video_dir=args.video_dir,
+        video_dir=args.video_dir
+        if args.video_dir or not args.videos
+        else str(Path(args.checkpoint).parent / "videos"),
         videos=args.videos,
         out=args.out,
         progress=not args.no_progress,
@@ -313,7 +316,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--suite", default="libero_object", help="LIBERO suite")
     p.add_argument("--camera-size", type=int, default=128, help="camera side in pixels")
     p.add_argument("--videos", type=int, default=0, help="record the first N rollouts as mp4")
-    p.add_argument("--video-dir", default=None, help="folder for the mp4s (needed with --videos)")
+    p.add_argument("--video-dir", default=None,
+                   help="folder for the mp4s (default: videos/ next to the checkpoint)")
     p.add_argument("--out", default=None, help="write the result (per-rollout too) as JSON here")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_cmd_eval)

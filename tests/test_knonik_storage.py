@@ -109,6 +109,26 @@ def test_plain_replay_buffer_call_samples_windows(storage, decoded):  # noqa: F8
     assert len(rb) == len(storage)
 
 
+@pytest.mark.parametrize("cap", [None, 3], ids=["uncapped", "cap3"])
+@pytest.mark.parametrize("cache", CACHES, ids=CACHES)
+def test_first_batch_decodes_only_what_it_needs(dataset_path, tmp_path, cache, cap):  # noqa: F811
+    storage = KnonikStorage(dataset_path, cache=cache, cache_dir=tmp_path, max_active_episodes=cap)
+    rb = TensorDictReplayBuffer(
+        storage=storage, sampler=KnonikWindowSampler(4, seed=0), batch_size=8
+    )
+    batch = rb.sample()
+    touched = set(batch["episode"].flatten().tolist())
+    storage._cache.wait()
+    # the warm-up prefix (one episode, two when the first is shorter than a batch)
+    assert len(touched) <= storage._cache.decodes <= 2
+    assert touched <= set(storage._cache.resident())
+    for _ in range(6):
+        rb.sample()
+    storage._cache.wait()
+    assert storage._cache.decodes > len(touched)  # later batches decode ahead in the background
+    storage.close()
+
+
 @pytest.mark.parametrize("cache", CACHES, ids=CACHES)
 def test_max_active_episodes_caps_the_cache(dataset_path, tmp_path, cache):  # noqa: F811
     storage = KnonikStorage(dataset_path, cache=cache, cache_dir=tmp_path, max_active_episodes=2)

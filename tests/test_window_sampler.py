@@ -218,8 +218,141 @@ def test_pool_ramps_up_so_the_first_batch_needs_one_episode():
     storage = FakeStorage(LENGTHS)
     sampler = KnonikWindowSampler(4, seed=0, pool_size=4)
     first, _ = sampler.sample(storage, 8)
-    assert len({owner(s) for s in first[:, 0].tolist()}) <= 2  # one, or its successor
-    assert len(storage.prefetched[0]) == 4 + 2  # the whole pool is decoding meanwhile
+    touched = {owner(s) for s in first[:, 0].tolist()}
+    # the first pool entry (7 steps: it retires within the batch, so its successor too)
+    assert len(touched) == 2 and storage.prefetched[0][0] in touched
+    assert len(storage.prefetched[0]) == 1  # nothing else competes with its decode
+    sampler.sample(storage, 8)
+    assert len(storage.prefetched[-1]) == 4 + 2  # then the whole pool decodes ahead
+    big = FakeStorage(MANY)
+    sampler = KnonikWindowSampler(4, seed=0, pool_size=4)
+    first, _ = sampler.sample(big, 8)
+    assert {many_owner(s) for s in first[:, 0].tolist()} == set(big.prefetched[0])
+    assert len(big.prefetched[0]) == 1  # one episode: it keeps the largest first share
     for _ in range(6):
         batch, _ = sampler.sample(storage, 64)
     assert len({owner(s) for s in batch[:, 0].tolist()}) >= 3
+    assert not sampler._warming
+
+
+# ------------------------------------------------------------------ warm-up
+MANY = np.random.default_rng(0).integers(20, 40, 64).tolist()  # 64 episodes: 6 warm-up batches
+MANY_STARTS = np.concatenate([[0], np.cumsum(MANY)[:-1]])
+WARM_MODES = {
+    "uniform": {},
+    "epoch": {"without_replacement": True},
+    "pool": {"pool_size": 16},
+    "rank1of2": {"rank": 1, "world_size": 2},
+    "epoch-rank0of3": {"without_replacement": True, "rank": 0, "world_size": 3},
+}
+
+
+def many_owner(step):
+    return int(np.searchsorted(MANY_STARTS, step, side="right") - 1)
+
+
+def rank_permutation(sampler, lengths):
+    """The rank's episodes in the seeded order the warm-up grows along."""
+    order = np.random.default_rng([sampler.seed, 9]).permutation(len(lengths))
+    mine = np.sort(order[sampler.rank :: sampler.world_size])
+    return mine[np.random.default_rng([sampler.seed, 1, 0]).permutation(mine.size)].tolist()
+
+
+@pytest.mark.parametrize("mode", list(WARM_MODES), ids=list(WARM_MODES))
+def test_warmup_first_batches_touch_only_a_growing_prefix(mode):
+    storage = FakeStorage(MANY)
+    sampler = KnonikWindowSampler(10, seed=4, **WARM_MODES[mode])
+    perm = rank_permutation(sampler, MANY)
+    batches = [sampler.sample(storage, 8)[0] for _ in range(4)]
+    for b, batch in enumerate(batches):
+        touched = {many_owner(s) for s in batch[:, 0].tolist()}
+        assert touched <= set(perm[: 2**b]), b  # 1, 2, 4, 8 episodes
+    # the first hint is only the first batch's episode; then the permutation, in order
+    assert storage.prefetched[0] == perm[:1]
+    assert storage.prefetched[1][: len(perm[:2])] == perm[:2]
+    assert sampler._warming
+    for _ in range(3):
+        sampler.sample(storage, 8)
+    assert not sampler._warming  # 16, 32, then every episode: warm-up over
+
+
+def test_warmup_prefix_holds_at_least_a_batch():
+    storage = FakeStorage(LENGTHS)  # short episodes: one does not hold 30 windows
+    sampler = KnonikWindowSampler(10, seed=0)
+    perm = rank_permutation(sampler, LENGTHS)
+    index, _ = sampler.sample(storage, 30)
+    held = np.cumsum([LENGTHS[e] for e in perm])
+    size = int(np.searchsorted(held, 30)) + 1
+    assert {owner(s) for s in index[:, 0].tolist()} <= set(perm[:size])
+    assert size < len(LENGTHS) and sampler._warming
+
+
+@pytest.mark.parametrize("mode", list(WARM_MODES), ids=list(WARM_MODES))
+def test_warmup_is_deterministic_and_resumes_mid_warmup(mode):
+    storage = FakeStorage(MANY)
+    a = KnonikWindowSampler(10, seed=11, **WARM_MODES[mode])
+    b = KnonikWindowSampler(10, seed=11, **WARM_MODES[mode])
+    first = [a.sample(storage, 8)[0] for _ in range(2)]
+    assert all(torch.equal(x, b.sample(storage, 8)[0]) for x in first)
+    assert a._warming
+    state = a.state_dict()
+    expected = [a.sample(storage, 8)[0] for _ in range(30)]  # the rest of the warm-up + more
+    restored = KnonikWindowSampler(10, **WARM_MODES[mode])
+    restored.load_state_dict(state)
+    assert all(torch.equal(x, restored.sample(storage, 8)[0]) for x in expected)
+    with pytest.raises(
+        ValueError, match=re.escape("saved with warmup=True but this sampler has warmup=False")
+    ):
+        KnonikWindowSampler(10, warmup=False, **WARM_MODES[mode]).load_state_dict(state)
+
+
+def test_uniform_exactly_after_the_warmup():
+    storage = FakeStorage(MANY)
+    sampler = KnonikWindowSampler(10, seed=3)
+    while sampler._warming:
+        sampler.sample(storage, 32)
+    rng = np.random.Generator(np.random.PCG64())
+    rng.bit_generator.state = sampler._np_rng.bit_generator.state
+    for _ in range(3):  # the strict draw: uniform over every window start
+        expected = rng.integers(0, sum(MANY), 32)
+        assert np.array_equal(sampler.sample_windows(storage, 32), expected)
+    index, _ = sampler.sample(storage, 60_000)
+    assert len(set(index[:, 0].tolist())) == sum(MANY)  # every step starts some window
+    per_episode = np.bincount([many_owner(s) for s in index[:, 0].tolist()], minlength=64)
+    expected = 60_000 * np.asarray(MANY) / sum(MANY)  # ~940 each, sd ~30
+    assert np.all(np.abs(per_episode - expected) < 0.2 * expected)
+
+
+def test_warmup_keeps_each_window_once_per_epoch():
+    storage = FakeStorage(MANY)
+    sampler = KnonikWindowSampler(10, seed=2, without_replacement=True)
+    n = sum(MANY)
+    drawn: list[int] = []
+    while not sampler.ran_out:
+        drawn += sampler.sample_windows(storage, 8).tolist()
+    assert sorted(drawn[:n]) == list(range(n))
+    assert drawn[:8] != np.random.default_rng([2, 3, 0]).permutation(n)[:8].tolist()
+    assert not sampler._taken
+    while len(drawn) < 2 * n:  # the batch that ended epoch 0 began epoch 1
+        drawn += sampler.sample_windows(storage, 8).tolist()
+    perm = np.random.default_rng([2, 3, 1]).permutation(n)
+    assert drawn[n : 2 * n] == perm.tolist()  # epoch 1: the plain permutation
+
+
+@pytest.mark.parametrize("mode", ["uniform", "epoch", "pool"], ids=["uniform", "epoch", "pool"])
+def test_warmup_false_samples_strictly_from_batch_0(mode):
+    storage = FakeStorage(MANY)
+    options = {"uniform": {}, "epoch": {"without_replacement": True}, "pool": {"pool_size": 16}}
+    sampler = KnonikWindowSampler(10, seed=6, warmup=False, **options[mode])
+    ids = sampler.sample_windows(storage, 32)
+    n = sum(MANY)
+    if mode == "uniform":  # the same draws as before the warm-up existed
+        expected = np.random.Generator(np.random.PCG64([6, 0])).integers(0, n, 32)
+        assert np.array_equal(ids, expected)
+    elif mode == "epoch":
+        assert np.array_equal(ids, np.random.default_rng([6, 3, 0]).permutation(n)[:32])
+    else:  # the whole pool is live from the first batch, and decodes with the next ones
+        assert len(storage.prefetched[0]) == 16 + 2
+        episodes = {many_owner(s) for s in ids.tolist()}
+        assert len(episodes) > 8
+    assert not sampler._warming

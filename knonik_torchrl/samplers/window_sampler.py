@@ -46,9 +46,28 @@ class KnonikWindowSampler(Sampler):
       permutation, windows are drawn from the pool in proportion to episode length and
       without replacement inside an episode, an episode retires once it has yielded all
       its windows (the first pool is staggered so retirements are spread out), and the
-      next one, already decoded in the background, takes its place. The first batches
-      ramp up (batch ``i`` draws from the first ``i + 1`` pool episodes) so the first
-      batch waits for one decode, not a whole pool.
+      next one, already decoded in the background, takes its place.
+
+    Warm-up (``warmup=True``, the default): uniform sampling makes the very first batch
+    touch most episodes (32 windows over 50 episodes touch ~24), and a cold cache must
+    decode all of them before that batch exists. So the first batches of a fresh
+    sampler draw only from a growing prefix of the seeded episode permutation: batch
+    ``b`` draws from the first ``warmup_episodes * 2**b`` episodes (at least enough to
+    hold ``batch_size`` windows), uniformly over their windows, and the storage is asked
+    to ``prefetch`` the episodes in that same order, so the background decoders work
+    ahead of the prefix (the first batch asks only for its own episodes, so no other
+    decode competes with them). With an active pool the same schedule bounds how many
+    pool episodes are live. The warm-up ends at the first batch whose prefix would cover
+    every episode (the pool): about ``log2(episodes)`` batches. During it the batches
+    are **not** uniform: windows of early episodes of the permutation are
+    over-represented and batches are correlated; with ``without_replacement=True`` the
+    warm-up only reorders the first epoch (each window still comes exactly once).
+    Afterwards the order is exactly the strict one: uniform over every window start (or
+    the usual active pool). The schedule depends only on the batch index, the batch
+    size and the seed, never on timing or on what the cache holds (so a restarted run
+    with a warm cache repeats it); ``warmup=False`` samples strictly from batch 0.
+    ``shuffle=False`` without a pool needs no warm-up (windows come in episode order)
+    and has none.
 
     Args:
         seq_len: steps from the anchor on (robomimic's ``seq_length``).
@@ -63,6 +82,11 @@ class KnonikWindowSampler(Sampler):
         pool_size: active-pool size; ``None`` derives it from
             ``storage.max_active_episodes`` (no pool when that is ``None`` too).
         prefetch_depth: episodes decoded ahead of the pool; ``None`` picks 1 or 2.
+        warmup: draw the first batches from a growing prefix of the episode permutation
+            (see above); False samples strictly uniformly (or from the full pool) from the
+            first batch on.
+        warmup_episodes: episodes the first batch draws from (it doubles every batch);
+            pick how many episodes decode in about a second.
         rank, world_size: this process's share of the episodes (a seeded split, the same
             on every rank): ranks never see each other's episodes.
 
@@ -91,6 +115,8 @@ class KnonikWindowSampler(Sampler):
         prefetch_depth: int | None = None,
         rank: int = 0,
         world_size: int = 1,
+        warmup: bool = True,
+        warmup_episodes: int = 1,
     ) -> None:
         if seq_len < 1 or frame_stack < 1:
             raise ValueError(
@@ -104,6 +130,11 @@ class KnonikWindowSampler(Sampler):
             )
         if pool_size is not None and pool_size < 1:
             raise ValueError(f"KnonikWindowSampler: pool_size must be >= 1, got {pool_size}.")
+        if warmup_episodes < 1:
+            raise ValueError(
+                f"KnonikWindowSampler: warmup_episodes must be >= 1, got {warmup_episodes}; "
+                "pass warmup=False to sample without a warm-up."
+            )
         self.seq_len = int(seq_len)
         self.frame_stack = int(frame_stack)
         self.pad = bool(pad)
@@ -113,6 +144,8 @@ class KnonikWindowSampler(Sampler):
         self.prefetch_depth = prefetch_depth
         self.rank = int(rank)
         self.world_size = int(world_size)
+        self.warmup = bool(warmup)
+        self.warmup_episodes = int(warmup_episodes)
         self.seed = int(seed) if seed is not None else int(np.random.default_rng().integers(2**63))
         self._reset()
 
@@ -124,7 +157,9 @@ class KnonikWindowSampler(Sampler):
         self._pool: list[list[int]] = []  # [sub_episode, entry_epoch, share, position]
         self._queue_epoch = 0
         self._queue_pos = 0
-        self._pool_batches = 0
+        self._warming = self.warmup
+        self._batches = 0  # warm-up batches drawn
+        self._taken: set[int] = set()  # epoch positions drawn ahead of the cursor (warm-up)
         self._ran_out = False
         self._geometry_sig: tuple[int, int] | None = None
         self._index: WindowIndex | None = None
@@ -132,6 +167,7 @@ class KnonikWindowSampler(Sampler):
         self._episodes = np.zeros(0, dtype=np.int64)
         self._orders: dict[tuple[int, int], np.ndarray] = {}
         self._perm: tuple[int, np.ndarray] | None = None
+        self._warm_order: np.ndarray | None = None
 
     def _ensure_geometry(self, storage: Any) -> None:
         lengths = np.asarray(storage.episode_lengths, dtype=np.int64)
@@ -155,6 +191,7 @@ class KnonikWindowSampler(Sampler):
         )
         self._orders.clear()
         self._perm = None
+        self._warm_order = None
         if self._geometry_sig is not None:  # the storage grew: start the pool over
             self._pool = []
         self._geometry_sig = sig
@@ -187,17 +224,93 @@ class KnonikWindowSampler(Sampler):
         if pool is not None:
             return self._draw_pool(storage, batch_size, pool, depth)
         n = len(self._sub)
+        prefix = self._warmup_prefix(batch_size)
+        if prefix is not None:
+            self._hint(storage, prefix if self._batches == 0 else self._warmup_order())
+            self._batches += 1
         if self.without_replacement or not self.shuffle:
-            ids = np.empty(batch_size, dtype=np.int64)
-            self._ran_out = False
-            for i in range(batch_size):
-                ids[i] = self._epoch_perm(n)[self._cursor]
-                self._cursor += 1
-                if self._cursor == n:
-                    self._epoch, self._cursor, self._ran_out = self._epoch + 1, 0, True
-        else:
-            ids = self._np_rng.integers(0, n, batch_size)
-        return self._sub.locate(ids)
+            return self._sub.locate(self._draw_epoch(n, batch_size, prefix))
+        if prefix is not None:
+            return self._draw_prefix(prefix, batch_size)
+        return self._sub.locate(self._np_rng.integers(0, n, batch_size))
+
+    # ---------------------------------------------------------------- warm-up
+    def _warmup_order(self) -> np.ndarray:
+        """Sub-episodes with windows, in the seeded permutation the warm-up grows along."""
+        if self._warm_order is None:
+            assert self._sub is not None
+            queue = self._episode_queue(0)
+            self._warm_order = queue[self._sub.counts[queue] > 0]
+        return self._warm_order
+
+    def _warmup_prefix(self, batch_size: int) -> np.ndarray | None:
+        """Sub-episodes this (uncapped) batch may draw from; None once the warm-up is over."""
+        if not self._warming:
+            return None
+        if not self.shuffle:  # in order, windows already come one episode after another
+            self._warming = False
+            return None
+        assert self._sub is not None
+        order = self._warmup_order()
+        size = self.warmup_episodes << min(self._batches, 62)
+        if size < order.size:  # at least a batch of distinct windows
+            held = np.cumsum(self._sub.counts[order])
+            size = max(size, int(np.searchsorted(held, batch_size)) + 1)
+        if size >= order.size:
+            self._warming = False
+            return None
+        return order[:size]
+
+    def _draw_prefix(self, prefix: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Uniform over the windows of the ``prefix`` episodes (with replacement)."""
+        assert self._sub is not None
+        counts = self._sub.counts[prefix]
+        held = np.cumsum(counts)
+        flat = self._np_rng.integers(0, int(held[-1]), batch_size)
+        k = np.searchsorted(held, flat, side="right")
+        anchors = flat - (held[k] - counts[k]) + self._sub.anchor0
+        return prefix[k].astype(np.int64), anchors.astype(np.int64)
+
+    def _draw_epoch(self, n: int, batch_size: int, prefix: np.ndarray | None) -> np.ndarray:
+        """Next ``batch_size`` window ids of the epoch order (warm-up: prefix ones first)."""
+        assert self._sub is not None
+        ids = np.empty(batch_size, dtype=np.int64)
+        self._ran_out = False
+        perm = self._epoch_perm(n)
+        if prefix is not None and batch_size < n - self._cursor - len(self._taken):
+            # Take the batch from the rest of this epoch, prefix episodes first, and mark
+            # those positions so the cursor skips them later: each window still comes once.
+            positions = np.arange(self._cursor, n)
+            free = ~np.isin(positions, np.fromiter(self._taken, np.int64, len(self._taken)))
+            inside = np.isin(self._sub.locate(perm[positions])[0], prefix)
+            chosen = positions[free & inside][:batch_size]
+            if chosen.size < batch_size:
+                chosen = np.concatenate(
+                    [chosen, positions[free & ~inside][: batch_size - chosen.size]]
+                )
+            ids[:] = perm[chosen]
+            self._taken.update(int(p) for p in chosen)
+            self._skip_taken()
+            return ids
+        for i in range(batch_size):
+            perm = self._epoch_perm(n)
+            ids[i] = perm[self._cursor]
+            self._cursor += 1
+            self._skip_taken()
+            if self._cursor == n:
+                self._epoch, self._cursor, self._ran_out = self._epoch + 1, 0, True
+                self._taken.clear()
+        return ids
+
+    def _skip_taken(self) -> None:
+        while self._cursor in self._taken:
+            self._taken.discard(self._cursor)
+            self._cursor += 1
+
+    def _hint(self, storage: Any, sub_eps: Any) -> None:
+        prefetch = getattr(storage, "prefetch", None)
+        if prefetch is not None:
+            prefetch([int(e) for e in dict.fromkeys(int(x) for x in self._episodes[sub_eps])])
 
     def _epoch_perm(self, n: int) -> np.ndarray:
         if self._perm is None or self._perm[0] != self._epoch:
@@ -268,7 +381,9 @@ class KnonikWindowSampler(Sampler):
             count = int(self._sub.counts[sub_ep])
             share = count
             if first:  # stagger the first pool so episodes retire one at a time
-                share = max(1, math.ceil(count * (len(self._pool) + 1) / size))
+                # (with the warm-up, the first entries enter first, so they keep the most)
+                rank = size - len(self._pool) if self._warming else len(self._pool) + 1
+                share = max(1, math.ceil(count * rank / size))
             self._pool.append([sub_ep, epoch, share, 0])
 
     def _draw_pool(
@@ -276,13 +391,21 @@ class KnonikWindowSampler(Sampler):
     ) -> tuple[np.ndarray, np.ndarray]:
         assert self._sub is not None
         self._fill_pool(size)
-        self._prefetch(storage, depth)
+        active = len(self._pool)
+        if self._warming:  # batch b draws from the first warmup_episodes * 2**b entries
+            active = min(active, self.warmup_episodes << min(self._batches, 62))
+            self._warming = active < size
+        # The first batch asks only for the episodes it draws from, so that no other
+        # decode competes with theirs; later batches hint the pool and the next episodes.
+        first = self._warming and self._batches == 0
+        if first:
+            self._hint(storage, [entry[0] for entry in self._pool[:active]])
+        else:
+            self._prefetch(storage, depth)
+        if self._warming:
+            self._batches += 1
         sub_eps = np.empty(batch_size, dtype=np.int64)
         windows = np.empty(batch_size, dtype=np.int64)
-        # Ramp up: batch i draws from the first i + 1 pool episodes only, so the first batch
-        # waits for one decode while the rest of the pool decodes in the background.
-        active = min(len(self._pool), 1 + self._pool_batches)
-        self._pool_batches += 1
         for i in range(batch_size):
             live = min(active, len(self._pool))
             weights = self._sub.counts[[entry[0] for entry in self._pool[:live]]].astype(np.float64)
@@ -294,7 +417,10 @@ class KnonikWindowSampler(Sampler):
             if entry[3] >= entry[2]:
                 self._pool.pop(j)
                 self._fill_pool(size)
-                self._prefetch(storage, depth)
+                if not first:
+                    self._prefetch(storage, depth)
+                else:  # the first batch draws from its successor now
+                    self._hint(storage, [e[0] for e in self._pool[:active]])
         anchors = windows + self._sub.anchor0
         return sub_eps, anchors
 
@@ -348,7 +474,11 @@ class KnonikWindowSampler(Sampler):
             "pool": [list(map(int, entry)) for entry in self._pool],
             "queue_epoch": self._queue_epoch,
             "queue_pos": self._queue_pos,
-            "pool_batches": self._pool_batches,
+            "warmup": self.warmup,
+            "warmup_episodes": self.warmup_episodes,
+            "warming": self._warming,
+            "batches": self._batches,
+            "taken": sorted(self._taken),
             "ran_out": self._ran_out,
             "geometry": list(self._geometry_sig) if self._geometry_sig else None,
         }
@@ -362,8 +492,12 @@ class KnonikWindowSampler(Sampler):
             "without_replacement",
             "rank",
             "world_size",
+            "warmup",
+            "warmup_episodes",
         ):
-            if state_dict[name] != getattr(self, name):
+            if name.startswith("warmup") and not state_dict.get("warming"):
+                continue  # the warm-up is over (or never was): its options no longer matter
+            if name in state_dict and state_dict[name] != getattr(self, name):
                 raise ValueError(
                     f"KnonikWindowSampler.load_state_dict: the state was saved with "
                     f"{name}={state_dict[name]!r} but this sampler has "
@@ -378,7 +512,10 @@ class KnonikWindowSampler(Sampler):
         self._pool = [list(entry) for entry in state_dict["pool"]]
         self._queue_epoch = int(state_dict["queue_epoch"])
         self._queue_pos = int(state_dict["queue_pos"])
-        self._pool_batches = int(state_dict.get("pool_batches", 0))
+        # States saved before the warm-up existed resume without one.
+        self._warming = bool(state_dict.get("warming", False))
+        self._batches = int(state_dict.get("batches", 0))
+        self._taken = {int(p) for p in state_dict.get("taken", ())}
         self._ran_out = bool(state_dict["ran_out"])
         geometry = state_dict.get("geometry")
         # The geometry is rebuilt from the storage on the next sample, and checked.
@@ -402,5 +539,6 @@ class KnonikWindowSampler(Sampler):
         return (
             f"{type(self).__name__}(seq_len={self.seq_len}, seed={self.seed}, pad={self.pad}, "
             f"shuffle={self.shuffle}, without_replacement={self.without_replacement}{pool}, "
+            f"warmup={self.warmup}, "
             f"rank={self.rank}/{self.world_size})"
         )

@@ -173,6 +173,7 @@ def make_dataloader(
     num_batches: int | None = None,
     rank: int = 0,
     world_size: int = 1,
+    warmup: bool = True,
     pin_memory: bool = False,
     multiprocessing_context: str | None = None,
     **storage_kwargs: Any,
@@ -188,8 +189,9 @@ def make_dataloader(
         num_workers: DataLoader worker processes (0: load in this process; the storage's
             decode threads still run in the background). With ``cache="mmap"`` workers
             share decoded episodes through the page cache.
-        shuffle, seed, without_replacement, rank, world_size: the
-            :class:`KnonikWindowSampler` order (default: epoch-style shuffled passes).
+        shuffle, seed, without_replacement, rank, world_size, warmup: the
+            :class:`KnonikWindowSampler` order (default: epoch-style shuffled passes,
+            the first batches from a growing prefix of episodes while the cache warms).
         cache, max_active_episodes, cache_dir, keys, episodes, **storage_kwargs: the
             :class:`KnonikStorage` (with a cap, batches come from an active pool).
         num_batches: batches per pass (default: windows // batch_size).
@@ -220,6 +222,7 @@ def make_dataloader(
         without_replacement=without_replacement,
         rank=rank,
         world_size=world_size,
+        warmup=warmup,
     )
     batch_sampler = WindowBatchSampler(
         sampler,

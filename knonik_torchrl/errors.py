@@ -18,6 +18,8 @@ __all__ = [
     "CodecError",
     "ReadOnlyDatasetError",
     "SimulatorUnavailableError",
+    "DatasetExistsError",
+    "VisionLanguageUnavailableError",
 ]
 
 
@@ -62,3 +64,11 @@ class ReadOnlyDatasetError(KnonikError, PermissionError):
 
 class SimulatorUnavailableError(KnonikError, ImportError):
     """The LIBERO simulator or offscreen rendering is not available on this machine."""
+
+
+class DatasetExistsError(KnonikError, FileExistsError):
+    """A writer was asked to create a dataset where one already exists."""
+
+
+class VisionLanguageUnavailableError(KnonikError, ImportError):
+    """A vision-language backend was asked for but cannot be loaded here."""

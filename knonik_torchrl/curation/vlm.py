@@ -16,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from knonik_torchrl.errors import KnonikError
+from knonik_torchrl.errors import VisionLanguageUnavailableError
 
 __all__ = [
     "Describer",
@@ -26,10 +26,6 @@ __all__ = [
     "transformers_available",
     "load_describer",
 ]
-
-
-class VisionLanguageUnavailableError(KnonikError, ImportError):
-    """A vision-language backend was asked for but cannot be loaded here."""
 
 
 @runtime_checkable

@@ -23,6 +23,7 @@ import numpy as np
 
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
+    DatasetExistsError,
     EpisodeNotFoundError,
     SchemaMismatchError,
     UnsupportedFormatVersionError,
@@ -454,7 +455,7 @@ class DatasetWriter:
         append: open an existing dataset and add episodes after its last one.
 
     Raises:
-        FileExistsError: ``path`` already holds a dataset and ``append`` is false.
+        DatasetExistsError: ``path`` already holds a dataset and ``append`` is false.
 
     Examples:
         >>> import tempfile
@@ -480,7 +481,7 @@ class DatasetWriter:
         manifest_file = join(self.path, MANIFEST)
         if self._fs.exists(manifest_file):
             if not append:
-                raise FileExistsError(
+                raise DatasetExistsError(
                     f"{self.path}: already holds a Knonik dataset ({MANIFEST} exists); pass "
                     "append=True to add episodes, or choose a new directory"
                 )

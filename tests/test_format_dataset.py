@@ -17,6 +17,7 @@ from hypothesis.extra import numpy as hnp
 
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
+    DatasetExistsError,
     EpisodeNotFoundError,
     InvalidEpisodeError,
     SchemaMismatchError,
@@ -115,6 +116,21 @@ def test_append_metadata_quarantine(small_dataset, episode_factory):
     assert not [f for f in os.listdir(path) if f.endswith(".tmp")]
 
 
+def test_update_metadata_many_is_one_atomic_rewrite(tmp_path, episode_factory):
+    with DatasetWriter(tmp_path / "ds", preset=FAST) as w:
+        for seed in range(3):
+            w.add_episode(episode_factory(length=4, size=16, seed=seed), metadata={"demo_id": seed})
+    ds = Dataset(tmp_path / "ds")
+    ds.update_metadata_many({0: {"score": 1.0}, 2: {"score": 0.25}})
+    again = Dataset(tmp_path / "ds")
+    assert [again.episode(i).metadata.get("score") for i in range(3)] == [1.0, None, 0.25]
+    # a bad entry anywhere rejects the whole update and leaves the manifest as it was
+    before = (tmp_path / "ds" / "manifest.json").read_bytes()
+    with pytest.raises(InvalidEpisodeError, match=re.escape("metadata key 'obj'")):
+        ds.update_metadata_many({1: {"ok": 1}, 2: {"obj": object()}})
+    assert (tmp_path / "ds" / "manifest.json").read_bytes() == before
+
+
 def test_encode_episode_is_picklable(tmp_path, episode_factory):
     enc = encode_episode(episode_factory(length=5, size=16), preset=FAST, metadata={"a": 1})
     enc2 = pickle.loads(pickle.dumps(enc))
@@ -127,7 +143,8 @@ def test_encode_episode_is_picklable(tmp_path, episode_factory):
 
 def test_existing_dataset_needs_append(small_dataset):
     path, _ = small_dataset
-    with pytest.raises(FileExistsError, match=re.escape(f"{path}: already holds a Knonik dataset")):
+    message = f"{path}: already holds a Knonik dataset"
+    with pytest.raises(DatasetExistsError, match=re.escape(message)):
         DatasetWriter(path)
 
 

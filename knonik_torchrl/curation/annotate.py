@@ -135,13 +135,15 @@ def annotate_dataset(
         if text is not None and isinstance(meta.get("source_file"), str):
             by_source.setdefault(meta["source_file"], text)
     out = []
+    annotations: dict[int, dict[str, Any]] = {}
     for i in wrap(idx, len(idx)):
         meta = ds.episode(i).metadata
         text = None  # the episode's own metadata first, then its source file's, then ``bddl``
         if bddl_text_from_metadata(meta) is None:
             text = by_source.get(str(meta.get("source_file"))) or bddl
         ann = annotate_episode(ds.read_episode(i, keys), meta, describer=desc, bddl=text)
-        if write:
-            ds.update_metadata(i, {ANNOTATION_KEY: ann})
+        annotations[i] = ann
         out.append({"episode": i, **ann})
+    if write:  # one manifest rewrite for the whole run
+        ds.update_metadata_many({i: {ANNOTATION_KEY: a} for i, a in annotations.items()})
     return out

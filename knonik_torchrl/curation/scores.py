@@ -157,8 +157,7 @@ def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
 
     Episodes not in ``scores`` keep their metadata and quarantine state.
     """
-    for s in scores:
-        ds.update_metadata(s.episode, {METADATA_KEY: s.to_metadata()})
+    ds.update_metadata_many({s.episode: {METADATA_KEY: s.to_metadata()} for s in scores})
     scored = {s.episode for s in scores}
     keep = {i for i in ds.quarantined if i not in scored}
     ds.set_quarantine(sorted(keep | {s.episode for s in scores if s.quarantined}))

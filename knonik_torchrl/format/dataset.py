@@ -336,11 +336,22 @@ class Dataset:
 
     def update_metadata(self, i: int, metadata: Mapping[str, Any]) -> None:
         """Merge ``metadata`` into episode ``i``'s metadata (manifest rewritten atomically)."""
-        j = self._index(i)
-        meta = check_metadata(metadata)
+        self.update_metadata_many({i: metadata})
+
+    def update_metadata_many(self, updates: Mapping[int, Mapping[str, Any]]) -> None:
+        """Merge metadata into several episodes with one atomic manifest rewrite.
+
+        Args:
+            updates: ``{episode index: metadata to merge}``. Every entry is validated
+                before the manifest is touched, so a bad one changes nothing.
+        """
+        checked = {self._index(i): check_metadata(meta) for i, meta in updates.items()}
+        if not checked:
+            return
         with _manifest_lock(self._fs, self.path):
             manifest = _read_manifest(self._fs, self.path)
-            manifest["episodes"][j]["metadata"].update(meta)
+            for j, meta in checked.items():
+                manifest["episodes"][j]["metadata"].update(meta)
             _write_manifest(self._fs, self.path, manifest)
         self._set_manifest(manifest)
 

@@ -221,6 +221,11 @@ class PickPlacePolicy:
         target: root body name of the object to pick.
         basket: root body name of the basket.
         others: root body names of the other movable objects.
+        max_depth: deepest grasp below the object's top (metres).
+        release_push: downward end-effector motion per release step (metres).
+        release_depth: how far below "object bottom 1 cm above the rim" the object is
+            lowered before the gripper opens, the fingertips staying 2 cm above the
+            rim. Tall gable-top cartons otherwise stay hooked on a fingertip.
     """
 
     sim: Any
@@ -236,6 +241,7 @@ class PickPlacePolicy:
     stall_steps: int = 8
     max_depth: float = 0.035
     release_push: float = 0.0
+    release_depth: float = 0.06
 
     def __post_init__(self) -> None:
         self.phase = APPROACH
@@ -291,6 +297,9 @@ class PickPlacePolicy:
                     self._sub = 1
                 return delta_action(ee, goal, 1.0), TRANSPORT
             drop_z = basket.top + obj_below + 0.01
+            if self.release_depth > 0:  # lower the object into the basket, fingertips
+                # (1.3 cm below the end effector) staying above the rim
+                drop_z = max(drop_z - self.release_depth, basket.top + 0.02)
             goal = np.array([bc[0], bc[1], max(drop_z, ee[2]) if self._sub == 1 else drop_z])
             if self._sub == 1 and np.linalg.norm((goal - ee)[:2]) < self.tol:
                 self._sub = 2

@@ -415,6 +415,37 @@ def format_vs_loader_table(study: Study) -> Table:
         c = compare_samples(ta.tolist(), tb.tolist(), names=(a, b))
         t.rows.append([q, a, b, varied, fixed, f"{c['a_mean'] * 1e3:.1f} ms ({ta.size} steps)",
                        f"{c['b_mean'] * 1e3:.1f} ms ({tb.size} steps)", c["conclusion"]])
+    for q, a, b, varied, fixed in (
+            ("loader effect on the training loss", "hdf5", "hdf5-knonik", "loader", "format"),
+            ("format effect on the training loss", "hdf5-knonik", "lossless", "format",
+             "loader"),
+            ("lossy format vs lossless: training loss", "lossless", "lossy", "format (codec)",
+             "loader")):
+        common = _common_cells(study, a, b, evaluated=False)
+        la = {(r.task, r.seed): float(r.metrics["final_loss"]) for r in study.runs_of(a)
+              if r.metrics.get("final_loss") is not None}
+        lb = {(r.task, r.seed): float(r.metrics["final_loss"]) for r in study.runs_of(b)
+              if r.metrics.get("final_loss") is not None}
+        both = [c for c in sorted(common) if c in la and c in lb]
+        diffs = [abs(la[c] - lb[c]) for c in both]
+        if not diffs:
+            continue
+        worst = max(diffs)
+        t.rows.append([q, a, b, varied, fixed,
+                       f"mean final loss {np.mean([la[c] for c in both]):.4f}",
+                       f"mean final loss {np.mean([lb[c] for c in both]):.4f}",
+                       f"max |delta| {worst:.2e} over {len(diffs)} cells"])
+    ctl = study.ablations.get("control_training")
+    if ctl:
+        la, lb = ctl["losses"]["hdf5-knonik"], ctl["losses"]["lossless"]
+        t.rows.append([
+            "format effect on training (same process)", "hdf5-knonik", "lossless", "format",
+            "loader, seeds, process", f"losses {', '.join(f'{v:.6f}' for v in la)}",
+            f"losses {', '.join(f'{v:.6f}' for v in lb)}",
+            "identical training" if ctl.get("identical")
+            else f"max |delta| {ctl['max_abs_diff']:.2e}"])
+        t.notes.append("the training-loss rows above compare runs of different processes; "
+                       "the same-process row is the clean format-only comparison")
     tpairs = [("loader effect on training throughput", "hdf5", "hdf5-knonik", "loader", "format"),
               ("format effect on training throughput", "hdf5-knonik", "lossless", "format",
                "loader"),

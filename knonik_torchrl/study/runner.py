@@ -332,6 +332,9 @@ def run_ablations(cfg: StudyConfig, info: dict[str, Any]) -> None:
         res = loader_ablation(arms, cache_dir=str(layout.work_dir), **kw)  # type: ignore[arg-type]
         res["task"] = task
         write_ablation(layout.ablation("loaders"), res)
+    if not layout.ablation("control_training").is_file() and "lossless" in info["formats"]:
+        _log("ablation: control-arm training check (same process)")
+        write_ablation(layout.ablation("control_training"), control_training_check(cfg, info))
     if not layout.ablation("cache").is_file():
         _log("ablation: cache mode")
         res = cache_ablation(str(layout.dataset_dir("lossless")), task=task,
@@ -343,6 +346,36 @@ def run_ablations(cfg: StudyConfig, info: dict[str, Any]) -> None:
                             workers=2, knonik_dataset=str(layout.dataset_dir("lossless")),
                             **kw)  # type: ignore[arg-type]
         write_ablation(layout.ablation("zarr"), res)
+
+
+def control_training_check(cfg: StudyConfig, info: dict[str, Any], *, steps: int = 2) -> dict:
+    """Train the control arm and Knonik lossless for ``steps`` steps in this one process.
+
+    Same task, seed, policy and sampler; the per-step losses should agree exactly when
+    the batches are bit-identical (comparing runs from different processes also
+    compares process state: e.g. a robomimic DataLoader run earlier in a process shifts
+    the RNG streams of later runs).
+    """
+    import dataclasses
+
+    import numpy as np
+
+    sub = dataclasses.replace(
+        cfg, protocol=cfg.protocol.replace(epochs=1, steps_per_epoch=steps),
+        out=str(cfg.layout.work_dir / "control_check"), work=str(cfg.layout.work_dir))
+    import shutil
+
+    shutil.rmtree(sub.out, ignore_errors=True)
+    task, seed = cfg.tasks[0], cfg.seeds[0]
+    losses = {}
+    for mode in ("hdf5-knonik", "lossless"):
+        run_cell(sub, mode, task, seed, info)
+        with np.load(sub.layout.run_dir(mode, task, seed) / "timings.npz") as z:
+            losses[mode] = [float(v) for v in z["loss"]]
+    diff = max(abs(a - b) for a, b in zip(losses["hdf5-knonik"], losses["lossless"],
+                                          strict=True))
+    return {"task": task, "seed": seed, "steps": steps, "losses": losses,
+            "max_abs_diff": diff, "identical": diff == 0.0}
 
 
 def _study_json(cfg: StudyConfig) -> None:

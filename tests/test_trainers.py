@@ -87,6 +87,29 @@ def test_loss_falls(tmp_path):
     assert losses[-1] < losses[0] - 0.3
 
 
+class RngHungryLoader:
+    """Yields the same batches but draws from torch's global RNG, as a DataLoader does."""
+
+    def __init__(self, batches: list[TensorDict]) -> None:
+        self.batches = batches
+
+    def __iter__(self):
+        for batch in self.batches:
+            torch.rand(100)
+            yield batch
+
+
+def test_loader_rng_use_does_not_change_training(tmp_path):
+    torch.rand(7)  # whatever ran before in this process must not matter either
+    plain = train(config(tmp_path / "a", steps_per_epoch=3),
+                  data=TrainData(loader=synthetic_batches()))
+    hungry = train(config(tmp_path / "b", steps_per_epoch=3),
+                   data=TrainData(loader=RngHungryLoader(synthetic_batches())))
+    timings = [np.load(tmp_path / x / "run" / "timings.npz")["loss"] for x in ("a", "b")]
+    np.testing.assert_array_equal(timings[0], timings[1])
+    assert plain["loss_curve"] == hungry["loss_curve"]
+
+
 def test_resume_continues_from_the_checkpoint(tmp_path):
     batches = synthetic_batches()
     train(config(tmp_path, epochs=1), data=TrainData(loader=batches))

@@ -150,13 +150,17 @@ class _Batches:
         self._it: Iterator[Any] | None = None
 
     def __next__(self) -> Any:
-        if self._it is None:
-            self._it = iter(self.loader)
-        try:
-            return next(self._it)
-        except StopIteration:
-            self._it = iter(self.loader)
-            return next(self._it)
+        # Loaders draw from torch's global RNG (a DataLoader seeds its workers from it on
+        # every new iterator); fork it so the training stream (augmentation, dropout) is the
+        # same whichever loader feeds the run.
+        with torch.random.fork_rng(devices=[]):
+            if self._it is None:
+                self._it = iter(self.loader)
+            try:
+                return next(self._it)
+            except StopIteration:
+                self._it = iter(self.loader)
+                return next(self._it)
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -221,6 +225,9 @@ def _train(
     known = _task_instruction(config.task, config.suite)
     if known and 0 <= config.task < pcfg.num_tasks:
         instructions[config.task] = known
+    # Reseed: looking the instruction up may import the simulator, which draws from the
+    # global RNGs the first time only; the initial weights must not depend on that.
+    _seed_all(config.seed)
     policy = BCTransformerPolicy(pcfg, instructions=instructions if known else None).to(device)
     # Time to first batch counts from opening the data.
     timer = StepTimer(sync=torch.cuda.synchronize if device.type == "cuda" else None)

@@ -269,3 +269,22 @@ def test_pickling_reopens_files(storage):
         storage=clone, sampler=KnonikWindowSampler(10, seed=0), batch_size=2
     )
     assert pickle.loads(pickle.dumps(rb)).sample().batch_size == torch.Size([2, 10])
+
+
+@pytest.mark.parametrize("cap", [2, 3, 4], ids=["cap2", "cap3", "cap4"])
+@pytest.mark.parametrize("cache", CACHES, ids=CACHES)
+def test_capped_cache_loads_each_episode_once_per_visit(dataset_path, tmp_path, cache, cap):  # noqa: F811
+    # An episode retiring mid-batch is still read by that batch: evicting it for the next
+    # decode re-decoded it synchronously in get() (~3 decodes per visit on LIBERO).
+    storage = KnonikStorage(dataset_path, cache=cache, cache_dir=tmp_path, max_active_episodes=cap)
+    sampler = KnonikWindowSampler(4, seed=0)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8)
+    for _ in range(40):  # about four passes through the episodes
+        rb.sample()
+        storage._cache.wait()
+        assert len(storage._cache.resident()) <= cap
+    entered = sampler._queue_epoch * len(LENGTHS) + sampler._queue_pos  # pool visits so far
+    depth = sampler._pool_capacity(storage)[1]
+    assert entered >= 3 * len(LENGTHS)
+    assert storage._cache.loads <= entered + depth  # one load per visit (+ those decoded ahead)
+    storage.close()

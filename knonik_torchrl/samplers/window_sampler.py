@@ -406,6 +406,10 @@ class KnonikWindowSampler(Sampler):
             self._batches += 1
         sub_eps = np.empty(batch_size, dtype=np.int64)
         windows = np.empty(batch_size, dtype=np.int64)
+        # Episodes that retire during this batch are still read by this batch's
+        # ``storage.get``: the hints below keep them first, so the cache does not evict
+        # them for the next decode (and then decode them again, synchronously, in get).
+        retired: list[int] = []
         for i in range(batch_size):
             live = min(active, len(self._pool))
             weights = self._sub.counts[[entry[0] for entry in self._pool[:live]]].astype(np.float64)
@@ -416,19 +420,26 @@ class KnonikWindowSampler(Sampler):
             entry[3] += 1
             if entry[3] >= entry[2]:
                 self._pool.pop(j)
+                retired.append(entry[0])
                 self._fill_pool(size)
                 if not first:
-                    self._prefetch(storage, depth)
+                    self._prefetch(storage, depth, retired)
                 else:  # the first batch draws from its successor now
-                    self._hint(storage, [e[0] for e in self._pool[:active]])
+                    ahead = retired[::-1] + [e[0] for e in self._pool[:active]]
+                    self._hint(storage, list(dict.fromkeys(ahead))[: active + depth])
         anchors = windows + self._sub.anchor0
         return sub_eps, anchors
 
-    def _prefetch(self, storage: Any, depth: int) -> None:
+    def _prefetch(self, storage: Any, depth: int, retired: list[int] | None = None) -> None:
+        """Hint ``retired`` (still read by the batch being drawn), the pool, the next ones."""
         prefetch = getattr(storage, "prefetch", None)
         if prefetch is None:
             return
-        wanted = [entry[0] for entry in self._pool] + self._peek_queue(depth)
+        pool = [entry[0] for entry in self._pool]
+        wanted = list(dict.fromkeys((retired or [])[::-1] + pool + self._peek_queue(depth)))
+        # at most pool + depth episodes (what the cache holds): a retiree delays the
+        # decode of the farthest next episode by a batch
+        wanted = wanted[: len(pool) + depth]
         prefetch([int(e) for e in dict.fromkeys(int(x) for x in self._episodes[wanted])])
 
     def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:

@@ -144,6 +144,10 @@ class EpisodeCache:
             episodes = [int(e) for e in episodes]
             if not _force:
                 self._wanted = episodes  # resumed as each background decode finishes
+            # Never evict one hinted episode to decode another: everything considered
+            # (the first ``capacity`` hinted, plus the standing hint) stays.
+            considered = episodes if _force or self.capacity is None else episodes[: self.capacity]
+            keep = set(considered) | set(self._wanted[: self.capacity or None])
             for episode in episodes:
                 episode = int(episode)
                 if self.capacity is not None and not _force and len(wanted) >= self.capacity:
@@ -154,7 +158,7 @@ class EpisodeCache:
                     continue
                 if episode in self._pending:
                     continue
-                if self.capacity is not None and not self._make_room(set(wanted)) and not _force:
+                if self.capacity is not None and not self._make_room(keep) and not _force:
                     break
                 if self._pool is None:
                     self._pool = ThreadPoolExecutor(
@@ -199,8 +203,13 @@ class EpisodeCache:
         self._entries[episode] = arrays
         self._entries.move_to_end(episode)
         if self.capacity is not None:
-            while len(self._entries) > self.capacity:
-                self._entries.popitem(last=False)
+            while len(self._entries) > self.capacity:  # LRU, sparing the hinted ones
+                wanted = set(self._wanted[: self.capacity])
+                victim = next((e for e in self._entries if e not in wanted and e != episode), None)
+                if victim is None:
+                    self._entries.popitem(last=False)
+                else:
+                    del self._entries[victim]
 
     # ------------------------------------------------------------- decoding
     def _load(self, episode: int) -> dict[str, np.ndarray]:

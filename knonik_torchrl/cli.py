@@ -510,8 +510,46 @@ def _cmd_annotate(args: argparse.Namespace) -> int:
 
 
 # --- benchmarks: bench ------------------------------------------------------------------
+_BENCHMARKS = ("codecs", "loader", "curation", "quarantine", "zarr", "study")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import os
+    import runpy
+
+    name = "study.py" if args.name == "study" else f"bench_{args.name}.py"
+    script = os.path.join(args.benchmarks_dir, name)
+    if not os.path.isfile(script):
+        print(
+            f"knonik bench: error: {script} not found; the benchmarks live in the source "
+            "checkout's benchmarks/ folder: run from the repository root or pass "
+            "--benchmarks-dir",
+            file=sys.stderr,
+        )
+        return 2
+    sys.argv = [script, *args.args]
+    try:
+        runpy.run_path(script, run_name="__main__")
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    return 0
+
+
 def _register_bench(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    pass
+    p = sub.add_parser(
+        "bench",
+        help="run one of the repository's benchmarks (codecs, loader, curation, ...)",
+        description="Run a benchmark script from the source checkout's benchmarks/ folder; "
+        "every argument after NAME goes to the script (see `knonik bench NAME --help`). "
+        "Each benchmark prints a table and writes JSON under benchmarks/results/.",
+    )
+    p.add_argument("name", choices=_BENCHMARKS, help="which benchmark")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
+    p.add_argument(
+        "--benchmarks-dir", default="benchmarks",
+        help="folder holding the benchmark scripts (default: ./benchmarks)",
+    )
+    p.set_defaults(func=_cmd_bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

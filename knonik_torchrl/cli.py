@@ -11,11 +11,11 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from knonik_torchrl.errors import KnonikError
 
 Command = Callable[[argparse.Namespace], int]
-Subparsers = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
 
 def _parse_range(text: str) -> list[int]:
@@ -36,7 +36,7 @@ def _parse_range(text: str) -> list[int]:
 
 
 # --- format: info, verify (issue: format) -----------------------------------------
-def _register_format(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _register_format(sub: argparse._SubParsersAction) -> None:
     info = sub.add_parser(
         "info",
         help="summarise a dataset or episode file",
@@ -116,7 +116,7 @@ def _cmd_export_hdf5(args: argparse.Namespace) -> int:
     return 0
 
 
-def _register_libero(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _register_libero(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser(
         "convert",
         help="LIBERO/robomimic HDF5 or a Knonik dataset -> Knonik dataset",
@@ -248,7 +248,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _register_training(sub: argparse._SubParsersAction) -> None:
     from knonik_torchrl.trainers.data import LOADER_KINDS
 
     p = sub.add_parser(
@@ -346,7 +346,7 @@ def _register_training(sub: argparse._SubParsersAction) -> None:  # type: ignore
 
 
 # --- curation: score, annotate --------------------------------------------------------
-def _register_curation(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _register_curation(sub: argparse._SubParsersAction) -> None:
     score = sub.add_parser(
         "score",
         help="rate every episode and quarantine the bad ones (Score Agent)",
@@ -425,7 +425,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:  # type: ignore
     ann.set_defaults(func=_cmd_annotate)
 
 
-def _progress(desc: str):  # type: ignore[no-untyped-def]
+def _progress(desc: str) -> Any:
     from tqdm import tqdm
 
     return lambda it, n: tqdm(it, total=n, desc=desc, unit="ep", leave=False)
@@ -535,7 +535,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _register_bench(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _register_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
         help="run one of the repository's benchmarks (codecs, loader, curation, ...)",

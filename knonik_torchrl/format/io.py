@@ -75,7 +75,8 @@ class LocalFileSystem:
         """Open a temporary file that replaces ``path`` only when the block exits cleanly."""
         directory = os.path.dirname(os.path.abspath(path))
         os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
+        prefix = f".{os.path.basename(path)}."
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=directory)
         try:
             with os.fdopen(fd, "wb") as f:
                 yield f

@@ -97,10 +97,7 @@ class EpisodeCache:
         self._lock = threading.Lock()
         self._wanted: list[int] = []
         self._pool: ThreadPoolExecutor | None = None
-        if capacity is not None and mode == "ram":
-            # Decoded ram episodes live on the heap: make evicted ones leave the RSS. The
-            # mmap cache holds file pages instead, and the setting would cost every batch
-            # its page faults (each new output tensor a fresh mapping: ~5 ms of 13 here).
+        if capacity is not None:
             bound_malloc_retention()
         self.decodes = 0  # episodes decoded by this cache (not found on disk)
         self.loads = 0  # episodes brought into the cache (decoded or mapped)
@@ -190,12 +187,8 @@ class EpisodeCache:
 
     def _background(self, episode: int) -> dict[str, np.ndarray]:
         try:
-            decodes = self.decodes
             arrays = self._load(episode)
-            if self.mode == "ram" or self.decodes != decodes:
-                # Hand the decoder's buffers back; a mere re-map freed none, and a trim
-                # would make the next batches page-fault their output tensors again.
-                trim_malloc()
+            trim_malloc()
             with self._lock:
                 self._insert(episode, arrays)
         finally:

@@ -144,9 +144,15 @@ class RSSMonitor:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def rss(self) -> int:
+        # A child younger than 0.2 s is skipped: between fork and exec a subprocess
+        # (e.g. a library probing a shared object at import) briefly reports the whole
+        # parent's RSS, which once counted added ~240 MiB to a single sample.
         total = 0
+        now = time.time()
         for p in [self.proc, *self.proc.children(recursive=True)]:
             try:
+                if p is not self.proc and now - p.create_time() < 0.2:
+                    continue
                 total += p.memory_info().rss
             except Exception:
                 pass

@@ -29,7 +29,6 @@ import argparse
 import glob
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -284,23 +283,12 @@ def bench_lowdim(
 def machine() -> dict[str, Any]:
     import av
 
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {
-        "platform": platform.platform(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "load_average": os.getloadavg(),
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "av": av.__version__,
-        "ffmpeg_libraries": {k: ".".join(map(str, v)) for k, v in av.library_versions.items()},
-        "threads_per_codec": 1,
-    }
+    from knonik_torchrl.machine import describe_machine
+
+    return describe_machine(
+        ffmpeg_libraries={k: ".".join(map(str, v)) for k, v in av.library_versions.items()},
+        threads_per_codec=1,
+    )
 
 
 def _finite(obj: Any) -> Any:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import time
@@ -70,13 +69,9 @@ PLAN: list[tuple[str, dict[str, Any]]] = [
 
 
 def machine() -> dict[str, Any]:
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-    }
+    from knonik_torchrl.machine import describe_machine
+
+    return describe_machine()
 
 
 def convert_clean(src: str, dst: str, preset: str, workers: int) -> float | None:

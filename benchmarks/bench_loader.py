@@ -38,7 +38,6 @@ import argparse
 import glob
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -246,19 +245,9 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- driver
 def machine() -> dict[str, Any]:
-    import psutil
-    import torch
-    import torchrl
+    from knonik_torchrl.machine import describe_machine
 
-    model = ""
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"platform": platform.platform(), "cpu": model, "cpu_count": os.cpu_count(),
-            "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
-            "load_average_at_start": os.getloadavg(), "python": platform.python_version(),
-            "torch": torch.__version__, "torchrl": torchrl.__version__}
+    return describe_machine()
 
 
 def decoded_episode_bytes(path: str) -> float:

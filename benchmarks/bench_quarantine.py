@@ -28,13 +28,10 @@ import argparse
 import json
 import math
 import os
-import platform
 import shlex
 import sys
 import time
 from typing import Any
-
-import numpy as np
 
 from knonik_torchrl.study.compare import compare_rates
 from knonik_torchrl.study.protocol import get_protocol
@@ -45,18 +42,9 @@ ARMS = (("A", "without quarantine"), ("B", "with quarantine"))
 
 
 def machine() -> dict[str, Any]:
-    import torch
+    from knonik_torchrl.machine import describe_machine
 
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "torch": torch.__version__,
-        "device": "cpu",
-        "note": "shared 2-core machine; the other core ran a long training job",
-    }
+    return describe_machine(device="cpu")
 
 
 def visible_episodes(path: str, task: int) -> list[int]:

@@ -35,11 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="also write the result as JSON here")
     args = p.parse_args(argv)
 
+    from knonik_torchrl.machine import describe_machine as _machine
     from knonik_torchrl.study.ablations import zarr_ablation
     from knonik_torchrl.study.aggregate import zarr_table
     from knonik_torchrl.study.protocol import StudyLayout
     from knonik_torchrl.study.results import Study
-    from knonik_torchrl.study.runner import _machine
 
     with tempfile.TemporaryDirectory(prefix="bench-zarr-", dir=args.work) as work:
         res = zarr_ablation(

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -99,27 +98,9 @@ def task_files(source: str | os.PathLike[str], tasks: Sequence[int]) -> dict[int
 
 
 def _machine() -> dict[str, Any]:
-    import psutil
+    from knonik_torchrl.machine import describe_machine
 
-    desc = {"platform": platform.platform(), "python": platform.python_version(),
-            "cpu": platform.processor() or platform.machine(),
-            "cpu_count": psutil.cpu_count(logical=True),
-            "ram_gb": round(psutil.virtual_memory().total / 1e9, 1)}
-    try:
-        import torch
-
-        desc["torch"] = torch.__version__
-        desc["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
-    except ImportError:
-        pass
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                desc["cpu"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return desc
+    return describe_machine()
 
 
 def _stage_demos(cfg: StudyConfig, files: dict[int, Path]) -> dict[int, Path]:

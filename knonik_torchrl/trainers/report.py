@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import platform
 from typing import Any
 
 import numpy as np
-import psutil
 import torch
 
 from knonik_torchrl.metrics import HardwareMonitor, StepTimer
@@ -68,15 +66,9 @@ METRIC_FIELDS: tuple[str, ...] = (
 
 
 def machine_description(device: torch.device) -> dict[str, Any]:
-    desc: dict[str, Any] = {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu_count": psutil.cpu_count(logical=True),
-        "ram_bytes": psutil.virtual_memory().total,
-        "torch_threads": torch.get_num_threads(),
-        "device": str(device),
-    }
+    from knonik_torchrl.machine import describe_machine
+
+    desc = describe_machine(torch_threads=torch.get_num_threads(), device=str(device))
     if device.type == "cuda":
         desc["gpu"] = torch.cuda.get_device_name(device)
     return desc

@@ -80,6 +80,15 @@ class SubScore:
     def measure(self, name: str, value: float) -> None:
         self.measures[name] = float(value)
 
+    def limit(self, name: str, value: float, threshold: float, flag: str, reason: str) -> None:
+        """Record ``value``, score it softly against ``threshold``, flag it when over."""
+        from knonik_torchrl.curation.thresholds import soft_score
+
+        self.measure(name, value)
+        self.value = min(self.value, soft_score(value, threshold))
+        if value > threshold:
+            self.flag(flag, reason, value=self.value)
+
 
 @dataclass
 class EpisodeScore:

@@ -15,7 +15,7 @@ from knonik_torchrl.curation.report import (
     JERKY_MOTION,
     SubScore,
 )
-from knonik_torchrl.curation.thresholds import ScoreThresholds, soft_score
+from knonik_torchrl.curation.thresholds import ScoreThresholds
 
 __all__ = ["action_roughness", "path_jerk", "gripper_switches", "idle_mask", "smoothness_score"]
 
@@ -81,11 +81,9 @@ def smoothness_score(
     out = SubScore("smoothness")
     if "actions" in arrays:
         rough = action_roughness(arrays["actions"])
-        out.measure("action_roughness", rough)
-        out.value = min(out.value, soft_score(rough, th.max_action_roughness))
-        if rough > th.max_action_roughness:
-            out.flag(JERKY_ACTIONS, f"actions: median second difference {rough:.4f} > "
-                     f"max_action_roughness={th.max_action_roughness}", value=out.value)
+        out.limit("action_roughness", rough, th.max_action_roughness, JERKY_ACTIONS,
+                  f"actions: median second difference {rough:.4f} > "
+                  f"max_action_roughness={th.max_action_roughness}")
         switches = gripper_switches(arrays["actions"])
         out.measure("gripper_switches", switches)
         if switches > th.max_gripper_switches:
@@ -93,17 +91,13 @@ def smoothness_score(
                      f"> max_gripper_switches={th.max_gripper_switches}")
     if "obs/ee_pos" in arrays:
         jerk = path_jerk(arrays["obs/ee_pos"])
-        out.measure("path_jerk", jerk)
-        out.value = min(out.value, soft_score(jerk, th.max_path_jerk))
-        if jerk > th.max_path_jerk:
-            out.flag(JERKY_MOTION, f"obs/ee_pos: median third difference {jerk:.5f} m > "
-                     f"max_path_jerk={th.max_path_jerk}", value=out.value)
+        out.limit("path_jerk", jerk, th.max_path_jerk, JERKY_MOTION,
+                  f"obs/ee_pos: median third difference {jerk:.5f} m > "
+                  f"max_path_jerk={th.max_path_jerk}")
     idle = idle_mask(arrays, idle_speed=th.idle_speed)
     if idle is not None:
         s, e = longest_run(idle)
-        out.measure("idle_steps", e - s)
-        out.value = min(out.value, soft_score(e - s, th.max_idle_steps))
-        if e - s > th.max_idle_steps:
-            out.flag(IDLE, f"obs/ee_pos: idle for {e - s} steps ({s}-{e}) > "
-                     f"max_idle_steps={th.max_idle_steps}", value=out.value)
+        out.limit("idle_steps", e - s, th.max_idle_steps, IDLE,
+                  f"obs/ee_pos: idle for {e - s} steps ({s}-{e}) > "
+                  f"max_idle_steps={th.max_idle_steps}")
     return out

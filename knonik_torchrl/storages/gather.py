@@ -73,7 +73,7 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
 
 
 def _window_rows(steps: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """For ``[B, T]`` steps: which rows are clamped windows, with their layout."""
+    """For ``[B, T]`` in-episode steps: which rows are clamped windows, with their layout."""
     width = steps.shape[1]
     lo = steps.min(1)
     hi = steps.max(1)
@@ -94,7 +94,8 @@ def gather(
     """Copy the steps at ``(episodes, local)`` into fresh tensors of batch ``shape``.
 
     Args:
-        steps: flat global step indices (used only to recognise windows).
+        steps: flat global step indices (only their count is used; windows are
+            recognised from ``episodes`` and ``local``).
         shape: output batch shape (``()`` for a single step).
         episodes: cache episode id of each step (flat).
         local: step inside its episode (flat).

@@ -53,13 +53,39 @@ def test_lru_cap_holds(mode, tmp_path):
 def test_prefetch_decodes_in_background_within_the_cap(mode, tmp_path):
     src, cache = make(mode, tmp_path, capacity=3, num_workers=2)
     cache.prefetch([5, 6, 7, 8, 9])  # only the first 3 are considered
-    cache.wait()  # decodes chain: a decode in flight counts as two episodes
-    assert sorted(cache.resident()) == [5, 6, 7]
-    cache.prefetch([7, 8])  # 7 is kept; 5 and 6 go to make room for decoding 8
     cache.wait()
-    assert sorted(cache.resident()) == [7, 8]
+    assert sorted(cache.resident()) == [5, 6, 7]
+    cache.prefetch([7, 8])  # 7 is kept; 5, least recently used, goes to make room for 8
+    cache.wait()
+    assert sorted(cache.resident()) == [6, 7, 8]
     got = cache.get_many([1, 2])
     assert sorted(got) == [1, 2] and got[2]["obs/b"][0, 0] == 2
+    cache.close()
+
+
+@pytest.mark.parametrize("mode", ["ram", "mmap"])
+def test_capped_cache_decodes_on_every_worker_at_once(mode, tmp_path):
+    # Two decodes meet at a barrier: they pass only if both run at the same time.
+    barrier = threading.Barrier(2, timeout=10)
+    peak = {"resident+pending": 0}
+    holder: dict[str, EpisodeCache] = {}
+
+    def decode(episode, keys):
+        c = holder["cache"]
+        peak["resident+pending"] = max(peak["resident+pending"], len(c) + len(c.pending()))
+        if episode < 2:
+            barrier.wait()
+        return {k: np.full((4, 3), episode, dtype=np.float64) for k in keys}
+
+    cache = EpisodeCache(
+        decode, Source.token, ["a"], mode=mode, cache_dir=str(tmp_path), capacity=3,
+        num_workers=2,
+    )
+    holder["cache"] = cache
+    cache.prefetch([0, 1, 2, 3])
+    cache.wait()
+    assert sorted(cache.resident()) == [0, 1, 2]
+    assert peak["resident+pending"] <= 3  # the cap counts decodes in flight
     cache.close()
 
 

@@ -288,3 +288,41 @@ def test_capped_cache_loads_each_episode_once_per_visit(dataset_path, tmp_path, 
     assert entered >= 3 * len(LENGTHS)
     assert storage._cache.loads <= entered + depth  # one load per visit (+ those decoded ahead)
     storage.close()
+
+
+def test_batches_reuse_buffers_only_once_released(storage, decoded):  # noqa: F811
+    index = np.array([[5, 6, 7], [30, 31, 32]])
+    first = storage.get(index)
+    kept = first["obs", "agentview_rgb"][1]  # a view keeps the first batch's buffer alive
+    snapshot = kept.clone()
+    second = storage.get(np.array([[40, 41, 42], [0, 1, 2]]))
+    assert not np.shares_memory(second["obs", "agentview_rgb"].numpy(), kept.numpy())
+    del first, second
+    third = storage.get(np.array([[60, 61, 62], [10, 11, 12]]))  # reuses the second's
+    assert torch.equal(kept, snapshot)  # the batch still held was never overwritten
+    for row, steps in enumerate([[60, 61, 62], [10, 11, 12]]):
+        for t, step in enumerate(steps):
+            assert np.array_equal(
+                third["obs", "agentview_rgb"][row, t].numpy(),
+                expected_step(decoded, step, "obs/agentview_rgb"),
+            )
+    assert storage._buffers.reused >= 1
+
+
+def test_batch_buffers_pool_is_bounded():
+    from knonik_torchrl.storages.gather import BatchBuffers
+
+    pool = BatchBuffers(per_shape=2, max_shapes=2)
+    held = [pool.take("a", (4, 3), np.dtype("uint8")) for _ in range(3)]  # all in use
+    assert len({id(a) for a in held}) == 3
+    assert pool.nbytes() == 2 * 12  # the third was not pooled
+    first = id(held[0])
+    again = pool.take("a", (4, 3), np.dtype("uint8"))
+    assert pool.nbytes() == 2 * 12 and id(again) not in {id(a) for a in held[:2]}
+    del held, again
+    assert id(pool.take("a", (4, 3), np.dtype("uint8"))) == first  # free once unreferenced
+    pool.take("b", (2,), np.dtype("float32"))
+    pool.take("c", (2,), np.dtype("float32"))  # drops the least recently used shape ("a")
+    assert pool.nbytes() == 2 * 8
+    with pytest.raises(ValueError, match="per_shape"):
+        BatchBuffers(per_shape=-1)

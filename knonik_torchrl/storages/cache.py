@@ -135,9 +135,9 @@ class EpisodeCache:
 
         ``episodes`` is in priority order; only the first ``capacity`` are considered.
         Those resident are marked recently used; a decode starts only once episodes
-        not asked for have been evicted to make room (a decode in flight counts as two
-        episodes: output + transient buffers), so memory stays within ``capacity``
-        decoded episodes.
+        not asked for have been evicted to make room (a decode in flight counts as one
+        episode: the decoders write straight into its output), so memory stays within
+        ``capacity`` decoded episodes.
         """
         with self._lock:
             wanted: list[int] = []
@@ -169,8 +169,10 @@ class EpisodeCache:
     def _make_room(self, keep: set[int]) -> bool:
         """Evict least recently used episodes not in ``keep`` until one more decode fits.
 
-        A decode in flight counts twice against the cap: its output plus the decoder's
-        transient buffers (about as large). One decode may always start when none runs.
+        A decode in flight counts as one episode against the cap: the decoders write
+        frames straight into its output, so a decode peaks at the output plus the
+        compressed blob (measured: +14% for a lossless LIBERO episode). One decode may
+        always start when none runs.
         """
         capacity = self.capacity
         assert capacity is not None
@@ -291,7 +293,9 @@ def _libc() -> Any:
 
 _LIBC = _libc()
 _MALLOC_BOUNDED = False
-_PENDING_WEIGHT = 2  # a decode in flight holds its output + about as much transient memory
+# A decode in flight holds its output plus the compressed blob and a few decoder frames
+# (measured on a lossless LIBERO-Object episode: 11.4 MiB output, 13.0 MiB peak).
+_PENDING_WEIGHT = 1
 
 
 def bound_malloc_retention() -> bool:

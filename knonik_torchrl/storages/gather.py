@@ -4,17 +4,24 @@ TensorDict fancy indexing of ``[B, T]`` uint8 images is several times slower tha
 copying each window's contiguous slice, so windows that look like windows (one episode,
 consecutive steps, edge steps repeated) are copied slice by slice; anything else falls
 back to one fancy-index per episode.
+
+Batch outputs come from a :class:`BatchBuffers` pool: an output array is reused once
+every tensor made from it is gone, so a steady loop writes into memory that is already
+mapped instead of faulting in a fresh 30 MB batch each step.
 """
 
 from __future__ import annotations
 
+import sys
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["normalize_index", "gather"]
+__all__ = ["normalize_index", "gather", "BatchBuffers"]
 
 
 def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -72,6 +79,83 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
     return arr, shape
 
 
+def _refs(slots: list[np.ndarray], i: int) -> int:
+    return sys.getrefcount(slots[i])
+
+
+def _probe_free_refs() -> int:
+    slots = [np.empty(1)]
+    return _refs(slots, 0)
+
+
+_FREE_REFS = _probe_free_refs()  # references to a pooled array nobody else holds
+
+
+class BatchBuffers:
+    """A pool of batch output arrays, each reused once no tensor made from it is alive.
+
+    ``torch.from_numpy`` keeps a reference to its array for as long as the tensor or any
+    view of it lives, so an array whose only references are the pool's is free to
+    overwrite. A batch that is still held (the previous step's, a prefetch queue's) is
+    never touched: the pool hands out another array, keeping at most ``per_shape`` arrays
+    for each ``(key, shape, dtype)`` and allocating unpooled ones beyond that.
+
+    Under a ``max_active_episodes`` cap the decoded-episode caches make glibc map every
+    large allocation afresh (see :func:`~knonik_torchrl.storages.cache.bound_malloc_retention`);
+    without this pool each batch would then pay a page fault per 4 KiB it writes.
+
+    Args:
+        per_shape: arrays kept for each output key and shape (2 covers a loop that holds
+            the previous batch while fetching the next).
+        max_shapes: distinct ``(key, shape, dtype)`` entries kept (least recently used
+            shapes are dropped).
+    """
+
+    def __init__(self, per_shape: int = 2, max_shapes: int = 16) -> None:
+        if per_shape < 0 or max_shapes < 1:
+            raise ValueError(
+                f"BatchBuffers: per_shape must be >= 0 and max_shapes >= 1, got "
+                f"{per_shape} and {max_shapes}."
+            )
+        self.per_shape = per_shape
+        self.max_shapes = max_shapes
+        self._slots: OrderedDict[tuple[Any, ...], list[np.ndarray]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.reused = 0
+        self.allocated = 0
+
+    def take(self, key: str, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        """An uninitialised ``shape``/``dtype`` array for output ``key``."""
+        ident = (key, tuple(shape), np.dtype(dtype).str)
+        with self._lock:
+            slots = self._slots.get(ident)
+            if slots is None:
+                slots = self._slots[ident] = []
+                while len(self._slots) > self.max_shapes:
+                    self._slots.popitem(last=False)
+            else:
+                self._slots.move_to_end(ident)
+            for i in range(len(slots)):
+                if _refs(slots, i) == _FREE_REFS:
+                    self.reused += 1
+                    return slots[i]
+            array = np.empty(shape, dtype=dtype)
+            self.allocated += 1
+            if len(slots) < self.per_shape:
+                slots.append(array)
+            return array
+
+    def nbytes(self) -> int:
+        """Bytes held by the pool's arrays (free or in use)."""
+        with self._lock:
+            return sum(a.nbytes for slots in self._slots.values() for a in slots)
+
+    def clear(self) -> None:
+        """Forget every pooled array (those still in use live on with their tensors)."""
+        with self._lock:
+            self._slots.clear()
+
+
 def _window_rows(steps: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, ...]:
     """For ``[B, T]`` in-episode steps: which rows are clamped windows, with their layout."""
     width = steps.shape[1]
@@ -90,8 +174,9 @@ def gather(
     local: np.ndarray,
     arrays: Callable[[int], Mapping[str, np.ndarray]],
     specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
+    buffers: BatchBuffers | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Copy the steps at ``(episodes, local)`` into fresh tensors of batch ``shape``.
+    """Copy the steps at ``(episodes, local)`` into tensors of batch ``shape``.
 
     Args:
         steps: flat global step indices (only their count is used; windows are
@@ -101,14 +186,16 @@ def gather(
         local: step inside its episode (flat).
         arrays: ``arrays(episode) -> {key: array [L, ...]}``.
         specs: ``{key: (per-step shape, dtype)}`` of the output.
+        buffers: where output arrays come from (``None``: fresh ones every call).
     """
     n = steps.size
-    flat_shape = (n,)
-    out = {
-        key: torch.empty(flat_shape + tuple(step_shape), dtype=_torch_dtype(dtype))
-        for key, (step_shape, dtype) in specs.items()
-    }
-    views = {key: tensor.numpy() for key, tensor in out.items()}
+    views: dict[str, np.ndarray] = {}
+    for key, (step_shape, dtype) in specs.items():
+        _torch_dtype(dtype)  # refuse dtypes torch cannot hold before any copying
+        full = (n, *step_shape)
+        views[key] = (
+            np.empty(full, dtype=dtype) if buffers is None else buffers.take(key, full, dtype)
+        )
     done = np.zeros(n, dtype=bool)
     if len(shape) == 2 and n:
         rows, width = shape
@@ -135,7 +222,9 @@ def gather(
             source = arrays(int(episode))
             for key, view in views.items():
                 view[sel] = source[key][local[sel]]
-    return {key: tensor.reshape(shape + tensor.shape[1:]) for key, tensor in out.items()}
+    return {
+        key: torch.from_numpy(view).reshape(shape + view.shape[1:]) for key, view in views.items()
+    }
 
 
 _DTYPES = {

@@ -23,7 +23,7 @@ from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 from knonik_torchrl.errors import ReadOnlyDatasetError
 from knonik_torchrl.storages.cache import EpisodeCache
 from knonik_torchrl.storages.episodes import nested_of, select_keys, split_episodes
-from knonik_torchrl.storages.gather import gather, normalize_index
+from knonik_torchrl.storages.gather import BatchBuffers, gather, normalize_index
 
 __all__ = ["KnonikStorage", "KnonikStorageCheckpointer"]
 
@@ -194,6 +194,14 @@ class KnonikStorage(TensorStorage):
             self._cache_obj = cache
         return cache
 
+    @property
+    def _buffers(self) -> BatchBuffers:
+        """Recycled batch outputs (reused once the tensors of an earlier batch are gone)."""
+        buffers = self.__dict__.get("_buffers_obj")
+        if buffers is None:
+            buffers = self.__dict__["_buffers_obj"] = BatchBuffers()
+        return buffers
+
     def _decode(self, episode: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
         assert self._dataset is not None
         return self._dataset.read_episode(episode, keys=list(keys))
@@ -248,7 +256,9 @@ class KnonikStorage(TensorStorage):
         episodes = self._ids[visible]
         cache = self._cache
         loaded = cache.get_many(np.unique(episodes).tolist()) if steps.size else {}
-        tensors = gather(steps, shape, episodes, local, loaded.__getitem__, self._specs)
+        tensors = gather(
+            steps, shape, episodes, local, loaded.__getitem__, self._specs, self._buffers
+        )
         tree: dict[str, Any] = {}
         for key, tensor in tensors.items():
             parts = nested_of(key)
@@ -385,6 +395,7 @@ class KnonikStorage(TensorStorage):
         state = Storage.__getstate__(self)
         state.pop("_dataset", None)
         state.pop("_cache_obj", None)
+        state.pop("_buffers_obj", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -396,6 +407,7 @@ class KnonikStorage(TensorStorage):
         if self._cache_obj is not None:
             self._cache_obj.close()
             self._cache_obj = None
+        self.__dict__.pop("_buffers_obj", None)
 
     def __repr__(self) -> str:
         return (

@@ -19,7 +19,8 @@ process tree every 10 ms, is its own) and reports: time to first batch (loader
 construction included; B/C also report the time to build their storage), a cold pass
 (the first ``--cold-batches`` batches, decoding included; default one epoch of
 windows), a warm pass (``--warm-batches`` more), batch-fetch mean / p50 / p99 ms,
-windows/s, peak RSS above the process's own baseline, bytes on disk. Knonik ``mmap``
+windows/s, peak RSS above the process's own baseline (taken once the loader's modules
+are imported, before any data is read), bytes on disk. Knonik ``mmap``
 configurations also report the time to first batch of a restarted process that finds
 the decoded-episode files of the first one.
 
@@ -179,16 +180,32 @@ def stats(times: list[float]) -> dict[str, float]:
             "total_s": float(a.sum() / 1e3), "batches": int(a.size)}
 
 
+# The modules each loader kind runs on, imported before the RSS baseline is taken: the
+# baseline is the process with its libraries loaded and no data, so "RSS above baseline"
+# counts data (decoded episodes, batches, worker copies), not library code.
+LOADER_MODULES = {
+    "knonik": ["av", "knonik_torchrl.format", "knonik_torchrl.samplers",
+               "knonik_torchrl.storages.knonik_storage", "torchrl.data"],
+    "robomimic-hdf5": ["h5py", "robomimic.utils.dataset", "robomimic.utils.obs_utils"],
+    "memmap": ["torchrl.data", "knonik_torchrl.format"],
+    "compressed": ["torchrl.data", "knonik_torchrl.format"],
+}
+
+
 def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    import importlib
+
     import torch  # noqa: F401
     import torchrl  # noqa: F401
 
     from knonik_torchrl.storages.baselines import make_loader
 
     torch.set_num_threads(1)
+    kind = cfg["kind"]
+    for module in LOADER_MODULES.get(kind, []):
+        importlib.import_module(module)
     monitor = RSSMonitor()
     baseline = monitor.rss()
-    kind = cfg["kind"]
     kw: dict[str, Any] = {"batch_size": BATCH, "seq_len": SEQ, "seed": 0}
     if kind == "knonik":
         kw.update(cache=cfg["cache"], max_active_episodes=cfg["cap"], cache_dir=cfg["cache_dir"],

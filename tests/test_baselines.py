@@ -65,3 +65,43 @@ def test_every_loader_yields_the_common_format(kind, sources):
 def test_unknown_kind():
     with pytest.raises(ValueError, match=re.escape("make_loader: unknown kind 'lmdb'")):
         make_loader("lmdb", ".")
+
+
+@pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
+def test_loader_state_resumes_the_exact_sequence(kind, sources, tmp_path):
+    if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
+        pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
+    source = sources["knonik"] if kind in ("knonik", "compressed") else sources["hdf5"]
+
+    def open_loader():
+        return make_loader(
+            kind, source, batch_size=4, seq_len=5, num_workers=0, seed=3,
+            cache_dir=str(tmp_path / "cache"),
+        )
+
+    # 39 windows make 9 batches of 4 per robomimic pass: 17 batches cross a pass boundary.
+    first = open_loader()
+    try:
+        it = iter(first)
+        for _ in range(7):
+            next(it)
+        state = first.state_dict()
+        expected = [next(it)["actions"].clone() for _ in range(10)]
+    finally:
+        first.close()
+    resumed = open_loader()
+    try:
+        resumed.load_state_dict(state)
+        it = iter(resumed)
+        got = [next(it)["actions"] for _ in range(10)]
+    finally:
+        resumed.close()
+    for a, b in zip(expected, got, strict=True):
+        assert torch.equal(a, b)
+    fresh = open_loader()
+    try:
+        assert not torch.equal(next(iter(fresh))["actions"], expected[0])  # the test can fail
+        with pytest.raises(ValueError, match="saved by a 'other' loader"):
+            fresh.load_state_dict({"kind": "other"})
+    finally:
+        fresh.close()

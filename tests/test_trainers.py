@@ -175,3 +175,58 @@ def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
 def test_knonik_loader_rejects_hdf5(sources, tmp_path):
     with pytest.raises(KnonikError, match=re.escape("convert it first")):
         train(config(tmp_path, data=str(sources / "task0.hdf5"), loader="knonik"))
+
+
+class Crash(Exception):
+    pass
+
+
+class CrashingLoader:
+    """Forwards a loader (and its position) but raises after ``after`` batches."""
+
+    def __init__(self, loader, after):
+        self.loader, self.after = loader, after
+
+    def __iter__(self):
+        for i, batch in enumerate(self.loader):
+            if i == self.after:
+                raise Crash
+            yield batch
+
+    def state_dict(self):
+        return self.loader.state_dict()
+
+    def load_state_dict(self, state):
+        self.loader.load_state_dict(state)
+
+    def close(self):
+        self.loader.close()
+
+
+@pytest.mark.parametrize("kind", ["knonik", "robomimic-hdf5", "memmap"],
+                         ids=["knonik", "robomimic-hdf5", "memmap"])
+def test_resumed_run_sees_the_batches_it_would_have_seen(kind, sources, tmp_path):
+    from knonik_torchrl.trainers.data import open_training_data
+
+    if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
+        pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
+    data = sources / "knk" if kind == "knonik" else sources / "task0.hdf5"
+    loader_kwargs = {"cache_dir": str(tmp_path / "cache")} if kind == "knonik" else {}
+    kw = {"data": str(data), "loader": kind, "steps_per_epoch": 4, "num_workers": 0,
+          "loader_kwargs": loader_kwargs, "epochs": 3}
+    # 4 steps of 4 windows per epoch, a crash in epoch 3: the checkpoint of epoch 2 leaves
+    # robomimic mid-way through its second pass over 45 windows, so resuming skips into it.
+    opened = open_training_data(kind, data, task=0, batch_size=4, seq_len=5, seed=0,
+                                obs_keys=["agentview_rgb", "eye_in_hand_rgb", "joint_states",
+                                          "gripper_states"], num_workers=0, **loader_kwargs)
+    opened.loader = CrashingLoader(opened.loader, after=10)
+    with pytest.raises(Crash):
+        train(config(tmp_path, **kw), data=opened)
+    opened.close()
+    resumed = train(config(tmp_path, resume=str(tmp_path / "run" / "latest.pt"), **kw))
+    straight = train(config(tmp_path, out=str(tmp_path / "straight"), **kw))
+    assert resumed["loss_curve"] == straight["loss_curve"]
+    want = load_policy(tmp_path / "straight" / "latest.pt")[0].state_dict()
+    got = load_policy(tmp_path / "run" / "latest.pt")[0].state_dict()
+    for key, value in got.items():
+        torch.testing.assert_close(value, want[key], msg=key)

@@ -128,22 +128,77 @@ def to_common(
 
 
 class _Loader:
-    """An endless iterable of common-format batches (``iter`` restarts nothing)."""
+    """An endless iterable of common-format batches (``iter`` restarts nothing).
 
-    def __init__(self, kind: str, next_batch: Any, closer: Any = None, **info: Any) -> None:
+    ``state_dict()`` / ``load_state_dict()`` save and restore the position in the
+    sampling sequence, so a resumed training run sees the batches the interrupted one
+    would have seen next (without replay-buffer ``prefetch``, whose threads sample ahead).
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        next_batch: Any,
+        closer: Any = None,
+        *,
+        get_state: Any = None,
+        set_state: Any = None,
+        **info: Any,
+    ) -> None:
         self.kind = kind
         self._next = next_batch
         self._closer = closer
+        self._get_state = get_state
+        self._set_state = set_state
         self.info = info
 
     def __iter__(self) -> Iterator[TensorDict]:
         while True:
             yield self._next()
 
+    def state_dict(self) -> dict[str, Any]:
+        """The sampling position (``{"kind": ..., ...}``)."""
+        if self._get_state is None:
+            raise NotImplementedError(f"the {self.kind!r} loader cannot save its position")
+        return {"kind": self.kind, **self._get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from a position saved by :meth:`state_dict` of the same kind of loader."""
+        if state.get("kind") != self.kind:
+            raise ValueError(
+                f"load_state_dict: the state was saved by a {state.get('kind')!r} loader, "
+                f"this one is {self.kind!r}."
+            )
+        if self._set_state is None:
+            raise NotImplementedError(f"the {self.kind!r} loader cannot restore a position")
+        self._set_state({k: v for k, v in state.items() if k != "kind"})
+
     def close(self) -> None:
         if self._closer is not None:
             self._closer()
             self._closer = None
+
+
+class _ResumableRandomSampler(torch.utils.data.RandomSampler):
+    """``RandomSampler`` (the same permutations for a generator) whose position restores.
+
+    It records the generator state at the start of each pass, and can start a pass
+    ``skip`` indices in, so a loader that knows how many batches it handed out can
+    continue exactly where it stopped without loading the skipped samples.
+    """
+
+    def __init__(self, data_source: Any, generator: torch.Generator) -> None:
+        super().__init__(data_source, generator=generator)
+        self.pass_state: torch.Tensor = generator.get_state()
+        self.skip = 0
+
+    def __iter__(self) -> Iterator[int]:
+        assert self.generator is not None
+        self.pass_state = self.generator.get_state()
+        skip, self.skip = self.skip, 0
+        for i, index in enumerate(super().__iter__()):
+            if i >= skip:
+                yield index
 
 
 def make_loader(
@@ -213,6 +268,8 @@ def make_loader(
                 rb.sample(), kind, batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys
             ),
             storage.close,
+            get_state=lambda: {"sampler": rb.sampler.state_dict()},
+            set_state=lambda state: rb.sampler.load_state_dict(state["sampler"]),
             storage=storage,
             buffer=rb,
         )
@@ -272,15 +329,16 @@ def _robomimic_loader(
         datasets = [robomimic_dataset(f, seq_len, obs_keys) for f in _hdf5_files(source)]
     dataset: torch.utils.data.ConcatDataset = torch.utils.data.ConcatDataset(datasets)
     generator = torch.Generator().manual_seed(seed)
+    sampler = _ResumableRandomSampler(dataset, generator)
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=batch_size,
-        sampler=torch.utils.data.RandomSampler(dataset, generator=generator),
+        sampler=sampler,
         num_workers=num_workers,
         persistent_workers=num_workers > 0,
         drop_last=True,
     )
-    state: dict[str, Any] = {"it": None}
+    state: dict[str, Any] = {"it": None, "handed": 0}
 
     def next_batch() -> TensorDict:
         while True:
@@ -289,18 +347,35 @@ def _robomimic_loader(
             try:
                 raw = next(state["it"])
             except StopIteration:
-                state["it"] = None
+                state["it"], state["handed"] = None, 0
                 continue
+            state["handed"] += 1
             return to_common(
                 raw, "robomimic-hdf5", batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys
             )
 
+    def get_state() -> dict[str, Any]:
+        if state["it"] is None:  # between passes: the next pass starts from the generator
+            return {"pass_generator": generator.get_state(), "batches": 0}
+        return {"pass_generator": sampler.pass_state.clone(), "batches": state["handed"]}
+
+    def set_state(saved: dict[str, Any]) -> None:
+        # The next iter(loader) starts a pass from here (persistent workers drop the
+        # batches they had in flight when the DataLoader resets them).
+        generator.set_state(saved["pass_generator"])
+        sampler.skip = int(saved["batches"]) * batch_size
+        state["it"], state["handed"] = None, int(saved["batches"])
+
     def close() -> None:
-        it = state.pop("it", None)
+        it = state.get("it")
+        state["it"] = None
         if it is not None and hasattr(it, "_shutdown_workers"):
             it._shutdown_workers()
 
-    return _Loader("robomimic-hdf5", next_batch, close, dataset=dataset, loader=loader)
+    return _Loader(
+        "robomimic-hdf5", next_batch, close, get_state=get_state, set_state=set_state,
+        dataset=dataset, loader=loader,
+    )
 
 
 def _torchrl_loader(
@@ -361,4 +436,11 @@ def _torchrl_loader(
         if tmp is not None:
             tmp.cleanup()
 
-    return _Loader(kind, next_batch, close, storage=storage, buffer=rb, scratch_dir=scratch_dir)
+    def set_state(state: dict[str, Any]) -> None:
+        rb._rng.set_state(state["generator"])
+
+    return _Loader(
+        kind, next_batch, close,
+        get_state=lambda: {"generator": rb._rng.get_state().clone()}, set_state=set_state,
+        storage=storage, buffer=rb, scratch_dir=scratch_dir,
+    )

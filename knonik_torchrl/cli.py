@@ -174,6 +174,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.max_active_episodes is not None:
         loader_kwargs["max_active_episodes"] = args.max_active_episodes
     config = TrainConfig(
+        policy_overrides=_policy_overrides(args.policy_set),
         data=args.data,
         task=args.task,
         out=args.out,
@@ -202,6 +203,34 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )
     print(format_train_summary(train(config), args.out))
     return 0
+
+
+def _policy_overrides(items: list[str] | None) -> dict[str, object]:
+    """``["action_noise=0.05", "gmm_modes=3"]`` -> PolicyConfig overrides, typed by field."""
+    import dataclasses
+
+    from knonik_torchrl.policies import PolicyConfig
+
+    fields = {f.name: f for f in dataclasses.fields(PolicyConfig)}
+    scalar = {"int": int, "float": float, "str": str, "int | None": int}
+    out: dict[str, object] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--policy-set {item!r}: expected KEY=VALUE")
+        field = fields.get(key)
+        kind = scalar.get(str(field.type)) if field is not None else None
+        if kind is None:
+            settable = sorted(k for k, f in fields.items() if str(f.type) in scalar)
+            raise SystemExit(
+                f"--policy-set {item!r}: {key!r} is not a settable PolicyConfig field; "
+                f"use one of {settable}"
+            )
+        try:
+            out[key] = kind(value)
+        except ValueError:
+            raise SystemExit(f"--policy-set {item!r}: {value!r} is not a {kind.__name__}") from None
+    return out
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -283,6 +312,9 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps-per-epoch", type=int, default=None,
                    help="batches per epoch (default: one pass over the loader)")
     p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (LIBERO: 1e-4)")
+    p.add_argument("--policy-set", action="append", metavar="KEY=VALUE",
+                   help="override one PolicyConfig field of --config, e.g. action_noise=0.05 "
+                   "(repeatable)")
     p.add_argument("--eval-every", type=int, default=0,
                    help="evaluate every N epochs and keep the best checkpoint (0: never)")
     p.add_argument("--eval-rollouts", type=int, default=20, help="rollouts per online evaluation")

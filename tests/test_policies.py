@@ -194,3 +194,21 @@ def test_learned_language_is_the_default_and_minilm_is_optional():
     assert policy.task_embedding.kind == "learned"
     with pytest.raises(ValueError, match=re.escape("unknown language kind 'bert'")):
         BCTransformerPolicy(TINY.replace(language="bert"))
+
+
+def test_action_noise_perturbs_training_targets_only():
+    torch.manual_seed(0)
+    clean = BCTransformerPolicy(TINY.replace(color_jitter=0.0, translation=0))
+    noisy = BCTransformerPolicy(TINY.replace(color_jitter=0.0, translation=0, action_noise=0.1))
+    noisy.load_state_dict(clean.state_dict())
+    batch = make_batch(2, 3, 16)
+    for p in (clean, noisy):
+        p.eval()
+    assert torch.equal(clean.loss(batch, 0), noisy.loss(batch, 0))  # evaluation: clean targets
+    noisy.train()
+    clean.train()
+    torch.manual_seed(1)
+    a = noisy.loss(batch, 0)
+    torch.manual_seed(1)
+    b = clean.loss(batch, 0)  # same dropout draws; only the target noise differs
+    assert not torch.allclose(a, b)

@@ -30,13 +30,27 @@ def test_train_command_writes_metrics(tmp_path, episode_factory, capsys):
     code = main([
         "train", "--data", str(data), "--task", "0", "--epochs", "1", "--steps-per-epoch", "1",
         "--batch-size", "2", "--seq-len", "4", "--out", str(out), "--no-progress",
-        "--threads", "1",
+        "--threads", "1", "--policy-set", "action_noise=0.05", "--policy-set", "gmm_modes=3",
     ])
     assert code == 0
     printed = capsys.readouterr().out
     assert "data wait gap/(step+gap)" in printed
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["steps"] == 1 and metrics["config"]["loader"] == "knonik"
+    from knonik_torchrl.trainers import load_policy
+
+    policy, _ = load_policy(out / "latest.pt")
+    assert policy.config.action_noise == 0.05 and policy.config.gmm_modes == 3
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [("gmm_modes", "expected KEY=VALUE"), ("gmm_modes=x", "'x' is not a int"),
+     ("resnet_widths=1", "not a settable PolicyConfig field")],
+)
+def test_policy_set_errors_name_the_item(tmp_path, item, message, capsys):
+    with pytest.raises(SystemExit, match=message):
+        main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--policy-set", item])
 
 
 def test_missing_data_is_a_usage_error(tmp_path, capsys):

@@ -158,6 +158,8 @@ class BCTransformerPolicy(nn.Module):
         dist = self(batch["obs"], tid, augment=self.training)
         dev = next(self.parameters()).device
         actions = batch["actions"].to(dev, torch.float32)
+        if self.training and self.config.action_noise > 0:
+            actions = actions + self.config.action_noise * torch.randn_like(actions)
         mask = batch.get("mask", None)
         return GMMHead.nll(dist, actions, None if mask is None else mask.to(dev))
 

@@ -42,6 +42,12 @@ class PolicyConfig:
         color_jitter: brightness/contrast/saturation/hue strength (LIBERO: 0.3).
         color_jitter_skip: probability a sample is left un-jittered (LIBERO: 0.1).
         translation: random-shift range in pixels (LIBERO: 8, i.e. pad 4 and crop).
+        action_noise: std of Gaussian noise added to the target actions in training (LIBERO:
+            0). Scripted demonstrations hold some action dimensions exactly constant (zero
+            rotation, a saturated gripper); a GMM then buys unbounded likelihood by
+            shrinking those dimensions' std to ``gmm_min_std`` and its mixture weights stop
+            tracking the motion. Noise on the targets bounds every dimension's likelihood
+            alike, so the position dimensions drive the loss.
         action_dim: action width (7 for LIBERO's OSC_POSE + gripper).
     """
 
@@ -68,6 +74,7 @@ class PolicyConfig:
     color_jitter: float = 0.3
     color_jitter_skip: float = 0.1
     translation: int = 8
+    action_noise: float = 0.0
     action_dim: int = 7
     extra: dict[str, Any] = field(default_factory=dict)
 

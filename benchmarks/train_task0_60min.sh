@@ -3,12 +3,14 @@
 # the Knonik loader, 60 minutes of training, then 20-rollout evaluations of the best and
 # latest checkpoints. Run from the repository root after `make setup`; ~90 min on 2 cores.
 # Collection and conversion are skipped when $OUT/lossless already holds a dataset.
-# Environment: OUT (run folder), THREADS (torch threads, default 2), EPOCHS (default 40).
+# Environment: OUT (run folder), THREADS (torch threads, default 2), EPOCHS (default 70),
+# LR (AdamW learning rate, default 1e-3: LIBERO's 1e-4 is tuned for 50 epochs x 50 demos).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/task0_60min}
 THREADS=${THREADS:-2}
-EPOCHS=${EPOCHS:-40}
+EPOCHS=${EPOCHS:-70}
+LR=${LR:-1e-3}
 K=.venv/bin/knonik
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 mkdir -p "$OUT"
@@ -21,7 +23,7 @@ if [ ! -f "$OUT/lossless/manifest.json" ]; then
 fi
 stamp "training ($EPOCHS epochs at most, 60 minutes of training at most)"
 $K train --data "$OUT/lossless" --task 0 --config cpu-small --loader knonik --seed 0 \
-  --epochs "$EPOCHS" --max-train-minutes 60 --eval-every 5 --eval-rollouts 4 --eval-workers 2 \
+  --epochs "$EPOCHS" --lr "$LR" --max-train-minutes 60 --eval-every 10 --eval-rollouts 4 --eval-workers 2 \
   --threads "$THREADS" --out "$OUT/knonik" --no-progress
 for ckpt in best latest; do
   stamp "evaluating $ckpt.pt over 20 rollouts"

@@ -212,7 +212,15 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
     from knonik_torchrl.policies import PolicyConfig
 
     fields = {f.name: f for f in dataclasses.fields(PolicyConfig)}
-    scalar = {"int": int, "float": float, "str": str, "int | None": int}
+    def boolean(value: str) -> bool:
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(value)
+
+    boolean.__name__ = "bool"
+    scalar = {"int": int, "float": float, "str": str, "int | None": int, "bool": boolean}
     out: dict[str, object] = {}
     for item in items or []:
         key, sep, value = item.partition("=")

@@ -180,4 +180,7 @@ class BCTransformerPolicy(nn.Module):
         self._queue = self._queue[-self.config.seq_len :]
         tokens = torch.cat(self._queue, dim=1)
         feat = self.transformer(tokens)[:, -1, 0]
-        return self.head(feat).sample()
+        dist = self.head(feat)
+        if self.config.gmm_low_noise_eval:
+            return GMMHead.sample_low_noise(dist)
+        return dist.sample()

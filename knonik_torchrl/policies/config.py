@@ -39,6 +39,8 @@ class PolicyConfig:
         transformer_*: the temporal transformer (LIBERO: 4 layers, 6 heads of 64, MLP 256,
             dropout 0.1, window 10).
         gmm_*: the GMM head (LIBERO: 5 modes, 2 hidden layers of 1024, min std 1e-4).
+            ``gmm_low_noise_eval``: act with the mean of a mode drawn by weight instead of
+            a full sample (robomimic's ``low_noise_eval``; LIBERO: off).
         color_jitter: brightness/contrast/saturation/hue strength (LIBERO: 0.3).
         color_jitter_skip: probability a sample is left un-jittered (LIBERO: 0.1).
         translation: random-shift range in pixels (LIBERO: 8, i.e. pad 4 and crop).
@@ -71,6 +73,7 @@ class PolicyConfig:
     gmm_hidden: int = 1024
     gmm_layers: int = 2
     gmm_min_std: float = 1e-4
+    gmm_low_noise_eval: bool = False
     color_jitter: float = 0.3
     color_jitter_skip: float = 0.1
     translation: int = 8
@@ -101,6 +104,12 @@ POLICY_CONFIGS: dict[str, PolicyConfig] = {
     "paper": PolicyConfig(),
     # Trains in minutes per epoch on 2 CPU cores: 64 px cameras, half-width ResNet,
     # 2-layer transformer, smaller GMM trunk. Same architecture, same augmentations.
+    # A 0.05 std floor: scripted demos hold rotation at exactly 0 and the gripper at
+    # exactly +-1, and with LIBERO's 1e-4 floor those dimensions' stds collapse, after
+    # which any change of the features costs tens of nats and the trunk stops learning
+    # (measured on task 0: no position or gripper skill after 1,400 steps, where the same
+    # trunk with an MSE head learnt both in 200). With the floor, acting uses the mode
+    # mean (low-noise evaluation), so the floor adds no action noise in rollouts.
     "cpu-small": PolicyConfig(
         image_size=64,
         resnet_widths=(32, 64),
@@ -112,6 +121,8 @@ POLICY_CONFIGS: dict[str, PolicyConfig] = {
         transformer_head_size=32,
         transformer_mlp=128,
         gmm_hidden=256,
+        gmm_min_std=0.05,
+        gmm_low_noise_eval=True,
         translation=4,
     ),
 }

@@ -53,6 +53,14 @@ class GMMHead(nn.Module):
         return D.MixtureSameFamily(D.Categorical(logits=self.logits(h)), comp)
 
     @staticmethod
+    def sample_low_noise(dist: D.MixtureSameFamily) -> torch.Tensor:
+        """A mode drawn by its weight, then that mode's mean (robomimic's ``low_noise_eval``)."""
+        idx = dist.mixture_distribution.sample()
+        means = dist.component_distribution.mean  # [..., modes, A]
+        index = idx[..., None, None].expand(*idx.shape, 1, means.shape[-1])
+        return means.gather(-2, index).squeeze(-2)
+
+    @staticmethod
     def nll(
         dist: D.MixtureSameFamily, actions: torch.Tensor, mask: torch.Tensor | None = None
     ) -> torch.Tensor:

@@ -221,8 +221,10 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         out["setup_s"] = time.perf_counter() - t0
         it = iter(loader)
         t1 = time.perf_counter()
-        next(it)
+        first = next(it)
         now = time.perf_counter()
+        out["batch_bytes"] = int(sum(v.numel() * v.element_size() for v in first.values(True, True)))
+        del first
         out["ttfb_s"] = now - t0
         cold = [now - t1]
         for _ in range(cfg["cold_batches"] - 1):
@@ -414,8 +416,11 @@ def acceptance(results: dict[str, Any], episode_bytes: float) -> dict[str, Any]:
     full, half = get("K lossy ram cap=8"), next((r for n, r in results.items() if "half" in n and "error" not in r), None)
     for n, r in results.items():
         if n.startswith("K") and "cap=8" in n and "error" not in r:
+            # Decomposed for the reader: one output batch (the pooled buffers every loop
+            # holds) is part of the RSS the check counts.
             checks[f"RSS <= 1.5 x 8 decoded episodes + baseline: {n}"] = {
                 "rss_above_baseline_mib": r["rss_above_baseline"] / 2**20, "budget_mib": budget / 2**20,
+                "of_which_output_batch_mib": r.get("batch_bytes", 0) / 2**20,
                 "ok": r["rss_above_baseline"] <= budget}
     if full and half:
         growth = full["rss_above_baseline"] / max(1, half["rss_above_baseline"])

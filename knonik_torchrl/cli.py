@@ -220,7 +220,9 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
         raise ValueError(value)
 
     boolean.__name__ = "bool"
-    scalar = {"int": int, "float": float, "str": str, "int | None": int, "bool": boolean}
+    scalar: dict[str, Callable[[str], object]] = {
+        "int": int, "float": float, "str": str, "int | None": int, "bool": boolean,
+    }
     out: dict[str, object] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -237,7 +239,8 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
         try:
             out[key] = kind(value)
         except ValueError:
-            raise SystemExit(f"--policy-set {item!r}: {value!r} is not a {kind.__name__}") from None
+            name = getattr(kind, "__name__", "value")
+            raise SystemExit(f"--policy-set {item!r}: {value!r} is not a {name}") from None
     return out
 
 

@@ -31,11 +31,16 @@ def sources(tmp_path_factory, episode_factory):
     return {"hdf5": str(root), "knonik": str(root / "knk"), "cache": str(root / "cache")}
 
 
-@pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
-def test_every_loader_yields_the_common_format(kind, sources):
+def source_of(kind, sources):
+    """The source loader ``kind`` reads (skips a missing robomimic)."""
     if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
         pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
-    source = sources["knonik"] if kind in ("knonik", "compressed") else sources["hdf5"]
+    return sources["knonik"] if kind in ("knonik", "compressed") else sources["hdf5"]
+
+
+@pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
+def test_every_loader_yields_the_common_format(kind, sources):
+    source = source_of(kind, sources)
     loader = make_loader(
         kind, source, batch_size=4, seq_len=5, num_workers=0, cache_dir=sources["cache"]
     )
@@ -69,9 +74,7 @@ def test_unknown_kind():
 
 @pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
 def test_loader_state_resumes_the_exact_sequence(kind, sources, tmp_path):
-    if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
-        pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
-    source = sources["knonik"] if kind in ("knonik", "compressed") else sources["hdf5"]
+    source = source_of(kind, sources)
 
     def open_loader():
         return make_loader(

@@ -157,15 +157,23 @@ def sources(tmp_path_factory, episode_factory):
     return root
 
 
-@pytest.mark.parametrize("kind", ["knonik", "robomimic-hdf5", "memmap"],
-                         ids=["knonik", "robomimic-hdf5", "memmap"])
-def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
+LOADERS = ["knonik", "robomimic-hdf5", "memmap"]
+
+
+def loader_source(kind, sources, cache_dir):
+    """``(data, loader_kwargs)`` of loader ``kind`` over the module's sources (skips a
+    missing robomimic)."""
     if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
         pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
     data = sources / "knk" if kind == "knonik" else sources / "task0.hdf5"
+    return data, {"cache_dir": str(cache_dir)} if kind == "knonik" else {}
+
+
+@pytest.mark.parametrize("kind", LOADERS, ids=LOADERS)
+def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
+    data, loader_kwargs = loader_source(kind, sources, sources / "cache")
     cfg = config(tmp_path, data=str(data), loader=kind, epochs=1, steps_per_epoch=2,
-                 num_workers=0, loader_kwargs={"cache_dir": str(sources / "cache")}
-                 if kind == "knonik" else {})
+                 num_workers=0, loader_kwargs=loader_kwargs)
     metrics = train(cfg)
     assert metrics["steps"] == 2 and metrics["loader"]["kind"] == kind
     assert metrics["loader"]["windows"] == 12 + 15 + 18  # task 0's steps only
@@ -203,15 +211,11 @@ class CrashingLoader:
         self.loader.close()
 
 
-@pytest.mark.parametrize("kind", ["knonik", "robomimic-hdf5", "memmap"],
-                         ids=["knonik", "robomimic-hdf5", "memmap"])
+@pytest.mark.parametrize("kind", LOADERS, ids=LOADERS)
 def test_resumed_run_sees_the_batches_it_would_have_seen(kind, sources, tmp_path):
     from knonik_torchrl.trainers.data import open_training_data
 
-    if kind == "robomimic-hdf5" and not HAS_ROBOMIMIC:
-        pytest.skip("robomimic is not installed (pip install --no-deps robomimic==0.3.0 termcolor)")
-    data = sources / "knk" if kind == "knonik" else sources / "task0.hdf5"
-    loader_kwargs = {"cache_dir": str(tmp_path / "cache")} if kind == "knonik" else {}
+    data, loader_kwargs = loader_source(kind, sources, tmp_path / "cache")
     kw = {"data": str(data), "loader": kind, "steps_per_epoch": 4, "num_workers": 0,
           "loader_kwargs": loader_kwargs, "epochs": 3}
     # 4 steps of 4 windows per epoch, a crash in epoch 3: the checkpoint of epoch 2 leaves

@@ -212,6 +212,7 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
     from knonik_torchrl.policies import PolicyConfig
 
     fields = {f.name: f for f in dataclasses.fields(PolicyConfig)}
+
     def boolean(value: str) -> bool:
         if value.lower() in ("1", "true", "yes", "on"):
             return True
@@ -219,7 +220,6 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
             return False
         raise ValueError(value)
 
-    boolean.__name__ = "bool"
     scalar: dict[str, Callable[[str], object]] = {
         "int": int, "float": float, "str": str, "int | None": int, "bool": boolean,
     }
@@ -230,7 +230,7 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
             raise SystemExit(f"--policy-set {item!r}: expected KEY=VALUE")
         field = fields.get(key)
         kind = scalar.get(str(field.type)) if field is not None else None
-        if kind is None:
+        if field is None or kind is None:
             settable = sorted(k for k, f in fields.items() if str(f.type) in scalar)
             raise SystemExit(
                 f"--policy-set {item!r}: {key!r} is not a settable PolicyConfig field; "
@@ -239,8 +239,7 @@ def _policy_overrides(items: list[str] | None) -> dict[str, object]:
         try:
             out[key] = kind(value)
         except ValueError:
-            name = getattr(kind, "__name__", "value")
-            raise SystemExit(f"--policy-set {item!r}: {value!r} is not a {name}") from None
+            raise SystemExit(f"--policy-set {item!r}: {value!r} is not a {field.type}") from None
     return out
 
 

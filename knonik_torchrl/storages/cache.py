@@ -178,7 +178,7 @@ class EpisodeCache:
         assert capacity is not None
 
         def fits() -> bool:
-            return len(self._entries) + _PENDING_WEIGHT * (len(self._pending) + 1) <= capacity
+            return len(self._entries) + len(self._pending) + 1 <= capacity
 
         while not fits():
             victim = next((e for e in self._entries if e not in keep), None)
@@ -293,9 +293,6 @@ def _libc() -> Any:
 
 _LIBC = _libc()
 _MALLOC_BOUNDED = False
-# A decode in flight holds its output plus the compressed blob and a few decoder frames
-# (measured on a lossless LIBERO-Object episode: 11.4 MiB output, 13.0 MiB peak).
-_PENDING_WEIGHT = 1
 
 
 def bound_malloc_retention() -> bool:

@@ -89,6 +89,48 @@ def test_capped_cache_decodes_on_every_worker_at_once(mode, tmp_path):
     cache.close()
 
 
+@pytest.mark.parametrize("mode", ["ram", "mmap"])
+def test_byte_cap_counts_long_episodes_and_decodes_in_flight(mode, tmp_path):
+    # Episode e holds e rows of 8 float64 per key (2 keys): 128 * e bytes decoded.
+    def rows(episode):
+        return 128 * episode
+
+    peak = {"held": 0}
+    holder: dict[str, EpisodeCache] = {}
+
+    def decode(episode, keys):
+        peak["held"] = max(peak["held"], holder["cache"].held_bytes())
+        return {k: np.full((episode, 8), episode, dtype=np.float64) for k in keys}
+
+    cache = EpisodeCache(
+        decode, Source.token, ["a", "b"], mode=mode, cache_dir=str(tmp_path), capacity=4,
+        capacity_bytes=128 * 10, nbytes=rows, num_workers=2,
+    )
+    holder["cache"] = cache
+    cache.prefetch([2, 3, 4, 6])  # 2 + 3 + 4 fit in 10 rows' budget; 6 must wait
+    cache.wait()
+    assert sorted(cache.resident()) == [2, 3, 4]
+    cache.prefetch([6, 2])  # 6 evicts the least recently used episodes not hinted
+    cache.wait()
+    assert sorted(cache.resident()) == [2, 6]
+    cache.prefetch([])  # drop the hint: the hinted episodes are never evicted for a read
+    for episode in [5, 1, 7, 3, 2, 8]:
+        cache.get_many([episode])
+        assert cache.held_bytes() <= 128 * 10
+    assert peak["held"] <= 128 * 10  # never over, decodes in flight included
+    big = cache.get(12)  # larger than the whole budget: still served, alone
+    assert big["a"].shape == (12, 8) and cache.resident() == [12]
+    cache.close()
+
+
+def test_byte_cap_needs_a_size_function(tmp_path):
+    with pytest.raises(
+        ValueError,
+        match=re.escape("capacity_bytes=100 needs to be >= 1 and an nbytes(episode) function"),
+    ):
+        make("ram", tmp_path, capacity_bytes=100)
+
+
 def test_mmap_files_are_reused_across_instances(tmp_path):
     src, cache = make("mmap", tmp_path, transform=lambda k, a: a.astype(np.float32), suffix=".f32")
     first = cache.get(4)

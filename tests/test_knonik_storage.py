@@ -146,6 +146,28 @@ def test_max_active_episodes_caps_the_cache(dataset_path, tmp_path, cache):  # n
     storage.close()
 
 
+@pytest.mark.parametrize("cache", CACHES, ids=CACHES)
+def test_cap_bounds_decoded_bytes_whatever_the_episode_lengths(dataset_path, tmp_path, cache):  # noqa: F811
+    # LENGTHS run from 7 to 20 steps: a count cap alone would let the long ones pile up.
+    storage = KnonikStorage(dataset_path, cache=cache, cache_dir=tmp_path, max_active_episodes=3)
+    budget = storage.max_active_bytes
+    per_step = storage.step_bytes
+    assert budget == int(np.ceil(3 * np.mean(LENGTHS) * per_step))
+    arrays = storage._cache.get(2)
+    assert sum(a.nbytes for a in arrays.values()) == storage.episode_nbytes(2) == 20 * per_step
+    sampler = KnonikWindowSampler(4, seed=2)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8)
+    for _ in range(60):
+        rb.sample()
+        held = storage._cache.held_bytes()
+        resident = sum(
+            a.nbytes for e in storage._cache.resident() for a in storage._cache._entries[e].values()
+        )
+        assert resident <= held <= budget
+    assert KnonikStorage(dataset_path, cache=cache).max_active_bytes is None
+    storage.close()
+
+
 def test_episode_subset_quarantine_and_selection(tmp_path, episode_factory):
     path = tmp_path / "q"
     with DatasetWriter(path) as w:

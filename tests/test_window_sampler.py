@@ -130,11 +130,31 @@ def test_pool_holds_few_episodes_and_yields_each_window_once_per_pass():
 
 
 def test_pool_size_comes_from_the_storage_cap():
-    storage = FakeStorage(LENGTHS, max_active_episodes=4)
+    storage = FakeStorage([10] * 8, max_active_episodes=4)
     sampler = KnonikWindowSampler(10, seed=0)
     sampler.sample(storage, 8)
     assert len(sampler._pool) == 3  # 4 - 1 episode decoded ahead
     assert all(len(h) <= 4 for h in storage.prefetched)
+
+
+def test_capped_pool_holds_at_most_its_share_of_mean_length_steps():
+    # The storage caps bytes at k mean-sized episodes, so the pool takes fewer long ones.
+    lengths = [4, 4, 4, 40, 4, 36, 4, 4, 30, 4]
+    storage = FakeStorage(lengths, max_active_episodes=4)
+    sampler = KnonikWindowSampler(5, seed=3)
+    budget = 3 * np.mean(lengths)  # (4 - 1 decoded ahead) mean-sized episodes
+    sizes, seen = [], Counter()
+    for _ in range(200):
+        index, _ = sampler.sample(storage, 4)
+        seen.update(np.searchsorted(np.cumsum(lengths), index[:, 0].numpy(), side="right"))
+        pool = [lengths[entry[0]] for entry in sampler._pool]
+        assert len(pool) <= 3
+        assert sum(pool) <= budget or len(pool) == 1, pool
+        sizes.append(len(pool))
+    assert min(sizes) < 3 <= max(sizes)  # long episodes left places empty, short ones filled
+    # every episode still yields windows in proportion to its length
+    share = np.array([seen[e] for e in range(len(lengths))]) / sum(seen.values())
+    assert np.allclose(share, np.array(lengths) / sum(lengths), atol=0.03)
 
 
 @pytest.mark.parametrize("mode", list(MODES), ids=list(MODES))

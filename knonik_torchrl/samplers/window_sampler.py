@@ -41,8 +41,10 @@ class KnonikWindowSampler(Sampler):
     * ``without_replacement=True``: epoch-style, a seeded permutation of all windows per
       epoch (``shuffle=False``: in order); ``ran_out`` turns True when an epoch ends;
     * an active pool, when ``pool_size`` is given or the storage has
-      ``max_active_episodes=k`` (the pool then holds ``k - prefetch_depth`` episodes, so
-      the episodes decoded ahead fit in the cache too): episodes enter in a seeded global
+      ``max_active_episodes=k`` (the pool then holds at most ``k - prefetch_depth``
+      episodes and at most ``(k - prefetch_depth) * mean length`` steps, so the pool and
+      the episodes decoded ahead fit in the storage's cache, which caps episodes and
+      bytes; a long episode simply leaves fewer places): episodes enter in a seeded global
       permutation, windows are drawn from the pool in proportion to episode length and
       without replacement inside an episode, an episode retires once it has yielded all
       its windows (the first pool is staggered so retirements are spread out), and the
@@ -165,6 +167,8 @@ class KnonikWindowSampler(Sampler):
         self._index: WindowIndex | None = None
         self._sub: WindowIndex | None = None
         self._episodes = np.zeros(0, dtype=np.int64)
+        self._sub_lengths = np.zeros(0, dtype=np.int64)
+        self._pool_steps: float | None = None
         self._orders: dict[tuple[int, int], np.ndarray] = {}
         self._perm: tuple[int, np.ndarray] | None = None
         self._warm_order: np.ndarray | None = None
@@ -186,8 +190,9 @@ class KnonikWindowSampler(Sampler):
         if not self.shuffle:
             order = np.arange(lengths.size)
         self._episodes = np.sort(order[self.rank :: self.world_size]).astype(np.int64)
+        self._sub_lengths = lengths[self._episodes]
         self._sub = WindowIndex(
-            lengths[self._episodes], self.seq_len, frame_stack=self.frame_stack, pad=self.pad
+            self._sub_lengths, self.seq_len, frame_stack=self.frame_stack, pad=self.pad
         )
         self._orders.clear()
         self._perm = None
@@ -204,24 +209,30 @@ class KnonikWindowSampler(Sampler):
                 "shorter seq_len."
             )
 
-    def _pool_capacity(self, storage: Any) -> tuple[int | None, int]:
+    def _pool_capacity(self, storage: Any) -> tuple[int | None, int, float | None]:
+        """``(most episodes, prefetch depth, most steps)`` of the active pool."""
         depth = self.prefetch_depth
         if self.pool_size is not None:
-            return self.pool_size, 2 if depth is None else depth
+            return self.pool_size, 2 if depth is None else depth, None
         k = getattr(storage, "max_active_episodes", None)
         if k is None:
-            return None, 0
+            return None, 0, None
         if depth is None:
             depth = 0 if k == 1 else 1 if k <= 4 else 2
-        return max(1, int(k) - depth), depth
+        size = max(1, int(k) - depth)
+        lengths = np.asarray(storage.episode_lengths)
+        # the storage caps bytes at k mean-sized episodes: the pool leaves room for depth
+        steps = size * float(lengths.mean()) if lengths.size else None
+        return size, depth, steps
 
     # --------------------------------------------------------------- sampling
     def _draw(self, storage: Any, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """``(sub_episode, anchor)`` of ``batch_size`` windows, and hint prefetches."""
         self._ensure_geometry(storage)
         assert self._sub is not None
-        pool, depth = self._pool_capacity(storage)
+        pool, depth, steps = self._pool_capacity(storage)
         if pool is not None:
+            self._pool_steps = steps
             return self._draw_pool(storage, batch_size, pool, depth)
         n = len(self._sub)
         prefix = self._warmup_prefix(batch_size)
@@ -373,9 +384,18 @@ class KnonikWindowSampler(Sampler):
         return order
 
     def _fill_pool(self, size: int) -> None:
+        """Top the pool up to ``size`` episodes, within the step budget (one at least)."""
         assert self._sub is not None
-        first = not self._pool
+        # the very first pool (nothing taken from the queue yet) is staggered; a pool
+        # emptied later (one long episode at a time) refills with whole shares
+        first = not self._pool and self._queue_epoch == 0 and self._queue_pos == 0
+        budget = self._pool_steps
+        held = sum(int(self._sub_lengths[entry[0]]) for entry in self._pool)
         while len(self._pool) < size:
+            if budget is not None and self._pool:
+                upcoming = self._peek_queue(1)
+                if upcoming and held + int(self._sub_lengths[upcoming[0]]) > budget:
+                    break  # wait for a retirement to make room
             epoch = self._queue_epoch
             sub_ep = self._next_queued()
             count = int(self._sub.counts[sub_ep])
@@ -385,6 +405,7 @@ class KnonikWindowSampler(Sampler):
                 rank = size - len(self._pool) if self._warming else len(self._pool) + 1
                 share = max(1, math.ceil(count * rank / size))
             self._pool.append([sub_ep, epoch, share, 0])
+            held += int(self._sub_lengths[sub_ep])
 
     def _draw_pool(
         self, storage: Any, batch_size: int, size: int, depth: int
@@ -394,7 +415,7 @@ class KnonikWindowSampler(Sampler):
         active = len(self._pool)
         if self._warming:  # batch b draws from the first warmup_episodes * 2**b entries
             active = min(active, self.warmup_episodes << min(self._batches, 62))
-            self._warming = active < size
+            self._warming = active < len(self._pool)
         # The first batch asks only for the episodes it draws from, so that no other
         # decode competes with theirs; later batches hint the pool and the next episodes.
         first = self._warming and self._batches == 0
@@ -409,9 +430,14 @@ class KnonikWindowSampler(Sampler):
         # Episodes that retire during this batch are still read by this batch's
         # ``storage.get``: the hints below keep them first, so the cache does not evict
         # them for the next decode (and then decode them again, synchronously, in get).
+        # Episodes joining the pool during a batch go live with the next batch (unless
+        # every live one retired): a batch reads only the pool it started with, which
+        # fits the storage's cache, while the newcomers decode in the background.
         retired: list[int] = []
+        live = min(active, len(self._pool))
         for i in range(batch_size):
-            live = min(active, len(self._pool))
+            if live == 0:
+                live = min(active, len(self._pool))
             weights = self._sub.counts[[entry[0] for entry in self._pool[:live]]].astype(np.float64)
             j = int(self._np_rng.choice(live, p=weights / weights.sum()))
             entry = self._pool[j]
@@ -420,6 +446,7 @@ class KnonikWindowSampler(Sampler):
             entry[3] += 1
             if entry[3] >= entry[2]:
                 self._pool.pop(j)
+                live -= 1  # the live entries lead the pool; newcomers join at its end
                 retired.append(entry[0])
                 self._fill_pool(size)
                 if not first:

@@ -1,8 +1,10 @@
 """Decoded-episode caches: in process memory (``"ram"``) or memory-mapped files (``"mmap"``).
 
-Both hold at most ``capacity`` decoded episodes (least recently used goes first) and
-decode in background threads on :meth:`EpisodeCache.prefetch`; the video and zstd
-decoders release the GIL, so threads decode in parallel with the training loop.
+Both hold at most ``capacity`` decoded episodes, and (given ``capacity_bytes`` and a
+size function) at most that many decoded bytes, decodes in flight included; the least
+recently used episode goes first. They decode in background threads on
+:meth:`EpisodeCache.prefetch`; the video and zstd decoders release the GIL, so threads
+decode in parallel with the training loop.
 
 The mmap cache writes each decoded array once, as a ``.npy`` file named by the episode's
 cache token (checksum + codec chain) under ``cache_dir``, and maps it read-only: the OS
@@ -32,6 +34,7 @@ CACHE_MODES = ("ram", "mmap")
 
 Decoder = Callable[[int, Sequence[str]], Mapping[str, np.ndarray]]
 Tokenizer = Callable[[int], str]
+Sizer = Callable[[int], int]
 
 
 def default_cache_dir() -> str:
@@ -58,7 +61,14 @@ class EpisodeCache:
 
     Keyword Args:
         mode: ``"ram"`` or ``"mmap"``.
-        capacity: most episodes resident at once (``None``: no cap).
+        capacity: most episodes resident at once, decodes in flight included (``None``:
+            no cap).
+        capacity_bytes: most decoded bytes resident at once, decodes in flight included
+            (counted at their full decoded size); needs ``nbytes``. ``None``: no byte cap.
+            A decode may always start into an empty cache, so an episode larger than
+            the budget is still served.
+        nbytes: ``nbytes(episode) -> int``, the decoded size of an episode (known before
+            decoding it, e.g. from its length and the schema).
         cache_dir: where the mmap cache lives (default :func:`default_cache_dir`).
         num_workers: decode threads (default: the CPU count, at most 8).
         transform: applied to each decoded array before caching (e.g. cast to float32);
@@ -74,6 +84,8 @@ class EpisodeCache:
         *,
         mode: str = "mmap",
         capacity: int | None = None,
+        capacity_bytes: int | None = None,
+        nbytes: Sizer | None = None,
         cache_dir: str | None = None,
         num_workers: int | None = None,
         transform: Callable[[str, np.ndarray], np.ndarray] | None = None,
@@ -83,11 +95,18 @@ class EpisodeCache:
             raise ValueError(f"cache={mode!r} is not a cache mode; use one of {CACHE_MODES}.")
         if capacity is not None and capacity < 1:
             raise ValueError(f"max_active_episodes must be >= 1 or None, got {capacity}.")
+        if capacity_bytes is not None and (capacity_bytes < 1 or nbytes is None):
+            raise ValueError(
+                f"capacity_bytes={capacity_bytes} needs to be >= 1 and an nbytes(episode) "
+                f"function (got nbytes={nbytes!r})."
+            )
         self._decode = decode
         self._token = token
         self.keys = list(keys)
         self.mode = mode
         self.capacity = capacity
+        self.capacity_bytes = capacity_bytes
+        self._nbytes = nbytes
         self.cache_dir = cache_dir or default_cache_dir()
         self.num_workers = num_workers or min(8, os.cpu_count() or 1)
         self._transform = transform
@@ -97,7 +116,7 @@ class EpisodeCache:
         self._lock = threading.Lock()
         self._wanted: list[int] = []
         self._pool: ThreadPoolExecutor | None = None
-        if capacity is not None:
+        if self._capped:
             bound_malloc_retention()
         self.decodes = 0  # episodes decoded by this cache (not found on disk)
         self.loads = 0  # episodes brought into the cache (decoded or mapped)
@@ -121,23 +140,24 @@ class EpisodeCache:
     def get_many(self, episodes: Iterable[int]) -> dict[int, dict[str, np.ndarray]]:
         """Decoded arrays of several episodes, decoding the missing ones in parallel."""
         episodes = list(dict.fromkeys(int(e) for e in episodes))
-        if self.capacity is not None:
+        if self._capped:
             with self._lock:  # make room for the decodes this batch waits on
                 missing = [e for e in episodes if e not in self._entries and e not in self._pending]
-                keep = set(episodes) | set(self._wanted)
-                for _ in missing:
-                    self._make_room(keep)
+                if missing:  # hinted episodes go too, least wanted first, if need be
+                    self._make_room(set(episodes), missing, hinted=self._wanted)
         self.prefetch(episodes, _force=True)
         return {e: self.get(e) for e in episodes}
 
     def prefetch(self, episodes: Iterable[int], *, _force: bool = False) -> None:
-        """Decode ``episodes`` in the background (a hint; the cap is never exceeded).
+        """Decode ``episodes`` in the background (a hint; the caps are never exceeded).
 
         ``episodes`` is in priority order; only the first ``capacity`` are considered.
         Those resident are marked recently used; a decode starts only once episodes
         not asked for have been evicted to make room (a decode in flight counts as one
-        episode: the decoders write straight into its output), so memory stays within
-        ``capacity`` decoded episodes.
+        episode of its full decoded size: the decoders write straight into its output),
+        so memory stays within ``capacity`` decoded episodes and ``capacity_bytes``.
+        Decodes start in priority order: one that does not fit yet holds back the
+        ones after it.
         """
         with self._lock:
             wanted: list[int] = []
@@ -149,7 +169,6 @@ class EpisodeCache:
             considered = episodes if _force or self.capacity is None else episodes[: self.capacity]
             keep = set(considered) | set(self._wanted[: self.capacity or None])
             for episode in episodes:
-                episode = int(episode)
                 if self.capacity is not None and not _force and len(wanted) >= self.capacity:
                     break
                 wanted.append(episode)
@@ -158,7 +177,7 @@ class EpisodeCache:
                     continue
                 if episode in self._pending:
                     continue
-                if self.capacity is not None and not self._make_room(keep) and not _force:
+                if self._capped and not self._make_room(keep, [episode]) and not _force:
                     break
                 if self._pool is None:
                     self._pool = ThreadPoolExecutor(
@@ -166,26 +185,60 @@ class EpisodeCache:
                     )
                 self._pending[episode] = self._pool.submit(self._background, episode)
 
-    def _make_room(self, keep: set[int]) -> bool:
-        """Evict least recently used episodes not in ``keep`` until one more decode fits.
+    @property
+    def _capped(self) -> bool:
+        return self.capacity is not None or self.capacity_bytes is not None
 
-        A decode in flight counts as one episode against the cap: the decoders write
-        frames straight into its output, so a decode peaks at the output plus the
-        compressed blob (measured: +14% for a lossless LIBERO episode). One decode may
-        always start when none runs.
+    def _size(self, episode: int) -> int:
+        return 0 if self._nbytes is None else int(self._nbytes(episode))
+
+    def held_bytes(self) -> int:
+        """Decoded bytes resident plus those of the decodes in flight (full size)."""
+        with self._lock:
+            return self._held_bytes()
+
+    def _held(self) -> set[int]:
+        # a finished decode is inserted just before it leaves ``_pending``: count it once
+        return set(self._entries) | set(self._pending)
+
+    def _held_bytes(self) -> int:
+        return sum(self._size(e) for e in self._held())
+
+    def _fits(self, new: Sequence[int], *, in_flight: bool = True) -> bool:
+        held = self._held() if in_flight else set(self._entries)
+        new = [e for e in new if e not in held]
+        if self.capacity is not None and len(held) + len(new) > self.capacity:
+            return False
+        if self.capacity_bytes is not None:
+            total = sum(self._size(e) for e in (*held, *new))
+            if total > self.capacity_bytes:
+                return False
+        return True
+
+    def _make_room(
+        self, keep: set[int], new: Sequence[int], *, hinted: Sequence[int] = ()
+    ) -> bool:
+        """Evict least recently used episodes not in ``keep`` until ``new`` decodes fit.
+
+        Episodes in ``hinted`` (priority order) go last, the least wanted first.
+
+        A decode in flight counts as one episode of its full decoded size against the
+        caps: the decoders write frames straight into its output, so a decode peaks at
+        the output plus the compressed blob (measured: +14% for a lossless LIBERO
+        episode). A decode may always start into an empty cache, so an episode larger
+        than the budget is still served (alone); a batch's own episodes are decoded
+        whatever the caps say (:meth:`get_many`).
         """
-        capacity = self.capacity
-        assert capacity is not None
-
-        def fits() -> bool:
-            return len(self._entries) + len(self._pending) + 1 <= capacity
-
-        while not fits():
-            victim = next((e for e in self._entries if e not in keep), None)
+        spare = set(hinted)
+        last = [e for e in reversed(hinted) if e not in keep]
+        while not self._fits(new):
+            victim = next((e for e in self._entries if e not in keep and e not in spare), None)
+            if victim is None:
+                victim = next((e for e in last if e in self._entries), None)
             if victim is None:
                 break
             del self._entries[victim]
-        return fits() or not self._pending
+        return self._fits(new) or not (self._pending or self._entries)
 
     def _background(self, episode: int) -> dict[str, np.ndarray]:
         try:
@@ -204,14 +257,17 @@ class EpisodeCache:
     def _insert(self, episode: int, arrays: dict[str, np.ndarray]) -> None:
         self._entries[episode] = arrays
         self._entries.move_to_end(episode)
-        if self.capacity is not None:
-            while len(self._entries) > self.capacity:  # LRU, sparing the hinted ones
-                wanted = set(self._wanted[: self.capacity])
-                victim = next((e for e in self._entries if e not in wanted and e != episode), None)
-                if victim is None:
-                    self._entries.popitem(last=False)
-                else:
-                    del self._entries[victim]
+        if not self._capped:
+            return
+        wanted = set(self._wanted[: self.capacity or None])
+        # Decodes in flight were counted before they started; only the resident count here.
+        while len(self._entries) > 1 and not self._fits((), in_flight=False):  # LRU, spare hints
+            victim = next((e for e in self._entries if e not in wanted and e != episode), None)
+            if victim is None:
+                if self.capacity is None or len(self._entries) <= self.capacity:
+                    break  # over the byte cap on hinted episodes only: they go first later
+                victim = next(iter(self._entries))
+            del self._entries[victim]
 
     # ------------------------------------------------------------- decoding
     def _load(self, episode: int) -> dict[str, np.ndarray]:

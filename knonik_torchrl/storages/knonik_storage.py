@@ -63,9 +63,12 @@ class KnonikStorage(TensorStorage):
     Keyword Args:
         cache: ``"mmap"`` (decoded episodes as memory-mapped files under ``cache_dir``,
             shared by every process on the host, surviving restarts) or ``"ram"``.
-        max_active_episodes: at most this many decoded episodes resident (LRU); ``None``:
-            no cap. :class:`~knonik_torchrl.samplers.KnonikWindowSampler` sizes its active
-            pool from it.
+        max_active_episodes: at most this many decoded episodes resident (LRU), decodes in
+            flight included, and at most this many mean-sized episodes' bytes
+            (:attr:`max_active_bytes`), so that long episodes count for more and memory
+            stays within ``k`` decoded episodes whatever their lengths; ``None``: no cap.
+            :class:`~knonik_torchrl.samplers.KnonikWindowSampler` sizes its active pool
+            from it.
         cache_dir: mmap cache location (default ``$KNONIK_CACHE_DIR`` or
             ``~/.cache/knonik/decoded``).
         keys: stored paths (or nested tuples, or prefixes such as ``"obs"``) to load;
@@ -172,6 +175,14 @@ class KnonikStorage(TensorStorage):
             if self.float_dtype is not None and dtype.kind == "f":
                 dtype = np.dtype(str(self.float_dtype).replace("torch.", ""))
             self._specs[key] = (tuple(spec.shape), dtype)
+        self._step_bytes = sum(
+            int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            for shape, dtype in self._specs.values()
+        )
+        dataset = self.__dict__.get("_dataset")
+        self._dataset_lengths = (
+            np.asarray(dataset.episode_lengths, dtype=np.int64) if dataset is not None else lengths
+        )
         self._cache_obj: EpisodeCache | None = None
 
     @property
@@ -186,6 +197,8 @@ class KnonikStorage(TensorStorage):
                 self._keys,
                 mode=self.cache_mode,
                 capacity=self.max_active_episodes,
+                capacity_bytes=self.max_active_bytes,
+                nbytes=self.episode_nbytes,
                 cache_dir=self.cache_dir,
                 num_workers=self.num_workers,
                 transform=self._cast,
@@ -213,6 +226,26 @@ class KnonikStorage(TensorStorage):
     def _cast(self, key: str, array: np.ndarray) -> np.ndarray:
         dtype = self._specs[key][1]
         return array if array.dtype == dtype else array.astype(dtype)
+
+    @property
+    def step_bytes(self) -> int:
+        """Decoded bytes of one step over the loaded keys (in the returned dtypes)."""
+        return self._step_bytes
+
+    def episode_nbytes(self, episode: int) -> int:
+        """Decoded bytes of dataset episode ``episode`` over the loaded keys."""
+        return int(self._dataset_lengths[int(episode)]) * self._step_bytes
+
+    @property
+    def max_active_bytes(self) -> int | None:
+        """The cache's byte cap: ``max_active_episodes`` mean-sized decoded episodes.
+
+        The mean is over the visible episodes; ``None`` without a cap (or episodes).
+        """
+        if self.max_active_episodes is None or not self._lengths.size:
+            return None
+        mean = float(self._lengths.mean()) * self._step_bytes
+        return max(1, int(np.ceil(self.max_active_episodes * mean)))
 
     @property
     def dataset(self) -> Any:
@@ -315,6 +348,7 @@ class KnonikStorage(TensorStorage):
         self._open()
         if old_cache is not None and old_cache.keys == self._keys:
             self._cache_obj = old_cache  # decoded episodes stay valid: the data is append-only
+            old_cache.capacity_bytes = self.max_active_bytes  # the mean length moved
         if set_cursor:
             self._set_last_cursor(cursor)
         self._bump_mutation_revision()

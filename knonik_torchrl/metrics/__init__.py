@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from knonik_torchrl.metrics.hardware import HardwareMonitor, process_tree_rss
+from knonik_torchrl.metrics.hardware import (
+    HardwareMonitor,
+    peak_rss,
+    process_tree_rss,
+    reset_peak_rss,
+)
 from knonik_torchrl.metrics.stats import (
     count_stalls,
     distribution,
@@ -21,7 +26,9 @@ __all__ = [
     "distribution",
     "epochs_to_fraction_of_peak",
     "estimated_cost",
+    "peak_rss",
     "process_tree_rss",
+    "reset_peak_rss",
     "success_auc",
     "utilisation",
     "wilson_interval",

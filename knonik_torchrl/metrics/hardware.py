@@ -16,28 +16,122 @@ from typing import Any
 
 import psutil
 
-__all__ = ["HardwareMonitor", "process_tree_rss"]
+__all__ = ["HardwareMonitor", "peak_rss", "process_tree_rss", "reset_peak_rss"]
 
 
-def process_tree_rss(pid: int | None = None) -> int:
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+def _child_pids(pid: int) -> list[int] | None:
+    """Children and further descendants from ``/proc/PID/task/TID/children``; None off Linux."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    found: list[int] = []
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                found.extend(int(c) for c in f.read().split())
+        except FileNotFoundError:
+            if tid == str(pid):
+                return None  # a kernel without CONFIG_PROC_CHILDREN
+        except OSError:
+            continue  # the thread ended
+    return found + [g for c in found for g in (_child_pids(c) or [])]
+
+
+def _proc_age(pid: int) -> float:
+    """Seconds since ``pid`` started (``/proc/PID/stat`` field 22, in clock ticks)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    with open("/proc/uptime") as f:
+        uptime = float(f.read().split()[0])
+    return uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK")
+
+
+def _statm_rss(pid: int) -> int:
+    with open(f"/proc/{pid}/statm") as f:
+        return int(f.read().split()[1]) * _PAGE
+
+
+def process_tree_rss(pid: int | None = None, *, min_child_age_s: float = 0.0) -> int:
     """Resident set size in bytes of a process and all its live children.
+
+    On Linux it reads ``/proc`` for the process and its descendants only; psutil's
+    ``children()`` scans every process on the host instead, and sampling that often
+    (the benchmarks sample every 10 ms) left ~13 MiB of churn in the sampling thread's
+    malloc arena, counted as the process's own. psutil is the fallback elsewhere.
+
+    Keyword Args:
+        min_child_age_s: skip children younger than this: between ``fork`` and ``exec``
+            a child briefly reports the whole parent's RSS.
 
     Examples:
         >>> process_tree_rss() > 0
         True
     """
+    pid = pid or os.getpid()
+    children = _child_pids(pid)
+    if children is not None:
+        try:
+            total = _statm_rss(pid)
+        except OSError:
+            return 0
+        for child in children:
+            try:
+                if min_child_age_s <= 0 or _proc_age(child) >= min_child_age_s:
+                    total += _statm_rss(child)
+            except (OSError, ValueError, IndexError):
+                continue  # the child exited meanwhile
+        return total
     try:
-        proc = psutil.Process(pid or os.getpid())
+        proc = psutil.Process(pid)
         procs = [proc, *proc.children(recursive=True)]
     except psutil.Error:
         return 0
     total = 0
+    now = time.time()
     for p in procs:
         try:
+            if p.pid != pid and min_child_age_s > 0 and now - p.create_time() < min_child_age_s:
+                continue
             total += p.memory_info().rss
         except psutil.Error:
             continue
     return total
+
+
+def reset_peak_rss() -> bool:
+    """Reset this process's peak-RSS high-water mark (Linux ``/proc/self/clear_refs``).
+
+    Returns whether it was reset; :func:`peak_rss` then reports the peak since this call.
+    """
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss() -> int | None:
+    """This process's peak RSS in bytes (the kernel's ``VmHWM``), or None off Linux.
+
+    Exact, unlike sampling: a peak between two samples is not missed.
+
+    Examples:
+        >>> peak_rss() >= process_tree_rss(min_child_age_s=1e9) > 0
+        True
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 class _NVML:

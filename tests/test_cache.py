@@ -123,6 +123,40 @@ def test_byte_cap_counts_long_episodes_and_decodes_in_flight(mode, tmp_path):
     cache.close()
 
 
+@pytest.mark.parametrize("spare, parallel", [(0, 1), (300, 2)], ids=["serial", "parallel"])
+def test_byte_cap_counts_the_workspace_of_each_decode_in_flight(tmp_path, spare, parallel):
+    # An episode decodes to 256 bytes and holds 300 more while in flight. With room for
+    # three resident plus one workspace, decodes run one at a time (two in flight would
+    # hold 2 * 556 bytes); with 300 bytes more, two run at once.
+    budget = 3 * 256 + 300 + spare
+    running, peak = [0], {"running": 0, "held": 0}
+    lock = threading.Lock()
+    holder: dict[str, EpisodeCache] = {}
+
+    def decode(episode, keys):
+        with lock:
+            running[0] += 1
+            peak["running"] = max(peak["running"], running[0])
+        peak["held"] = max(peak["held"], holder["cache"].held_bytes())
+        threading.Event().wait(0.05)
+        with lock:
+            running[0] -= 1
+        return {"a": np.full((4, 8), episode, dtype=np.float64)}
+
+    cache = EpisodeCache(
+        decode, Source.token, ["a"], mode="ram", capacity_bytes=budget,
+        nbytes=lambda e: 256, workspace=lambda e: 300, num_workers=3,
+    )
+    holder["cache"] = cache
+    cache.prefetch([0, 1, 2])
+    cache.wait()
+    assert sorted(cache.resident()) == [0, 1, 2]
+    assert peak["running"] == parallel
+    assert peak["held"] <= budget
+    assert cache.held_bytes() == 3 * 256  # resident episodes count their output only
+    cache.close()
+
+
 def test_byte_cap_needs_a_size_function(tmp_path):
     with pytest.raises(
         ValueError,

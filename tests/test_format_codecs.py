@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import os
 import re
 
 import numpy as np
@@ -23,6 +25,7 @@ from knonik_torchrl.format.codecs import (
     Delta,
     Shuffle,
     Zstd,
+    chain_decode_workspace,
     chain_from_json,
     chain_to_json,
     decode_chain,
@@ -32,6 +35,7 @@ from knonik_torchrl.format.codecs import (
 )
 from knonik_torchrl.format.codecs.video import ycocg_r_forward, ycocg_r_inverse
 from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+from knonik_torchrl.metrics import peak_rss, process_tree_rss, reset_peak_rss
 
 
 def _roundtrip(chain, array):
@@ -310,3 +314,31 @@ def test_decode_chain_leaves_a_writable_input_alone():
     kept = bytes(data)
     back = decode_chain(chain, data, ArraySpec.of(x))
     assert np.array_equal(back, x) and bytes(data) == kept
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="needs Linux /proc")
+@pytest.mark.parametrize("codec", [YCOCGX264(), X264(), FFV1()], ids=str)
+def test_decode_workspace_bounds_the_measured_peak(codec):
+    # Peak RSS of one decode, beyond its blob and its output, stays under the bound the
+    # capped caches count for each decode in flight.
+    frames = _frames(t=30, h=96, w=96)
+    spec = ArraySpec.of(frames)
+    chain = (codec,)
+    blob = encode_chain(chain, frames)
+    decode_chain(chain, blob, spec)  # load the decoder's code and tables once
+    gc.collect()
+    if not reset_peak_rss():
+        pytest.skip("cannot reset the peak RSS (/proc/self/clear_refs)")
+    before = process_tree_rss(min_child_age_s=1e9)  # this process alone
+    out = decode_chain(chain, blob, spec)
+    peak = peak_rss()
+    assert peak is not None
+    assert peak - before - out.nbytes <= chain_decode_workspace(chain, spec)
+    assert chain_decode_workspace(chain, spec) < 8 * frames.nbytes  # and is no wild guess
+
+
+def test_chain_workspace_counts_decompressed_intermediates():
+    spec = ArraySpec("float64", (100, 7))
+    assert chain_decode_workspace((Delta(), Shuffle(), Zstd()), spec) == spec.nbytes
+    assert chain_decode_workspace((Bytes(),), spec) == 0
+    assert chain_decode_workspace((YCOCGX264(),), ArraySpec("uint8", (5, 32, 32, 3))) > 0

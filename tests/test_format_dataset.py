@@ -88,6 +88,23 @@ def test_summary_and_subset(small_dataset):
     assert ds.cache_token(0) == Dataset(path).cache_token(0)
 
 
+def test_decode_workspace_from_the_manifest(tmp_path, episode_factory):
+    from knonik_torchrl.format.codecs import chain_decode_workspace, chain_from_json
+
+    with DatasetWriter(tmp_path / "ds", preset="lossless") as w:
+        w.add_episode(episode_factory(length=12, size=32))
+    ds = Dataset(tmp_path / "ds")
+    info = ds.episode(0)
+    key = "obs/agentview_rgb"
+    spec = ArraySpec("uint8", (12, 32, 32, 3))
+    one = info.key_nbytes[key] + chain_decode_workspace(chain_from_json(info.codecs[key]), spec)
+    assert ds.decode_workspace(0, [key]) == one
+    assert ds.decode_workspace(0, [key, "actions"]) == max(one, ds.decode_workspace(0, ["actions"]))
+    assert ds.decode_workspace(0) >= info.nbytes  # the whole file is read at once
+    with pytest.raises(KeyError, match=re.escape("no key 'obs/depth'")):
+        ds.decode_workspace(0, ["obs/depth"])
+
+
 def test_file_layout_aligned(small_dataset):
     path, _ = small_dataset
     ds = Dataset(path)

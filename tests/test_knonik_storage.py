@@ -159,11 +159,16 @@ def test_cap_bounds_decoded_bytes_whatever_the_episode_lengths(dataset_path, tmp
     rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8)
     for _ in range(60):
         rb.sample()
-        held = storage._cache.held_bytes()
-        resident = sum(
-            a.nbytes for e in storage._cache.resident() for a in storage._cache._entries[e].values()
-        )
-        assert resident <= held <= budget
+        cache = storage._cache
+        with cache._lock:  # one snapshot: background decodes start and finish meanwhile
+            entries, pending = dict(cache._entries), set(cache._pending)
+        resident = sum(a.nbytes for arrays in entries.values() for a in arrays.values())
+        assert resident == sum(storage.episode_nbytes(e) for e in entries)
+        assert resident <= budget, sorted(entries)  # a count cap alone let 3 x 20 steps in
+        # in flight: the background decodes (one may exceed the budget by its workspace),
+        # or a decode the batch itself needed
+        in_flight = sum(storage.episode_nbytes(e) for e in pending - set(entries))
+        assert resident + in_flight <= budget + max(LENGTHS) * per_step
     assert KnonikStorage(dataset_path, cache=cache).max_active_bytes is None
     storage.close()
 

@@ -308,6 +308,35 @@ class Dataset:
         """Decoded bytes per key over all episodes."""
         return {k: spec.nbytes * self.num_steps for k, spec in self._schema.items()}
 
+    def decode_workspace(self, i: int, keys: Sequence[str] | None = None) -> int:
+        """Upper bound of the memory decoding episode ``i`` takes besides its output arrays.
+
+        :meth:`read_episode` with ``keys`` decodes one key at a time, so this is the
+        largest, over ``keys``, of the compressed blob plus its codec chain's workspace
+        (:func:`~knonik_torchrl.format.codecs.chain_decode_workspace`), from the manifest
+        alone (no file is read). With ``keys=None`` (the whole file is read at once) the
+        file's size is added instead of one blob's.
+
+        Raises:
+            KeyError: a key not in the episode.
+        """
+        from knonik_torchrl.format.codecs import chain_decode_workspace, chain_from_json
+
+        e = self.episode(i)
+        chosen = list(e.codecs) if keys is None else list(keys)
+        largest = 0
+        for key in chosen:
+            if key not in e.codecs or key not in self._schema:
+                raise KeyError(
+                    f"{self.file(i)}: no key {key!r}; the episode has {sorted(e.codecs)}"
+                )
+            step = self._schema[key]
+            spec = ArraySpec(step.dtype, (e.length, *step.shape))
+            work = chain_decode_workspace(chain_from_json(e.codecs[key]), spec)
+            blob = 0 if keys is None else int(e.key_nbytes.get(key, 0))
+            largest = max(largest, blob + work)
+        return largest + (int(e.nbytes) if keys is None else 0)
+
     def episode(self, i: int) -> EpisodeInfo:
         """The manifest entry of episode ``i`` (metadata, length, checksum, file, bytes)."""
         return self._episodes[self._index(i)]

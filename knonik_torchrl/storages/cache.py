@@ -65,10 +65,14 @@ class EpisodeCache:
             no cap).
         capacity_bytes: most decoded bytes resident at once, decodes in flight included
             (counted at their full decoded size); needs ``nbytes``. ``None``: no byte cap.
-            A decode may always start into an empty cache, so an episode larger than
-            the budget is still served.
+            One decode may run whenever its output fits, whatever its workspace (so
+            memory stays within ``capacity_bytes`` plus one decoder workspace), and into
+            an empty cache, so an episode larger than the budget is still served.
         nbytes: ``nbytes(episode) -> int``, the decoded size of an episode (known before
             decoding it, e.g. from its length and the schema).
+        workspace: ``workspace(episode) -> int``, what a decode of ``episode`` holds
+            besides its output while in flight (compressed blob, decoder frames); counted
+            against ``capacity_bytes`` for each decode in flight.
         cache_dir: where the mmap cache lives (default :func:`default_cache_dir`).
         num_workers: decode threads (default: the CPU count, at most 8).
         transform: applied to each decoded array before caching (e.g. cast to float32);
@@ -86,6 +90,7 @@ class EpisodeCache:
         capacity: int | None = None,
         capacity_bytes: int | None = None,
         nbytes: Sizer | None = None,
+        workspace: Sizer | None = None,
         cache_dir: str | None = None,
         num_workers: int | None = None,
         transform: Callable[[str, np.ndarray], np.ndarray] | None = None,
@@ -107,6 +112,7 @@ class EpisodeCache:
         self.capacity = capacity
         self.capacity_bytes = capacity_bytes
         self._nbytes = nbytes
+        self._workspace = workspace
         self.cache_dir = cache_dir or default_cache_dir()
         self.num_workers = num_workers or min(8, os.cpu_count() or 1)
         self._transform = transform
@@ -192,28 +198,52 @@ class EpisodeCache:
     def _size(self, episode: int) -> int:
         return 0 if self._nbytes is None else int(self._nbytes(episode))
 
+    def _work(self, episode: int) -> int:
+        return 0 if self._workspace is None else int(self._workspace(episode))
+
     def held_bytes(self) -> int:
-        """Decoded bytes resident plus those of the decodes in flight (full size)."""
+        """Bytes held: resident episodes, plus decodes in flight (output + workspace)."""
         with self._lock:
-            return self._held_bytes()
+            return self._held_bytes(set(self._entries), set(self._pending))
 
-    def _held(self) -> set[int]:
+    def _held_bytes(self, resident: set[int], decoding: set[int]) -> int:
         # a finished decode is inserted just before it leaves ``_pending``: count it once
-        return set(self._entries) | set(self._pending)
+        return sum(self._size(e) for e in resident | decoding) + sum(
+            self._work(e) for e in decoding - resident
+        )
 
-    def _held_bytes(self) -> int:
-        return sum(self._size(e) for e in self._held())
-
-    def _fits(self, new: Sequence[int], *, in_flight: bool = True) -> bool:
-        held = self._held() if in_flight else set(self._entries)
-        new = [e for e in new if e not in held]
-        if self.capacity is not None and len(held) + len(new) > self.capacity:
-            return False
+    def _fits(
+        self, new: Sequence[int], *, in_flight: bool = True, workspace: bool = True
+    ) -> bool:
+        resident = set(self._entries)
+        decoding = set(self._pending) if in_flight else set()
+        starting = {e for e in new if e not in resident and e not in decoding}
+        if self.capacity is not None:
+            if len(resident | decoding) + len(starting) > self.capacity:
+                return False
         if self.capacity_bytes is not None:
-            total = sum(self._size(e) for e in (*held, *new))
-            if total > self.capacity_bytes:
+            held = (
+                self._held_bytes(resident, decoding | starting)
+                if workspace
+                else sum(self._size(e) for e in resident | decoding | starting)
+            )
+            if held > self.capacity_bytes:
                 return False
         return True
+
+    def _may_start(self, new: Sequence[int]) -> bool:
+        """Whether decodes of ``new`` may start now (after evictions).
+
+        Within the caps, workspaces counted; or, with no other decode in flight, when the
+        outputs fit (so one decode runs whatever its decoder's workspace: memory stays
+        within the caps plus one workspace); or into an empty cache (an episode larger
+        than the budget, alone).
+        """
+        if self._fits(new):
+            return True
+        if not self._pending and self._fits(new, workspace=False):
+            return True
+        return not (self._pending or self._entries)
 
     def _make_room(
         self, keep: set[int], new: Sequence[int], *, hinted: Sequence[int] = ()
@@ -224,10 +254,9 @@ class EpisodeCache:
 
         A decode in flight counts as one episode of its full decoded size against the
         caps: the decoders write frames straight into its output, so a decode peaks at
-        the output plus the compressed blob (measured: +14% for a lossless LIBERO
-        episode). A decode may always start into an empty cache, so an episode larger
-        than the budget is still served (alone); a batch's own episodes are decoded
-        whatever the caps say (:meth:`get_many`).
+        the output plus its workspace (compressed blob, decoder frames). See
+        :meth:`_may_start` for the exceptions that keep the loop going; a batch's own
+        episodes are decoded whatever the caps say (:meth:`get_many`).
         """
         spare = set(hinted)
         last = [e for e in reversed(hinted) if e not in keep]
@@ -238,7 +267,7 @@ class EpisodeCache:
             if victim is None:
                 break
             del self._entries[victim]
-        return self._fits(new) or not (self._pending or self._entries)
+        return self._may_start(new)
 
     def _background(self, episode: int) -> dict[str, np.ndarray]:
         try:
@@ -321,7 +350,16 @@ class EpisodeCache:
                     pass
 
     def clear(self) -> None:
-        """Drop every resident episode (mmap files stay on disk)."""
+        """Drop every resident episode (mmap files stay on disk).
+
+        The standing prefetch hint is dropped first and queued decodes are cancelled,
+        so only the decodes already running finish (and are dropped too).
+        """
+        with self._lock:
+            self._wanted = []
+            for episode, future in list(self._pending.items()):
+                if future.cancel():
+                    del self._pending[episode]
         self.wait()
         with self._lock:
             self._entries.clear()

@@ -65,8 +65,10 @@ class KnonikStorage(TensorStorage):
             shared by every process on the host, surviving restarts) or ``"ram"``.
         max_active_episodes: at most this many decoded episodes resident (LRU), decodes in
             flight included, and at most this many mean-sized episodes' bytes
-            (:attr:`max_active_bytes`), so that long episodes count for more and memory
-            stays within ``k`` decoded episodes whatever their lengths; ``None``: no cap.
+            (:attr:`max_active_bytes`; a decode in flight counts its output and its
+            decoder's workspace, :meth:`decode_workspace`), so that long episodes count
+            for more and memory stays within ``k`` decoded episodes whatever their
+            lengths and codecs; ``None``: no cap.
             :class:`~knonik_torchrl.samplers.KnonikWindowSampler` sizes its active pool
             from it.
         cache_dir: mmap cache location (default ``$KNONIK_CACHE_DIR`` or
@@ -184,6 +186,7 @@ class KnonikStorage(TensorStorage):
             np.asarray(dataset.episode_lengths, dtype=np.int64) if dataset is not None else lengths
         )
         self._cache_obj: EpisodeCache | None = None
+        self.__dict__["_workspace_memo"] = {}
 
     @property
     def _cache(self) -> EpisodeCache:
@@ -199,6 +202,7 @@ class KnonikStorage(TensorStorage):
                 capacity=self.max_active_episodes,
                 capacity_bytes=self.max_active_bytes,
                 nbytes=self.episode_nbytes,
+                workspace=self.decode_workspace,
                 cache_dir=self.cache_dir,
                 num_workers=self.num_workers,
                 transform=self._cast,
@@ -235,6 +239,20 @@ class KnonikStorage(TensorStorage):
     def episode_nbytes(self, episode: int) -> int:
         """Decoded bytes of dataset episode ``episode`` over the loaded keys."""
         return int(self._dataset_lengths[int(episode)]) * self._step_bytes
+
+    def decode_workspace(self, episode: int) -> int:
+        """Bytes a decode of dataset episode ``episode`` holds besides its output (a bound).
+
+        From the manifest (blob sizes and codec chains): see
+        :meth:`knonik_torchrl.format.Dataset.decode_workspace`.
+        """
+        memo = self.__dict__.setdefault("_workspace_memo", {})
+        episode = int(episode)
+        work = memo.get(episode)
+        if work is None:
+            assert self._dataset is not None
+            work = memo[episode] = int(self._dataset.decode_workspace(episode, self._keys))
+        return work
 
     @property
     def max_active_bytes(self) -> int | None:
@@ -430,6 +448,7 @@ class KnonikStorage(TensorStorage):
         state.pop("_dataset", None)
         state.pop("_cache_obj", None)
         state.pop("_buffers_obj", None)
+        state.pop("_workspace_memo", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

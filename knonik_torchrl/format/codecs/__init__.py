@@ -4,6 +4,7 @@ from knonik_torchrl.format.codecs.array import Bytes, Delta, Shuffle, Zstd
 from knonik_torchrl.format.codecs.base import (
     Codec,
     CodecChain,
+    chain_decode_workspace,
     chain_from_json,
     chain_is_lossless,
     chain_to_json,
@@ -25,6 +26,7 @@ __all__ = [
     "chain_from_json",
     "chain_to_json",
     "chain_is_lossless",
+    "chain_decode_workspace",
     "check_chain",
     "encode_chain",
     "decode_chain",

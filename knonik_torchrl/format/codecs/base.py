@@ -30,6 +30,7 @@ __all__ = [
     "decode_chain",
     "check_chain",
     "chain_is_lossless",
+    "chain_decode_workspace",
 ]
 
 _REGISTRY: dict[str, type[Codec]] = {}
@@ -63,6 +64,15 @@ class Codec:
         codecs (e.g. delta) need no second full-size buffer. Defaults to :meth:`decode`.
         """
         return self.decode(data, spec)
+
+    def decode_workspace(self, spec: ArraySpec) -> int:
+        """Upper bound of the bytes one decode into ``spec`` holds besides its input and output.
+
+        Working buffers such as a video decoder's reference frames; an intermediate
+        buffer a chain passes on is counted by :func:`chain_decode_workspace`. Readers
+        that cap memory (the decoded-episode caches) count it for each decode in flight.
+        """
+        return 0
 
     def to_json(self) -> dict[str, Any]:
         config = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
@@ -129,6 +139,23 @@ def chain_to_json(chain: Sequence[Codec]) -> list[dict[str, Any]]:
 
 def chain_is_lossless(chain: Sequence[Codec]) -> bool:
     return all(codec.lossless for codec in chain)
+
+
+def chain_decode_workspace(chain: Sequence[Codec], spec: ArraySpec) -> int:
+    """Upper bound of the bytes :func:`decode_chain` holds besides its input and output.
+
+    The largest codec workspace, plus one full-size intermediate when bytes->bytes codecs
+    (e.g. zstd) hand decompressed bytes to the array->bytes codec.
+
+    Examples:
+        >>> from knonik_torchrl.format.spec import ArraySpec
+        >>> spec = ArraySpec("float64", (10, 7))
+        >>> chain_decode_workspace(chain_from_json(["shuffle", "zstd"]), spec)
+        560
+    """
+    pre, _, post = _split(chain)
+    intermediate = spec.nbytes if post else 0
+    return intermediate + max((codec.decode_workspace(spec) for codec in chain), default=0)
 
 
 def check_chain(chain: Sequence[Codec]) -> None:

@@ -154,6 +154,19 @@ def _set_plane(frame: Any, index: int, data: np.ndarray) -> None:
     plane.update(np.ascontiguousarray(row).tobytes())
 
 
+# bytes per pixel of each pixel format the video codecs decode to (8 when not listed)
+_BYTES_PER_PIXEL = {
+    "yuv420p": 1.5,
+    "yuv444p": 3.0,
+    "yuv444p10le": 6.0,
+    "gbrp": 3.0,
+    "rgb24": 3.0,
+    "bgr0": 4.0,
+    "gray": 1.0,
+    "gray16le": 2.0,
+}
+
+
 class _Video(Codec):
     """Shared encode/decode loop; subclasses convert between arrays and frames."""
 
@@ -161,11 +174,31 @@ class _Video(Codec):
     encoder: ClassVar[str]
     decoder: ClassVar[str]
     needs_size: ClassVar[bool] = False  # decoder must be told width/height (FFV1)
+    # Frames a decoder holds at once: H.264/HEVC keep up to 16 reference frames, plus
+    # the frame being decoded and the one being handed out (intra codecs: 2).
+    frames_held: ClassVar[int] = 18
+    # A decoder context's own tables and buffers, whatever the frame size (measured here:
+    # h264/hevc well under 1 MiB; FFV1's per-slice range-coder contexts about 2.3 MiB).
+    context_bytes: ClassVar[int] = 1 << 20
 
     def accepts(self, spec: ArraySpec) -> str | None:
         if spec.dtype != "uint8" or len(spec.shape) != 4 or spec.shape[3] != 3:
             return f"expected (T, H, W, 3) uint8 frames, got {spec}"
         return None
+
+    def decode_workspace(self, spec: ArraySpec) -> int:
+        """The decoder's frames (``frames_held``, padded by 32 pixels a side), its context
+        and our conversion scratch.
+
+        An upper bound: for 30 frames of 128x128, measured beyond the blob and the output
+        (peak RSS) against this bound: YCoCg-R x264 3.1 vs 4.9 MiB, x264 1.1 vs 3.0 MiB,
+        FFV1 2.3 vs 3.4 MiB (``tests/test_format_codecs.py`` checks it).
+        """
+        height, width = int(spec.shape[1]), int(spec.shape[2])
+        padded = (height + 64) * (width + 64)
+        per_pixel = _BYTES_PER_PIXEL.get(self.pix_fmt(spec), 8.0)
+        frames = int(self.frames_held * padded * per_pixel)
+        return self.context_bytes + frames + height * width * 3 * 2
 
     # -- hooks --------------------------------------------------------------
     def pix_fmt(self, spec: ArraySpec) -> str:
@@ -441,6 +474,8 @@ class FFV1(_Video):
     encoder: ClassVar[str] = "ffv1"
     decoder: ClassVar[str] = "ffv1"
     needs_size: ClassVar[bool] = True
+    frames_held: ClassVar[int] = 2  # intra only
+    context_bytes: ClassVar[int] = 3 << 20
     level: int = 3
 
     def accepts(self, spec: ArraySpec) -> str | None:

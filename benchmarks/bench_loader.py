@@ -14,13 +14,17 @@ cameras, proprio (gripper + joint states) and actions, in the common batch forma
   plus the lossy ``ram``, cap-8 configuration on half of the episodes (memory must not
   grow with dataset size).
 
-Every configuration runs in a fresh subprocess (so peak RSS, taken with psutil over the
-process tree every 10 ms, is its own) and reports: time to first batch (loader
+Every configuration runs in a fresh subprocess, after an ``os.sync()`` so that the
+files earlier ones wrote are not written back during its timed passes (so peak RSS, sampled over the process
+tree every 10 ms from ``/proc`` and read exactly from the kernel's high-water mark for
+the process itself, is its own) and reports: time to first batch (loader
 construction included; B/C also report the time to build their storage), a cold pass
 (the first ``--cold-batches`` batches, decoding included; default one epoch of
 windows), a warm pass (``--warm-batches`` more), batch-fetch mean / p50 / p99 ms,
-windows/s, peak RSS above the process's own baseline (taken once the loader's modules
-are imported, before any data is read), bytes on disk. Knonik ``mmap``
+windows/s, peak RSS above the process's own baseline, bytes on disk. The baseline is
+taken once the loader's modules are imported and multiprocessing's resource tracker
+(a ~13 MiB helper process that every TorchRL storage and every DataLoader worker pool
+starts) runs, before any data is read. Knonik ``mmap``
 configurations also report the time to first batch of a restarted process that finds
 the decoded-episode files of the first one.
 
@@ -133,30 +137,28 @@ def dir_bytes(path: str) -> int:
 
 # ---------------------------------------------------------------------- one config
 class RSSMonitor:
-    """Peak RSS of this process and its children, sampled every 10 ms."""
+    """Peak RSS of this process and its children.
+
+    The process tree is sampled every 10 ms with
+    :func:`knonik_torchrl.metrics.process_tree_rss` (``/proc`` for the tree only: psutil's
+    host-wide scan at this rate left ~13 MiB in the sampling thread's malloc arena, which
+    counted as the loader's); this process's own peak is also read exactly from the
+    kernel's high-water mark (:func:`~knonik_torchrl.metrics.peak_rss`, reset on entry),
+    so a peak between two samples is not missed. A child younger than 0.2 s is skipped:
+    between fork and exec a subprocess (e.g. a library probing a shared object at import)
+    briefly reports the whole parent's RSS, which once added ~240 MiB to a single sample.
+    """
 
     def __init__(self) -> None:
-        import psutil
-
-        self.proc = psutil.Process()
         self.peak = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def rss(self) -> int:
-        # A child younger than 0.2 s is skipped: between fork and exec a subprocess
-        # (e.g. a library probing a shared object at import) briefly reports the whole
-        # parent's RSS, which once counted added ~240 MiB to a single sample.
-        total = 0
-        now = time.time()
-        for p in [self.proc, *self.proc.children(recursive=True)]:
-            try:
-                if p is not self.proc and now - p.create_time() < 0.2:
-                    continue
-                total += p.memory_info().rss
-            except Exception:
-                pass
-        return total
+    @staticmethod
+    def rss() -> int:
+        from knonik_torchrl.metrics import process_tree_rss
+
+        return process_tree_rss(min_child_age_s=0.2)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -164,13 +166,18 @@ class RSSMonitor:
             time.sleep(0.01)
 
     def __enter__(self) -> RSSMonitor:
+        from knonik_torchrl.metrics import reset_peak_rss
+
+        self._exact = reset_peak_rss()
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        from knonik_torchrl.metrics import peak_rss
+
         self._stop.set()
         self._thread.join()
-        self.peak = max(self.peak, self.rss())
+        self.peak = max(self.peak, self.rss(), (peak_rss() or 0) if self._exact else 0)
 
 
 def stats(times: list[float]) -> dict[str, float]:
@@ -204,6 +211,14 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     kind = cfg["kind"]
     for module in LOADER_MODULES.get(kind, []):
         importlib.import_module(module)
+    # multiprocessing's resource tracker, a helper process (~13 MiB RSS) that the first
+    # semaphore of the process starts: every TorchRL storage makes one (``Storage``
+    # holds an ``mp.Value``), and so do DataLoader workers. It is the same fixed helper
+    # for every loader, so it belongs to the baseline, not to the data.
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    time.sleep(0.25)  # older than the 0.2 s the monitor waits before counting a child
     monitor = RSSMonitor()
     baseline = monitor.rss()
     kw: dict[str, Any] = {"batch_size": BATCH, "seq_len": SEQ, "seed": 0}
@@ -329,6 +344,10 @@ def main(argv: list[str] | None = None) -> None:
     results: dict[str, Any] = {}
     for name, cfg in configs:
         cfg = dict(cfg, cold_batches=cold, warm_batches=warm)
+        # Flush the files earlier configurations wrote (B's memmap, the mmap caches: about
+        # 0.5 GB each), so that their writeback does not stall this one's timed passes.
+        if hasattr(os, "sync"):
+            os.sync()
         proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)],
                               capture_output=True, text=True)
         line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
@@ -396,13 +415,18 @@ def acceptance(results: dict[str, Any], episode_bytes: float) -> dict[str, Any]:
     best = min((r for n, r in results.items() if n.startswith("K lossless") and "half" not in n and "error" not in r),
                key=lambda r: r["warm"]["mean_ms"], default=None)
     ks = {n: r for n, r in results.items() if n.startswith("K lossless") and "error" not in r and "half" not in n}
+    # "warm" is the same pass for every loader: the batches after a cold pass of one epoch
+    # (which decoded every episode once). A restarted mmap run's pass (decoded files on
+    # disk, every episode mapped anew) is shown beside it, not checked.
     def warm_ms(r: dict[str, Any]) -> float:
-        return r["warm_restart"]["mean_ms"] if "warm_restart" in r else r["warm"]["mean_ms"]
+        return r["warm"]["mean_ms"]
 
     if a and ks:
         for n, r in ks.items():
             speed = a["warm"]["mean_ms"] / warm_ms(r)
             checks[f"warm >= 5x A: {n}"] = {"ratio": speed, "ok": speed >= 5}
+            if "warm_restart" in r:
+                checks[f"warm >= 5x A: {n}"]["restart_ratio"] = a["warm"]["mean_ms"] / r["warm_restart"]["mean_ms"]
             cold_ok = r["cold"]["total_s"] < a["cold"]["total_s"]
             checks[f"cold pass < A: {n}"] = {"knonik_s": r["cold"]["total_s"], "a_s": a["cold"]["total_s"], "ok": cold_ok}
     if b and ks:

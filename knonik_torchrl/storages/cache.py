@@ -64,7 +64,8 @@ class EpisodeCache:
         capacity: most episodes resident at once, decodes in flight included (``None``:
             no cap).
         capacity_bytes: most decoded bytes resident at once, decodes in flight included
-            (counted at their full decoded size); needs ``nbytes``. ``None``: no byte cap.
+            (each at its full decoded size plus its ``workspace``); needs ``nbytes``.
+            ``None``: no byte cap.
             One decode may run whenever its output fits, whatever its workspace (so
             memory stays within ``capacity_bytes`` plus one decoder workspace), and into
             an empty cache, so an episode larger than the budget is still served.
@@ -160,8 +161,9 @@ class EpisodeCache:
         ``episodes`` is in priority order; only the first ``capacity`` are considered.
         Those resident are marked recently used; a decode starts only once episodes
         not asked for have been evicted to make room (a decode in flight counts as one
-        episode of its full decoded size: the decoders write straight into its output),
-        so memory stays within ``capacity`` decoded episodes and ``capacity_bytes``.
+        episode of its full decoded size plus its workspace: the decoders write straight
+        into its output), so memory stays within ``capacity`` decoded episodes and
+        ``capacity_bytes`` (see :meth:`_may_start` for the one exception).
         Decodes start in priority order: one that does not fit yet holds back the
         ones after it.
         """

@@ -433,18 +433,26 @@ class KnonikWindowSampler(Sampler):
         # Episodes joining the pool during a batch go live with the next batch (unless
         # every live one retired): a batch reads only the pool it started with, which
         # fits the storage's cache, while the newcomers decode in the background.
+        # Between two retirements the live set, and so the categorical over it (weights:
+        # episode lengths), is fixed: its draws are made in one vectorised call, and those
+        # left after a retirement are drawn again over the new live set.
         retired: list[int] = []
         live = min(active, len(self._pool))
-        for i in range(batch_size):
+        i = 0
+        while i < batch_size:
             if live == 0:
                 live = min(active, len(self._pool))
-            weights = self._sub.counts[[entry[0] for entry in self._pool[:live]]].astype(np.float64)
-            j = int(self._np_rng.choice(live, p=weights / weights.sum()))
-            entry = self._pool[j]
-            sub_eps[i] = entry[0]
-            windows[i] = self._order(entry[0], entry[1])[entry[3]]
-            entry[3] += 1
-            if entry[3] >= entry[2]:
+            ids = [entry[0] for entry in self._pool[:live]]
+            cum = np.cumsum(self._sub.counts[ids].astype(np.float64))
+            picks = np.searchsorted(cum, self._np_rng.random(batch_size - i) * cum[-1], "right")
+            for j in picks.tolist():
+                entry = self._pool[j]
+                sub_eps[i] = entry[0]
+                windows[i] = self._order(entry[0], entry[1])[entry[3]]
+                entry[3] += 1
+                i += 1
+                if entry[3] < entry[2]:
+                    continue
                 self._pool.pop(j)
                 live -= 1  # the live entries lead the pool; newcomers join at its end
                 retired.append(entry[0])
@@ -454,6 +462,7 @@ class KnonikWindowSampler(Sampler):
                 else:  # the first batch draws from its successor now
                     ahead = retired[::-1] + [e[0] for e in self._pool[:active]]
                     self._hint(storage, list(dict.fromkeys(ahead))[: active + depth])
+                break  # the live set changed
         anchors = windows + self._sub.anchor0
         return sub_eps, anchors
 

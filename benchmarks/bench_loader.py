@@ -140,10 +140,8 @@ class RSSMonitor:
     """Peak RSS of this process and its children.
 
     The process tree is sampled every 10 ms with
-    :func:`knonik_torchrl.metrics.process_tree_rss` (``/proc`` for the tree only: psutil's
-    host-wide scan at this rate left ~13 MiB in the sampling thread's malloc arena, which
-    counted as the loader's); this process's own peak is also read exactly from the
-    kernel's high-water mark (:func:`~knonik_torchrl.metrics.peak_rss`, reset on entry),
+    :func:`knonik_torchrl.metrics.process_tree_rss` (``/proc`` for the tree only); this
+    process's own peak is also read exactly from the kernel's high-water mark (:func:`~knonik_torchrl.metrics.peak_rss`, reset on entry),
     so a peak between two samples is not missed. A child younger than 0.2 s is skipped:
     between fork and exec a subprocess (e.g. a library probing a shared object at import)
     briefly reports the whole parent's RSS, which once added ~240 MiB to a single sample.

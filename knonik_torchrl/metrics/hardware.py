@@ -58,10 +58,9 @@ def _statm_rss(pid: int) -> int:
 def process_tree_rss(pid: int | None = None, *, min_child_age_s: float = 0.0) -> int:
     """Resident set size in bytes of a process and all its live children.
 
-    On Linux it reads ``/proc`` for the process and its descendants only; psutil's
-    ``children()`` scans every process on the host instead, and sampling that often
-    (the benchmarks sample every 10 ms) left ~13 MiB of churn in the sampling thread's
-    malloc arena, counted as the process's own. psutil is the fallback elsewhere.
+    On Linux it reads ``/proc`` for the process and its descendants only (psutil's
+    ``children()`` scans every process on the host, a cost the benchmarks' 10 ms
+    sampling need not pay); psutil is the fallback elsewhere.
 
     Keyword Args:
         min_child_age_s: skip children younger than this: between ``fork`` and ``exec``

@@ -15,9 +15,10 @@ cameras, proprio (gripper + joint states) and actions, in the common batch forma
   grow with dataset size).
 
 Every configuration runs in a fresh subprocess, after an ``os.sync()`` so that the
-files earlier ones wrote are not written back during its timed passes (so peak RSS, sampled over the process
-tree every 10 ms from ``/proc`` and read exactly from the kernel's high-water mark for
-the process itself, is its own) and reports: time to first batch (loader
+files earlier ones wrote are not written back during its timed passes (so peak RSS,
+sampled over the process tree every 10 ms from ``/proc`` and read exactly from the
+kernel's high-water mark for the process itself, is its own) and reports: time to first
+batch (loader
 construction included; B/C also report the time to build their storage), a cold pass
 (the first ``--cold-batches`` batches, decoding included; default one epoch of
 windows), a warm pass (``--warm-batches`` more), batch-fetch mean / p50 / p99 ms,
@@ -141,8 +142,9 @@ class RSSMonitor:
 
     The process tree is sampled every 10 ms with
     :func:`knonik_torchrl.metrics.process_tree_rss` (``/proc`` for the tree only); this
-    process's own peak is also read exactly from the kernel's high-water mark (:func:`~knonik_torchrl.metrics.peak_rss`, reset on entry),
-    so a peak between two samples is not missed. A child younger than 0.2 s is skipped:
+    process's own peak is also read exactly from the kernel's high-water mark
+    (:func:`~knonik_torchrl.metrics.peak_rss`, reset on entry), so a peak between two
+    samples is not missed. A child younger than 0.2 s is skipped:
     between fork and exec a subprocess (e.g. a library probing a shared object at import)
     briefly reports the whole parent's RSS, which once added ~240 MiB to a single sample.
     """

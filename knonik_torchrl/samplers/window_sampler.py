@@ -168,8 +168,9 @@ class KnonikWindowSampler(Sampler):
         self._sub: WindowIndex | None = None
         self._episodes = np.zeros(0, dtype=np.int64)
         self._sub_lengths = np.zeros(0, dtype=np.int64)
-        self._pool_steps: float | None = None
+        self._mean_length = 0.0  # over the storage's episodes (its byte cap's unit)
         self._orders: dict[tuple[int, int], np.ndarray] = {}
+        self._queues: dict[int, np.ndarray] = {}
         self._perm: tuple[int, np.ndarray] | None = None
         self._warm_order: np.ndarray | None = None
 
@@ -191,10 +192,12 @@ class KnonikWindowSampler(Sampler):
             order = np.arange(lengths.size)
         self._episodes = np.sort(order[self.rank :: self.world_size]).astype(np.int64)
         self._sub_lengths = lengths[self._episodes]
+        self._mean_length = float(lengths.mean()) if lengths.size else 0.0
         self._sub = WindowIndex(
             self._sub_lengths, self.seq_len, frame_stack=self.frame_stack, pad=self.pad
         )
         self._orders.clear()
+        self._queues.clear()
         self._perm = None
         self._warm_order = None
         if self._geometry_sig is not None:  # the storage grew: start the pool over
@@ -220,10 +223,8 @@ class KnonikWindowSampler(Sampler):
         if depth is None:
             depth = 0 if k == 1 else 1 if k <= 4 else 2
         size = max(1, int(k) - depth)
-        lengths = np.asarray(storage.episode_lengths)
         # the storage caps bytes at k mean-sized episodes: the pool leaves room for depth
-        steps = size * float(lengths.mean()) if lengths.size else None
-        return size, depth, steps
+        return size, depth, size * self._mean_length
 
     # --------------------------------------------------------------- sampling
     def _draw(self, storage: Any, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -232,8 +233,7 @@ class KnonikWindowSampler(Sampler):
         assert self._sub is not None
         pool, depth, steps = self._pool_capacity(storage)
         if pool is not None:
-            self._pool_steps = steps
-            return self._draw_pool(storage, batch_size, pool, depth)
+            return self._draw_pool(storage, batch_size, pool, depth, steps)
         n = len(self._sub)
         prefix = self._warmup_prefix(batch_size)
         if prefix is not None:
@@ -333,11 +333,25 @@ class KnonikWindowSampler(Sampler):
             self._perm = (self._epoch, perm)
         return self._perm[1]
 
+    def _seeded_order(
+        self, memo: dict, key: Any, stream: tuple[int, ...], n: int, limit: int
+    ) -> np.ndarray:
+        """``arange(n)`` in the seeded order of ``stream`` (in order without shuffle), memoised."""
+        order = memo.get(key)
+        if order is None:
+            order = (
+                np.random.default_rng([self.seed, *stream]).permutation(n)
+                if self.shuffle
+                else np.arange(n)
+            )
+            if len(memo) > limit:
+                memo.clear()
+            memo[key] = order
+        return order
+
     def _episode_queue(self, epoch: int) -> np.ndarray:
-        n = self._episodes.size
-        if not self.shuffle:
-            return np.arange(n)
-        return np.random.default_rng([self.seed, 1, epoch]).permutation(n)
+        # asked for several times a batch (the pool's next episodes): memoised
+        return self._seeded_order(self._queues, epoch, (1, epoch), self._episodes.size, 4)
 
     def _next_queued(self) -> int:
         assert self._sub is not None
@@ -368,28 +382,16 @@ class KnonikWindowSampler(Sampler):
         return out
 
     def _order(self, sub_ep: int, epoch: int) -> np.ndarray:
-        key = (sub_ep, epoch)
-        order = self._orders.get(key)
-        if order is None:
-            assert self._sub is not None
-            count = int(self._sub.counts[sub_ep])
-            order = (
-                np.random.default_rng([self.seed, 2, epoch, sub_ep]).permutation(count)
-                if self.shuffle
-                else np.arange(count)
-            )
-            if len(self._orders) > 4096:
-                self._orders.clear()
-            self._orders[key] = order
-        return order
+        assert self._sub is not None
+        count = int(self._sub.counts[sub_ep])
+        return self._seeded_order(self._orders, (sub_ep, epoch), (2, epoch, sub_ep), count, 4096)
 
-    def _fill_pool(self, size: int) -> None:
-        """Top the pool up to ``size`` episodes, within the step budget (one at least)."""
+    def _fill_pool(self, size: int, budget: float | None) -> None:
+        """Top the pool up to ``size`` episodes within ``budget`` steps (one at least)."""
         assert self._sub is not None
         # the very first pool (nothing taken from the queue yet) is staggered; a pool
         # emptied later (one long episode at a time) refills with whole shares
         first = not self._pool and self._queue_epoch == 0 and self._queue_pos == 0
-        budget = self._pool_steps
         held = sum(int(self._sub_lengths[entry[0]]) for entry in self._pool)
         while len(self._pool) < size:
             if budget is not None and self._pool:
@@ -408,10 +410,10 @@ class KnonikWindowSampler(Sampler):
             held += int(self._sub_lengths[sub_ep])
 
     def _draw_pool(
-        self, storage: Any, batch_size: int, size: int, depth: int
+        self, storage: Any, batch_size: int, size: int, depth: int, steps: float | None
     ) -> tuple[np.ndarray, np.ndarray]:
         assert self._sub is not None
-        self._fill_pool(size)
+        self._fill_pool(size, steps)
         active = len(self._pool)
         if self._warming:  # batch b draws from the first warmup_episodes * 2**b entries
             active = min(active, self.warmup_episodes << min(self._batches, 62))
@@ -456,7 +458,7 @@ class KnonikWindowSampler(Sampler):
                 self._pool.pop(j)
                 live -= 1  # the live entries lead the pool; newcomers join at its end
                 retired.append(entry[0])
-                self._fill_pool(size)
+                self._fill_pool(size, steps)
                 if not first:
                     self._prefetch(storage, depth, retired)
                 else:  # the first batch draws from its successor now

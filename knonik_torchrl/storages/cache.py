@@ -163,7 +163,7 @@ class EpisodeCache:
         not asked for have been evicted to make room (a decode in flight counts as one
         episode of its full decoded size plus its workspace: the decoders write straight
         into its output), so memory stays within ``capacity`` decoded episodes and
-        ``capacity_bytes`` (see :meth:`_may_start` for the one exception).
+        ``capacity_bytes`` (see :meth:`_make_room` for the exceptions).
         Decodes start in priority order: one that does not fit yet holds back the
         ones after it.
         """
@@ -233,32 +233,22 @@ class EpisodeCache:
                 return False
         return True
 
-    def _may_start(self, new: Sequence[int]) -> bool:
-        """Whether decodes of ``new`` may start now (after evictions).
-
-        Within the caps, workspaces counted; or, with no other decode in flight, when the
-        outputs fit (so one decode runs whatever its decoder's workspace: memory stays
-        within the caps plus one workspace); or into an empty cache (an episode larger
-        than the budget, alone).
-        """
-        if self._fits(new):
-            return True
-        if not self._pending and self._fits(new, workspace=False):
-            return True
-        return not (self._pending or self._entries)
-
     def _make_room(
         self, keep: set[int], new: Sequence[int], *, hinted: Sequence[int] = ()
     ) -> bool:
-        """Evict least recently used episodes not in ``keep`` until ``new`` decodes fit.
+        """Evict least recently used episodes not in ``keep`` until ``new`` decodes fit;
+        whether they may start.
 
         Episodes in ``hinted`` (priority order) go last, the least wanted first.
 
         A decode in flight counts as one episode of its full decoded size against the
         caps: the decoders write frames straight into its output, so a decode peaks at
-        the output plus its workspace (compressed blob, decoder frames). See
-        :meth:`_may_start` for the exceptions that keep the loop going; a batch's own
-        episodes are decoded whatever the caps say (:meth:`get_many`).
+        the output plus its workspace (compressed blob, decoder frames). Two exceptions
+        keep the loop going: with no other decode in flight, decodes whose outputs fit
+        may start (so one runs whatever its decoder's workspace: memory stays within the
+        caps plus one workspace), and any decode may start into an empty cache (an
+        episode larger than the budget, alone). A batch's own episodes are decoded
+        whatever the caps say (:meth:`get_many`).
         """
         spare = set(hinted)
         last = [e for e in reversed(hinted) if e not in keep]
@@ -267,9 +257,11 @@ class EpisodeCache:
             if victim is None:
                 victim = next((e for e in last if e in self._entries), None)
             if victim is None:
-                break
+                if self._pending:
+                    return False
+                return not self._entries or self._fits(new, workspace=False)
             del self._entries[victim]
-        return self._may_start(new)
+        return True
 
     def _background(self, episode: int) -> dict[str, np.ndarray]:
         try:

@@ -20,6 +20,7 @@ __all__ = ["HardwareMonitor", "peak_rss", "process_tree_rss", "reset_peak_rss"]
 
 
 _PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
 def _child_pids(pid: int) -> list[int] | None:
@@ -47,7 +48,7 @@ def _proc_age(pid: int) -> float:
         fields = f.read().rsplit(")", 1)[1].split()
     with open("/proc/uptime") as f:
         uptime = float(f.read().split()[0])
-    return uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK")
+    return uptime - int(fields[19]) / _TICKS
 
 
 def _statm_rss(pid: int) -> int:

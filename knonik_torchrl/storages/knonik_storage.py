@@ -186,7 +186,7 @@ class KnonikStorage(TensorStorage):
             np.asarray(dataset.episode_lengths, dtype=np.int64) if dataset is not None else lengths
         )
         self._cache_obj: EpisodeCache | None = None
-        self.__dict__["_workspace_memo"] = {}
+        self._workspace_memo: dict[int, int] = {}  # per view: the keys decide it
 
     @property
     def _cache(self) -> EpisodeCache:
@@ -246,12 +246,12 @@ class KnonikStorage(TensorStorage):
         From the manifest (blob sizes and codec chains): see
         :meth:`knonik_torchrl.format.Dataset.decode_workspace`.
         """
-        memo = self.__dict__.setdefault("_workspace_memo", {})
         episode = int(episode)
-        work = memo.get(episode)
+        work = self._workspace_memo.get(episode)
         if work is None:
             assert self._dataset is not None
-            work = memo[episode] = int(self._dataset.decode_workspace(episode, self._keys))
+            work = int(self._dataset.decode_workspace(episode, self._keys))
+            self._workspace_memo[episode] = work
         return work
 
     @property

@@ -238,7 +238,7 @@ def test_read_only_storage_refuses_writes(storage):
     data = TensorDict({"actions": torch.zeros(3, 7)}, [3])
     message = (
         f"KnonikStorage({storage.path!r}) is read-only: it cannot store 3 new step(s). Open it "
-        "with KnonikStorage(path, writable=True) to append whole episodes."
+        "with KnonikStorage(path, writable=True) to append episodes."
     )
     with pytest.raises(ReadOnlyDatasetError, match=re.escape(message)):
         rb.extend(data)
@@ -267,13 +267,15 @@ def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
     )
     two = torch.cat([episode_td(episode_factory, 6, 0), episode_td(episode_factory, 5, 1)])
     rb.extend(two)
+    storage.flush()  # episodes are encoded and committed in the background
     assert storage.episode_lengths.tolist() == [6, 5] and len(rb) == 11
     assert rb.sample().batch_size == torch.Size([2, 4])
     with_ids = episode_td(episode_factory, 4, 2, done_key=None)
     with_ids.set("episode", torch.full((4,), 9))
     with_ids.set(("next", "done"), torch.zeros(4, 1, dtype=torch.bool))
-    rb.extend(with_ids)
-    assert storage.episode_lengths.tolist() == [6, 5, 4]
+    rb.extend(with_ids)  # 'episode' ids give whole episodes, whatever the done flags say
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [6, 5, 4] and storage.staged_steps == 0
     ds = Dataset(path)
     original = episode_factory(5, size=8, seed=1)
     assert np.array_equal(ds.read_episode(1)["obs/agentview_rgb"], original["obs/agentview_rgb"])
@@ -282,10 +284,9 @@ def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
     )
     partial = episode_td(episode_factory, 5, 3)
     partial[("next", "done")][-1] = False
-    with pytest.raises(
-        ValueError, match=re.escape("extend() got 5 step(s) after the last done flag")
-    ):
-        rb.extend(partial)
+    rb.extend(partial)  # an unfinished trajectory is staged, never sampled
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [6, 5, 4] and storage.staged_steps == 5
     with pytest.raises(
         ReadOnlyDatasetError, match=re.escape("is append-only: stored steps cannot be overwritten")
     ):

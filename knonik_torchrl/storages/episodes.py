@@ -17,6 +17,7 @@ __all__ = [
     "nested_of",
     "select_keys",
     "split_episodes",
+    "trajectory_chunks",
     "episodes_where",
 ]
 
@@ -24,6 +25,12 @@ __all__ = [
 # (the format layer refuses them at write time).
 BOOKKEEPING_KEYS = RESERVED_KEYS
 _DONE_KEYS = (("next", "done"), ("done",), ("dones",), ("next", "terminated"), ("terminated",))
+# What ends a trajectory in collector output: the ``next`` flags of a step (TorchRL's
+# root ``done`` is the flag of the step's own state); root flags only without them.
+_NEXT_FLAGS = (("next", "done"), ("next", "terminated"), ("next", "truncated"))
+_ROOT_FLAGS = (("done",), ("dones",), ("terminated",), ("truncated",))
+#: Subtrees of collector output that describe the collection, not the data: not stored.
+COLLECTOR_KEYS = ("collector",)
 
 
 def path_of(key: str | tuple[str, ...]) -> str:
@@ -141,4 +148,87 @@ def episodes_where(
                 break
         if ok and (predicate is None or predicate(meta)):
             out.append(i)
+    return out
+
+
+def _flags(data: TensorDictBase, keys: Sequence[tuple[str, ...]], shape: tuple[int, ...]) -> Any:
+    present = data.keys(include_nested=True)
+    found = [k for k in keys if k in present]
+    if not found:
+        return None
+    out = np.zeros(shape, dtype=bool)
+    for key in found:
+        out |= data.get(key).reshape(*shape, -1).cpu().numpy().astype(bool).any(-1)
+    return out
+
+
+def trajectory_chunks(
+    data: TensorDictBase, *, where: str
+) -> list[tuple[Any, dict[str, np.ndarray], bool]]:
+    """Collector output as per-trajectory chunks ``(trajectory key, arrays, ends it)``.
+
+    ``data`` is ``[T]`` (one stream of steps) or ``[N, T]`` (``N`` envs side by side, as
+    batched envs and collectors give them). A trajectory is identified by
+    ``("collector", "traj_ids")`` when present (key ``("traj", id)``), else by its row
+    (``("stream", row)``, so the next batch's row continues it), and ends at a step
+    whose ``("next", "done")``, ``("next", "terminated")`` or ``("next", "truncated")``
+    is set (root ``done``/``dones``/``terminated``/``truncated`` without ``next``
+    flags). Steps with an ``"episode"`` id (and no ``traj_ids``) are whole episodes:
+    each run of one id is one, whatever the flags say. Chunks come in the order their
+    last step was collected (time, then row), so episodes are committed in that order.
+    Stored keys are every leaf but :data:`BOOKKEEPING_KEYS` and the ``collector``
+    subtree, named by their ``/`` paths (``("next", "observation")`` ->
+    ``"next/observation"``).
+
+    Raises:
+        ValueError: ``data`` is not 1-D or 2-D, or has neither done flags nor ids.
+    """
+    if data.ndim not in (1, 2) or data.numel() == 0:
+        raise ValueError(
+            f"{where}: extend() takes a TensorDict of steps with batch_size [T] or "
+            f"[N, T] (N envs), got batch_size {list(data.batch_size)}."
+        )
+    shape = (1, data.shape[0]) if data.ndim == 1 else tuple(data.shape)
+    ends = _flags(data, _NEXT_FLAGS, shape)
+    if ends is None:
+        ends = _flags(data, _ROOT_FLAGS, shape)
+    present = data.keys(include_nested=True)
+    if ("collector", "traj_ids") in present:
+        kind, ids = "traj", data.get(("collector", "traj_ids")).reshape(shape).cpu().numpy()
+    elif "episode" in present:
+        kind, ids = "episode", data.get("episode").reshape(*shape, -1)[..., 0].cpu().numpy()
+    else:
+        kind, ids = "stream", np.broadcast_to(np.arange(shape[0])[:, None], shape)
+    if kind == "episode":  # ids of whole episodes: each run is one (flags aside)
+        ends = None
+    if ends is None:
+        if kind != "episode":
+            raise ValueError(
+                f"{where}: extend() cannot tell where trajectories end: give the steps done "
+                "flags (('next', 'done'), ('next', 'truncated'), 'done', ...) or an "
+                "'episode' id per step (then each run of one id is a whole episode)."
+            )
+        ends = np.zeros(shape, dtype=bool)
+        ends[:, -1] = True
+        ends[:, :-1] |= ids[:, 1:] != ids[:, :-1]
+    arrays = {
+        path_of(key): _numpy(value).reshape(*shape, *value.shape[data.ndim :])
+        for key, value in data.items(include_nested=True, leaves_only=True)
+        if path_of(key).split("/")[0] not in BOOKKEEPING_KEYS
+        and path_of(key).split("/")[0] not in COLLECTOR_KEYS
+    }
+    runs = []
+    for row in range(shape[0]):
+        cut = ends[row].copy()
+        cut[:-1] |= ids[row, 1:] != ids[row, :-1]
+        start = 0
+        for stop in (np.flatnonzero(cut) + 1).tolist() + [shape[1]]:
+            if stop > start:
+                runs.append((stop, row, start))
+                start = stop
+    out = []
+    for stop, row, start in sorted(runs):
+        key = (kind, row) if kind == "stream" else (kind, int(ids[row, start]))
+        chunk = {k: v[row, start:stop] for k, v in arrays.items()}
+        out.append((key, chunk, bool(ends[row, stop - 1])))
     return out

@@ -21,14 +21,16 @@ from tensordict import TensorDict
 from torchrl.data.replay_buffers.checkpointers import StorageCheckpointerBase
 from torchrl.data.replay_buffers.storages import Storage
 
-from knonik_torchrl.errors import ReadOnlyDatasetError, SchemaMismatchError
+from knonik_torchrl.errors import SchemaMismatchError
 from knonik_torchrl.format.encode import check_key_layout
 from knonik_torchrl.storages.budget import ResidencyBudget
 from knonik_torchrl.storages.cache import EpisodeCache
-from knonik_torchrl.storages.episodes import nested_of, select_keys, split_episodes
+from knonik_torchrl.storages.episodes import nested_of, select_keys
 from knonik_torchrl.storages.gather import BatchBuffers, gather, normalize_index
+from knonik_torchrl.storages.ingest import EpisodeIngest
 from knonik_torchrl.storages.memory import release_freed_memory_to_os
 from knonik_torchrl.storages.step_storage import StepStorage
+from knonik_torchrl.storages.writable import WritePath
 
 __all__ = ["KnonikStorage", "KnonikStorageCheckpointer"]
 
@@ -53,7 +55,7 @@ class KnonikStorageCheckpointer(StorageCheckpointerBase):
         storage.load_state_dict(json.loads(file.read_text()))
 
 
-class KnonikStorage(StepStorage):
+class KnonikStorage(WritePath, StepStorage):
     """TorchRL storage of compressed demonstrations with a capped decoded-episode cache.
 
     ``len(storage)`` is the number of (visible) steps; ``storage[index]`` is a TensorDict
@@ -88,8 +90,22 @@ class KnonikStorage(StepStorage):
         episodes: dataset episode indices to expose (e.g. from
             :func:`~knonik_torchrl.storages.episodes_where`); default all.
         exclude_quarantined: hide the dataset's quarantined episodes.
-        writable: allow ``ReplayBuffer.extend`` to append whole episodes.
+        writable: accept ``ReplayBuffer.extend`` of collector output (``[T]`` or
+            ``[N, T]`` batches, trajectories split across batches): the steps of
+            unfinished trajectories are staged (durably, at most ``staging_bytes`` in
+            RAM) and each trajectory is encoded in the background and committed as an
+            episode when it ends; committed episodes are sampled at once, staged steps
+            never. See :meth:`flush` and :mod:`~knonik_torchrl.storages.ingest`.
         preset: codec preset of appended episodes (and of a new dataset).
+        staging_bytes: RAM bound of staged steps (they are also on disk, in the
+            dataset's ``staging/`` directory).
+        encode_workers: background encode threads (0: ``extend`` encodes and commits
+            before it returns).
+        on_close: ``"keep"`` (default) leaves open trajectories staged for the next
+            writer; ``"commit"`` commits them as episodes marked ``truncated_by_writer``.
+        resume_staged: what a writable storage does on opening with trajectories a
+            previous writer left open: ``"continue"`` (later steps with the same
+            trajectory id, or the same row, continue them), ``"commit"`` or ``"drop"``.
         float_dtype: floating-point arrays are returned in this dtype (default
             ``torch.float32``; ``None`` keeps the stored dtype).
 
@@ -116,6 +132,10 @@ class KnonikStorage(StepStorage):
         preset: str = "lossless",
         float_dtype: torch.dtype | None = torch.float32,
         checkpointer: StorageCheckpointerBase | None = None,
+        staging_bytes: int = 256 << 20,
+        encode_workers: int = 1,
+        on_close: str = "keep",
+        resume_staged: str = "continue",
     ) -> None:
         Storage.__init__(self, _UNBOUNDED, checkpointer=checkpointer)
         self.path = os.fspath(path)
@@ -137,6 +157,16 @@ class KnonikStorage(StepStorage):
         self._last_cursor = None
         self.__dict__["_storage_keys"] = None
         self._open()
+        self._ingest: EpisodeIngest | None = None
+        self._seen_commits = 0
+        if writable:
+            self._ingest = EpisodeIngest(
+                self.path, preset, self._schema_specs(), self._staging_ids,
+                staging_bytes=staging_bytes, encode_workers=encode_workers,
+                on_close=on_close, resume_staged=resume_staged,
+                where=f"KnonikStorage({self.path!r})",
+            )  # fmt: skip
+            self._sync()
 
     # -------------------------------------------------------------- opening
     def _open(self) -> None:
@@ -324,6 +354,7 @@ class KnonikStorage(StepStorage):
     @property
     def episode_lengths(self) -> np.ndarray:
         """Lengths of the visible episodes, ``np.int64 [N]``."""
+        self._sync()
         return self._lengths
 
     @property
@@ -348,9 +379,11 @@ class KnonikStorage(StepStorage):
 
     # ---------------------------------------------------------------- reads
     def __len__(self) -> int:
+        self._sync()
         return self._num_steps
 
     def get(self, index: Any) -> TensorDict:
+        self._sync()
         steps, shape = normalize_index(index, self._num_steps)
         visible = np.searchsorted(self._starts, steps, side="right") - 1
         local = steps - self._starts[visible]
@@ -374,63 +407,9 @@ class KnonikStorage(StepStorage):
             out = out.to(self.device, non_blocking=True)
         return out
 
-    # --------------------------------------------------------------- writes
-    def set(self, cursor: Any, data: Any, *, set_cursor: bool = True) -> None:
-        """Append whole episodes (what ``ReplayBuffer.extend`` calls).
-
-        Background decodes finish first; an error one of them raised (a corrupt episode
-        hinted for prefetch, say) is raised here, before anything is written.
-
-        Raises:
-            ReadOnlyDatasetError: the storage is not writable, or ``set_cursor=False``.
-            TypeError: ``data`` is not a TensorDict of whole episodes.
-        """
-        where = f"KnonikStorage({self.path!r})"
-        if not self.writable:
-            n = len(data) if hasattr(data, "__len__") else 1
-            raise ReadOnlyDatasetError(
-                f"{where} is read-only: it cannot store {n} new step(s). Open it with "
-                "KnonikStorage(path, writable=True) to append whole episodes."
-            )
-        if not set_cursor:
-            raise ReadOnlyDatasetError(
-                f"{where} is append-only: stored steps cannot be overwritten in place. "
-                "Append whole new episodes with ReplayBuffer.extend instead."
-            )
-        if not isinstance(data, TensorDict) and not hasattr(data, "batch_size"):
-            raise TypeError(
-                f"{where}: extend() takes a TensorDict of whole episodes, "
-                f"got {type(data).__name__}."
-            )
-        from knonik_torchrl.format import DatasetWriter
-
-        episodes = split_episodes(data, where=where)
-        if self._cache_obj is not None:
-            self._cache_obj.wait()
-        append = self._dataset is not None
-        new_ids = []
-        with DatasetWriter(self.path, preset=self.preset, append=append) as writer:
-            for arrays in episodes:
-                new_ids.append(int(writer.add_episode(arrays)))
-        if self.episodes_requested is not None:
-            self.episodes_requested = self.episodes_requested + new_ids
-        old_cache = self._cache_obj
-        self._open()
-        if old_cache is not None and old_cache.keys == self._keys:
-            self._cache_obj = old_cache  # decoded episodes stay valid: the data is append-only
-            old_cache.budget = self._budget  # the mean length moved
-        if set_cursor:
-            self._set_last_cursor(cursor)
-        self._bump_mutation_revision()
-
-    def _empty(self) -> None:
-        raise ReadOnlyDatasetError(
-            f"KnonikStorage({self.path!r}) cannot be emptied: its episodes live in the "
-            "dataset directory; open another dataset instead."
-        )
-
     # ---------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
+        self._sync()
         checksums = []
         if self._dataset is not None:
             checksums = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
@@ -465,6 +444,8 @@ class KnonikStorage(StepStorage):
         state.pop("_buffers_obj", None)
         state.pop("_workspace_memo", None)
         state.pop("_budget", None)  # holds this storage's methods: rebuilt on unpickling
+        state["_ingest"] = None  # a copy reads; only the original writes
+        state["writable"] = False
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -472,7 +453,14 @@ class KnonikStorage(StepStorage):
         self._open()
 
     def close(self) -> None:
-        """Stop the decode threads and drop the decoded episodes."""
+        """Commit what ended (and, with ``on_close="commit"``, what is open), stop the
+        encode and decode threads and drop the decoded episodes."""
+        ingest, self._ingest = self.__dict__.get("_ingest"), None
+        if ingest is not None:
+            ingest.close()
+            self._ingest = ingest
+            self._sync()
+            self._ingest = None
         if self._cache_obj is not None:
             self._cache_obj.close()
             self._cache_obj = None

@@ -148,16 +148,24 @@ def prepare_datasets(cfg: StudyConfig) -> dict[str, Any]:
     presets = sorted({MODES[m].format for m in cfg.modes} - {"hdf5"})
     if "ablations" in cfg.stages:
         presets = sorted(set(presets) | {"lossless"})  # the format-vs-loader control
+    before = {}
+    if layout.datasets_json.exists():
+        before = json.loads(layout.datasets_json.read_text()).get("formats", {})
     for preset in presets:
         dst = layout.dataset_dir(preset)
         t0 = time.perf_counter()
+        converted = 0
         for task in sorted(files):  # one file at a time: convert appends and resumes
             rep = convert(files[task], dst, preset=preset, workers=cfg.convert_workers,
                           progress=cfg.progress)
             if rep.episodes:
+                converted += rep.episodes
                 _log(f"convert {preset} task {task}: {rep.summary().splitlines()[0]}")
         formats[preset] = knonik_footprint(dst)
-        formats[preset]["convert_s_last_run"] = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        if not converted:  # all resumed: keep the time of the run that converted them
+            seconds = before.get(preset, {}).get("convert_s_last_run", seconds)
+        formats[preset]["convert_s_last_run"] = seconds
     info = {"formats": formats, "task_files": {str(t): str(p) for t, p in files.items()},
             "modes": {m: MODES[m].format for m in cfg.modes}}
     _write_json(layout.datasets_json, info)

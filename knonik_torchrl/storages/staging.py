@@ -1,0 +1,355 @@
+"""Staged steps of unfinished trajectories: bounded in RAM, durable on disk.
+
+A TorchRL collector hands out batches that rarely end on an episode boundary, so the
+steps of a trajectory still running are *staged* until its last step arrives. Every
+staged chunk is appended to the trajectory's own staging file in the dataset directory
+(``staging/traj-<uuid>.knks``) and fsynced before :meth:`StagingArea.stage` returns, so
+a crash loses nothing a caller was told is stored. RAM holds copies of staged chunks
+only up to ``ram_bytes`` (the largest trajectories are dropped from RAM first and read
+back from their file when they end), so staged bytes in RAM stay bounded however long
+the trajectories run.
+
+A staging file is a sequence of records::
+
+    b"KNKS" | u32 header length | u32 CRC-32 of the header | JSON header | payload
+
+The header names the trajectory (``traj``), its ``uuid``, whether this chunk ends it
+(``end``), and per key its dtype, shape, byte length and CRC-32 (payload order). A torn
+last record (a crash during the write that never returned) is cut off on recovery; any
+other damage is an error naming the file and the record.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import struct
+import uuid as uuidlib
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
+from knonik_torchrl.format.spec import SUPPORTED_DTYPES
+
+__all__ = ["STAGING_DIR", "StagedTrajectory", "StagingArea"]
+
+#: Directory (inside the dataset) holding the staging files.
+STAGING_DIR = "staging"
+_MAGIC = b"KNKS"
+_PREFIX = struct.Struct("<4sII")
+_MAX_HEADER = 1 << 20
+_SUFFIX = ".knks"
+
+
+@dataclass
+class StagedTrajectory:
+    """One unfinished trajectory: its steps so far (in RAM, or only in its file)."""
+
+    key: Any  # the caller's trajectory identity (JSON-able: int, str or list)
+    uuid: str
+    file: str
+    steps: int = 0
+    chunks: list[dict[str, np.ndarray]] | None = field(default_factory=list)
+    nbytes: int = 0  # bytes of ``chunks`` (0 once spilled)
+    ended: bool = False
+
+    @property
+    def in_ram(self) -> bool:
+        return self.chunks is not None
+
+
+def _record(traj: StagedTrajectory, arrays: Mapping[str, np.ndarray], end: bool) -> bytes:
+    entries = []
+    payload = []
+    for key, value in arrays.items():
+        data = np.ascontiguousarray(value).tobytes()
+        entries.append(
+            {"key": key, "dtype": value.dtype.name, "shape": list(value.shape),
+             "nbytes": len(data), "crc32": zlib.crc32(data)}
+        )  # fmt: skip
+        payload.append(data)
+    header = json.dumps(
+        {"traj": traj.key, "uuid": traj.uuid, "end": bool(end), "arrays": entries},
+        separators=(",", ":"),
+    ).encode()
+    return _PREFIX.pack(_MAGIC, len(header), zlib.crc32(header)) + header + b"".join(payload)
+
+
+def _parse_header(file: str, raw: bytes, n: int) -> dict[str, Any]:
+    try:
+        header = json.loads(raw)
+        arrays = header["arrays"]
+        if not isinstance(arrays, list) or not isinstance(header["end"], bool):
+            raise TypeError("'arrays' must be a list and 'end' a boolean")
+        for entry in arrays:
+            if entry["dtype"] not in SUPPORTED_DTYPES:
+                raise ValueError(f"dtype {entry['dtype']!r} is not supported")
+            shape = [int(s) for s in entry["shape"]]
+            if any(s < 0 for s in shape) or not shape:
+                raise ValueError(f"shape {shape} is not a (steps, ...) shape")
+            want = int(np.prod(shape, dtype=np.int64)) * np.dtype(entry["dtype"]).itemsize
+            if int(entry["nbytes"]) != want:
+                raise ValueError(f"key {entry['key']!r}: {entry['nbytes']} bytes for {shape}")
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CorruptEpisodeError(
+            f"{file}: staging record {n}: bad header ({exc}); the file is damaged: move it "
+            "out of the staging directory to open the dataset without it."
+        ) from None
+    return header
+
+
+def read_records(file: str) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray], int]]:
+    """The records of a staging file as ``(header, arrays, end offset)``.
+
+    Stops at a torn last record (fewer bytes than its header promises); a damaged
+    record anywhere else raises :class:`CorruptEpisodeError`.
+    """
+    with open(file, "rb") as f:
+        data = f.read()
+    pos = n = 0
+    while pos < len(data):
+        if len(data) - pos < _PREFIX.size:
+            return
+        magic, hlen, hcrc = _PREFIX.unpack_from(data, pos)
+        if magic != _MAGIC or hlen > _MAX_HEADER:
+            raise CorruptEpisodeError(
+                f"{file}: staging record {n} at byte {pos}: bad magic or header length "
+                f"{hlen}; move the file out of the staging directory."
+            )
+        start = pos + _PREFIX.size
+        if len(data) < start + hlen:
+            return
+        raw = data[start : start + hlen]
+        if zlib.crc32(raw) != hcrc:
+            if len(data) == start + hlen:
+                return  # torn while writing the header
+            raise CorruptEpisodeError(f"{file}: staging record {n}: header CRC-32 mismatch.")
+        header = _parse_header(file, raw, n)
+        pos = start + hlen
+        total = sum(int(e["nbytes"]) for e in header["arrays"])
+        if len(data) < pos + total:
+            return
+        arrays = {}
+        for entry in header["arrays"]:
+            chunk = data[pos : pos + int(entry["nbytes"])]
+            if zlib.crc32(chunk) != int(entry["crc32"]):
+                raise CorruptEpisodeError(
+                    f"{file}: staging record {n}, key {entry['key']!r}: CRC-32 mismatch."
+                )
+            arrays[entry["key"]] = (
+                np.frombuffer(chunk, dtype=entry["dtype"]).reshape(entry["shape"]).copy()
+            )
+            pos += int(entry["nbytes"])
+        yield header, arrays, pos
+        n += 1
+
+
+class StagingArea:
+    """The staged steps of a writable dataset's unfinished trajectories.
+
+    Args:
+        root: the dataset directory (staging files go to ``root/staging``).
+
+    Keyword Args:
+        ram_bytes: at most this many staged bytes are kept in RAM; beyond it the
+            largest trajectories are read back from their files when they end.
+        durable: fsync each staging file (and the directory when a file is created)
+            before :meth:`stage` returns.
+    """
+
+    def __init__(self, root: str, *, ram_bytes: int = 256 << 20, durable: bool = True) -> None:
+        if ram_bytes < 0:
+            raise ValueError(f"staging ram_bytes must be >= 0, got {ram_bytes}")
+        self.root = root
+        self.dir = os.path.join(root, STAGING_DIR)
+        self.ram_bytes = int(ram_bytes)
+        self.durable = durable
+        self.open: dict[Any, StagedTrajectory] = {}
+        self._schema: dict[str, tuple[str, tuple[int, ...]]] | None = None
+
+    # ---------------------------------------------------------------- state
+    @property
+    def nbytes(self) -> int:
+        """Staged bytes held in RAM (at most ``ram_bytes``)."""
+        return sum(t.nbytes for t in self.open.values())
+
+    @property
+    def steps(self) -> int:
+        """Steps of the open trajectories (in RAM or only on disk)."""
+        return sum(t.steps for t in self.open.values())
+
+    def set_schema(self, schema: Mapping[str, tuple[str, tuple[int, ...]]] | None) -> None:
+        """The dataset's ``{key: (dtype, step shape)}``; staged chunks must match it."""
+        self._schema = None if schema is None else dict(schema)
+
+    def check(self, arrays: Mapping[str, np.ndarray], *, where: str) -> None:
+        """Refuse a chunk whose keys, dtypes or step shapes differ from the schema (the
+        first chunk staged or committed fixes it)."""
+        got = {k: (v.dtype.name, tuple(v.shape[1:])) for k, v in arrays.items()}
+        if self._schema is None:
+            self._schema = got
+            return
+        if set(got) != set(self._schema):
+            raise SchemaMismatchError(
+                f"{where}: extend() got keys that differ from the dataset's: missing "
+                f"{sorted(set(self._schema) - set(got))}, unexpected "
+                f"{sorted(set(got) - set(self._schema))}; nothing of this batch was stored."
+            )
+        for key, spec in got.items():
+            if spec != self._schema[key]:
+                raise SchemaMismatchError(
+                    f"{where}: key {key!r}: expected dtype {self._schema[key][0]} with step "
+                    f"shape {self._schema[key][1]}, got dtype {spec[0]} with step shape "
+                    f"{spec[1]}; nothing of this batch was stored."
+                )
+
+    # ---------------------------------------------------------------- writes
+    def _new(self, key: Any) -> StagedTrajectory:
+        os.makedirs(self.dir, exist_ok=True)
+        uid = uuidlib.uuid4().hex
+        traj = StagedTrajectory(key, uid, os.path.join(self.dir, f"traj-{uid}{_SUFFIX}"))
+        self.open[key] = traj
+        return traj
+
+    def stage(
+        self, items: Iterable[tuple[Any, dict[str, np.ndarray], bool]]
+    ) -> list[StagedTrajectory]:
+        """Append chunks ``(trajectory key, arrays, ends it)`` in order; returns the
+        trajectories that ended (no longer open), in the order they ended.
+
+        Every chunk is on disk (fsynced when ``durable``) before this returns.
+        """
+        ended: list[StagedTrajectory] = []
+        touched: dict[str, int] = {}
+        created = False
+        try:
+            for key, arrays, end in items:
+                traj = self.open.get(key)
+                if traj is None:
+                    traj = self._new(key)
+                    created = True
+                fd = touched.get(traj.file)
+                if fd is None:
+                    fd = touched[traj.file] = os.open(
+                        traj.file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666
+                    )
+                os.write(fd, _record(traj, arrays, end))
+                traj.steps += len(next(iter(arrays.values())))
+                if traj.chunks is not None:
+                    traj.chunks.append(arrays)
+                    traj.nbytes += sum(int(a.nbytes) for a in arrays.values())
+                if end:
+                    traj.ended = True
+                    del self.open[key]
+                    ended.append(traj)
+            if self.durable:
+                for fd in touched.values():
+                    os.fsync(fd)
+        finally:
+            for fd in touched.values():
+                os.close(fd)
+        if created and self.durable:
+            self._fsync_dir()
+        self._spill()
+        return ended
+
+    def _fsync_dir(self) -> None:
+        fd = os.open(self.dir, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def _spill(self) -> None:
+        """Drop the largest trajectories' RAM copies until RAM holds <= ``ram_bytes``."""
+        total = self.nbytes
+        for traj in sorted(self.open.values(), key=lambda t: -t.nbytes):
+            if total <= self.ram_bytes:
+                break
+            total -= traj.nbytes
+            traj.chunks, traj.nbytes = None, 0
+
+    # ---------------------------------------------------------------- reads
+    @staticmethod
+    def arrays_of(traj: StagedTrajectory) -> dict[str, np.ndarray]:
+        """The trajectory's steps, concatenated (from RAM, or read back from its file)."""
+        if traj.chunks is not None:
+            chunks = traj.chunks
+        else:
+            chunks = [arrays for _, arrays, _ in read_records(traj.file)]
+        if not chunks:
+            return {}
+        if len(chunks) == 1:
+            return dict(chunks[0])
+        return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+    def discard(self, traj: StagedTrajectory) -> None:
+        """Remove a trajectory's staging file (after its episode is committed)."""
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(traj.file)
+
+    def close_open(self) -> list[StagedTrajectory]:
+        """Hand out every open trajectory (to commit as truncated) and forget them."""
+        out = list(self.open.values())
+        self.open.clear()
+        return out
+
+    # -------------------------------------------------------------- recovery
+    def recover(self) -> list[StagedTrajectory]:
+        """Load the staging files a previous writer left.
+
+        Torn last records are cut off (the file is truncated to its last whole record).
+        Open trajectories become :attr:`open` again (later chunks with the same key
+        continue them); the ended ones are returned, oldest file first, for the caller
+        to commit (or discard, if their episode was committed before the crash).
+        """
+        if not os.path.isdir(self.dir):
+            return []
+        ended: list[StagedTrajectory] = []
+        names = sorted(
+            (n for n in os.listdir(self.dir) if n.startswith("traj-") and n.endswith(_SUFFIX)),
+            key=lambda n: os.stat(os.path.join(self.dir, n)).st_mtime_ns,
+        )
+        for name in names:
+            traj = self._load(os.path.join(self.dir, name))
+            if traj is None:
+                continue
+            if traj.ended:
+                ended.append(traj)
+            elif traj.key in self.open:
+                raise CorruptEpisodeError(
+                    f"{traj.file}: stages trajectory {traj.key!r}, which "
+                    f"{self.open[traj.key].file} also stages; move one of them out of "
+                    f"{self.dir}."
+                )
+            else:
+                self.open[traj.key] = traj
+        self._spill()
+        return ended
+
+    def _load(self, file: str) -> StagedTrajectory | None:
+        traj = None
+        good = 0
+        for header, arrays, end in read_records(file):
+            if traj is None:
+                key = header["traj"]
+                key = tuple(key) if isinstance(key, list) else key
+                traj = StagedTrajectory(key, str(header["uuid"]), file)
+            self.check(arrays, where=file)
+            assert traj.chunks is not None
+            traj.chunks.append(arrays)
+            traj.nbytes += sum(int(a.nbytes) for a in arrays.values())
+            traj.steps += len(next(iter(arrays.values())))
+            traj.ended = bool(header["end"])
+            good = end
+        if os.path.getsize(file) != good:
+            with open(file, "r+b") as f:  # cut the torn record the crashed writer left
+                f.truncate(good)
+        if traj is None:
+            os.remove(file)
+        return traj

@@ -1,0 +1,296 @@
+"""TorchRL collectors writing into KnonikStorage: staging, background commits, restarts."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import TensorDictReplayBuffer
+
+from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
+from knonik_torchrl.format import Dataset
+from knonik_torchrl.samplers import KnonikWindowSampler
+from knonik_torchrl.storages import KnonikStorage
+from knonik_torchrl.storages.staging import STAGING_DIR, StagingArea, read_records
+
+pytest.importorskip("gymnasium")
+
+
+def _collector(frames: int, *, envs: int = 1, per_batch: int = 64, seed: int = 0):
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymEnv, SerialEnv
+
+    if envs == 1:
+        env = GymEnv("Pendulum-v1")
+    else:
+        env = SerialEnv(envs, lambda: GymEnv("Pendulum-v1"))
+    env.set_seed(seed)
+    return Collector(env, None, frames_per_batch=per_batch, total_frames=frames)
+
+
+def _stream(n: int, *, start: int = 0, ends: tuple[int, ...] = (), pixels: bool = False):
+    """``n`` steps of a synthetic stream (values encode the global step index)."""
+    t = torch.arange(start, start + n)
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    for e in ends:
+        done[e - start] = True
+    td = TensorDict(
+        {
+            "observation": torch.stack([t.float(), -t.float()], -1),
+            "action": (t % 7).float()[:, None],
+            "next": {"done": done, "reward": t.double()[:, None]},
+        },
+        [n],
+    )
+    if pixels:
+        g = torch.Generator().manual_seed(start)
+        td["pixels"] = torch.randint(0, 256, (n, 24, 24, 3), dtype=torch.uint8, generator=g)
+    return td
+
+
+def test_pendulum_collector_streams_episodes(tmp_path):
+    """The issue's bar: 64-frame batches, 200-step Pendulum episodes."""
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    rb = TensorDictReplayBuffer(
+        storage=storage, sampler=KnonikWindowSampler(8, seed=0), batch_size=4
+    )
+    collector = _collector(704)
+    observations = []
+    try:
+        for i, batch in enumerate(collector):
+            observations.append(batch["observation"].clone())
+            rb.extend(batch)
+            if (i + 1) * 64 == 512:
+                storage.flush()
+                assert storage.episode_lengths.tolist() == [200, 200]
+                assert storage.staged_steps == 112 and len(rb) == 400
+    finally:
+        collector.shutdown()
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [200, 200, 200]
+    assert storage.staged_steps == 104 and len(rb) == 600
+    stored = storage[torch.arange(600)]
+    assert torch.equal(stored["observation"], torch.cat(observations)[:600])
+    assert stored["next", "done"].dtype == torch.bool
+    assert stored["next", "truncated"][[199, 399, 599]].all()
+    assert "collector" not in stored.keys()
+    sample = rb.sample()
+    assert sample.batch_size == torch.Size([4, 8]) and sample["observation"].shape == (4, 8, 3)
+    storage.close()
+    meta = Dataset(tmp_path / "ds").episode(0).metadata
+    assert meta["trajectory"] == ["traj", 0] and "staging_id" in meta
+
+
+def test_synchronous_mode_commits_before_extend_returns(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram", encode_workers=0)
+    storage.set(None, _stream(10, ends=(3, 8)))
+    assert storage.episode_lengths.tolist() == [4, 5] and storage.staged_steps == 1
+
+
+def test_batched_env_rows_are_separate_trajectories(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(5), batch_size=2)
+    collector = _collector(448, envs=2, per_batch=64)
+    rows = []
+    try:
+        for batch in collector:
+            assert batch.batch_size == torch.Size([2, 32])
+            rows.append(batch["observation"].clone())
+            rb.extend(batch)
+    finally:
+        collector.shutdown()
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [200, 200] and storage.staged_steps == 48
+    per_env = torch.cat(rows, dim=1)  # [2, 224, 3]
+    got = {int(storage[s]["episode"]): storage[torch.arange(s, s + 200)] for s in (0, 200)}
+    firsts = sorted(got.values(), key=lambda td: td["observation"][0, 0].item())
+    wanted = sorted(per_env[:, :200], key=lambda x: x[0, 0].item())
+    for td, want in zip(firsts, wanted, strict=True):
+        assert torch.equal(td["observation"], want)
+    storage.close()
+
+
+def test_flat_batches_without_ids_continue_one_stream(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    storage.set(None, _stream(6, ends=(2,)))
+    storage.set(None, _stream(6, start=6, ends=(9,)))
+    storage.set(None, _stream(6, start=12))
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [3, 7] and storage.staged_steps == 8
+    obs = storage[torch.arange(10)]["observation"][:, 0]
+    assert obs.tolist() == list(range(10))
+
+
+def test_traj_ids_group_interleaved_rows(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    a, b = _stream(4, ends=(3,)), _stream(4, start=100)
+    batch = torch.stack([a, b])  # [2, 4]
+    batch["collector", "traj_ids"] = torch.tensor([[5, 5, 5, 5], [6, 6, 6, 6]])
+    storage.set(None, batch)
+    tail = _stream(2, start=104, ends=(105,))
+    tail["collector", "traj_ids"] = torch.tensor([6, 6])
+    storage.set(None, tail)
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [4, 6]
+    assert storage[torch.arange(4, 10)]["observation"][:, 0].tolist() == list(range(100, 106))
+
+
+def test_schema_mismatch_is_refused_and_nothing_is_staged(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    storage.set(None, _stream(5, ends=(4,)))
+    storage.set(None, _stream(3, start=5))
+    bad = _stream(3, start=8)
+    bad["observation"] = bad["observation"].double()
+    message = "key 'observation': expected dtype float32 with step shape (2,), got dtype float64"
+    with pytest.raises(SchemaMismatchError, match=re.escape(message)):
+        storage.set(None, bad)
+    extra = _stream(3, start=8)
+    extra["other"] = torch.zeros(3)
+    with pytest.raises(SchemaMismatchError, match=re.escape("unexpected ['other']")):
+        storage.set(None, extra)
+    assert storage.staged_steps == 3
+    with pytest.raises(ValueError, match=re.escape("cannot tell where trajectories end")):
+        storage.set(None, TensorDict({"observation": torch.zeros(3, 2)}, [3]))
+    storage.close()
+
+
+def test_pixels_come_back_bit_exact_with_their_names(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    first, second = _stream(7, pixels=True), _stream(5, start=7, ends=(11,), pixels=True)
+    storage.set(None, first)
+    storage.set(None, second)
+    storage.flush()
+    got = storage[torch.arange(12)]
+    assert got["pixels"].dtype == torch.uint8
+    assert torch.equal(got["pixels"], torch.cat([first["pixels"], second["pixels"]]))
+    assert got["next", "reward"].dtype == torch.float32  # float_dtype, as for every storage
+    raw = KnonikStorage(tmp_path / "ds", cache="ram", float_dtype=None)
+    assert raw[torch.arange(12)]["next", "reward"].dtype == torch.float64
+    assert Dataset(tmp_path / "ds").episode(0).codecs["pixels"] != ["zstd"]  # video-coded
+
+
+def test_staged_bytes_stay_bounded_in_ram(tmp_path):
+    bound = 3000
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram", staging_bytes=bound)
+    pieces = []
+    for k in range(12):
+        piece = _stream(10, start=10 * k, ends=(119,) if k == 11 else (), pixels=True)
+        pieces.append(piece)
+        storage.set(None, piece)
+        assert storage.staged_nbytes <= bound
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [120]
+    assert torch.equal(storage[torch.arange(120)]["pixels"], torch.cat(pieces)["pixels"])
+    assert os.listdir(tmp_path / "ds" / STAGING_DIR) == []
+
+
+def test_close_keeps_or_commits_open_trajectories(tmp_path):
+    keep = KnonikStorage(tmp_path / "a", writable=True, cache="ram")
+    keep.set(None, _stream(5, ends=(1,)))
+    keep.close()
+    assert Dataset(tmp_path / "a").episode_lengths.tolist() == [2]
+    again = KnonikStorage(tmp_path / "a", writable=True, cache="ram")
+    assert again.staged_steps == 3
+    again.set(None, _stream(2, start=5, ends=(6,)))
+    again.flush()
+    assert again.episode_lengths.tolist() == [2, 5]
+    assert again[torch.arange(2, 7)]["observation"][:, 0].tolist() == [2, 3, 4, 5, 6]
+
+    commit = KnonikStorage(tmp_path / "b", writable=True, cache="ram", on_close="commit")
+    commit.set(None, _stream(5, ends=(1,)))
+    commit.close()
+    ds = Dataset(tmp_path / "b")
+    assert ds.episode_lengths.tolist() == [2, 3]
+    assert ds.episode(1).metadata["truncated_by_writer"] is True
+    with pytest.raises(ValueError, match=re.escape("on_close='later'")):
+        KnonikStorage(tmp_path / "c", writable=True, on_close="later")
+
+
+_CRASH = textwrap.dedent(
+    """
+    import os, sys, time, torch
+    sys.path.insert(0, {tests!r})
+    from test_ingest import _stream
+    from knonik_torchrl.storages import KnonikStorage, ingest, staging
+    mode = sys.argv[1]
+    if mode == "before_commit":  # the encode of the ended trajectory never finishes
+        ingest.EpisodeIngest._encode = lambda *a: time.sleep(60)
+    if mode == "before_unlink":  # committed, but the staging file is left behind
+        staging.StagingArea.discard = lambda self, traj: None
+    storage = KnonikStorage({path!r}, writable=True, cache="ram")
+    storage.set(None, _stream(6, ends=(3,)))
+    storage.set(None, _stream(4, start=6))
+    if mode == "before_unlink":
+        storage.flush()
+    os._exit(0)  # killed between two extend calls: no flush, no close
+    """
+)
+
+
+@pytest.mark.parametrize("mode", ["before_commit", "before_unlink"])
+def test_restart_after_kill_loses_and_duplicates_nothing(tmp_path, mode):
+    path = str(tmp_path / "ds")
+    script = _CRASH.format(tests=os.path.dirname(__file__), path=path)
+    subprocess.run([sys.executable, "-c", script, mode], check=True, timeout=120)
+    committed = Dataset(path).episode_lengths.tolist() if mode == "before_unlink" else None
+    assert committed in (None, [4])
+    storage = KnonikStorage(path, writable=True, cache="ram")
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [4] and storage.staged_steps == 6
+    storage.set(None, _stream(2, start=10, ends=(11,)))
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [4, 8]
+    assert storage[torch.arange(12)]["observation"][:, 0].tolist() == list(range(12))
+    storage.close()
+
+
+def test_resume_staged_commit_and_drop(tmp_path):
+    for policy, lengths in (("commit", [4, 2]), ("drop", [4])):
+        path = tmp_path / policy
+        first = KnonikStorage(path, writable=True, cache="ram")
+        first.set(None, _stream(6, ends=(3,)))
+        first.close()
+        again = KnonikStorage(path, writable=True, cache="ram", resume_staged=policy)
+        again.flush()
+        assert again.episode_lengths.tolist() == lengths and again.staged_steps == 0
+        again.close()
+
+
+def test_torn_record_is_cut_and_damage_is_named(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    storage.set(None, _stream(4))
+    storage.close()
+    (file,) = (tmp_path / "ds" / STAGING_DIR).iterdir()
+    whole = file.stat().st_size
+    with open(file, "ab") as f:
+        f.write(b"KNKS\x10\x00")  # a crash in the middle of the next record
+    area = StagingArea(str(tmp_path / "ds"))
+    (traj,) = [*area.recover(), *area.open.values()]
+    assert traj.steps == 4 and file.stat().st_size == whole
+    data = bytearray(file.read_bytes())
+    data[-1] ^= 0xFF
+    file.write_bytes(bytes(data))
+    with pytest.raises(CorruptEpisodeError, match=re.escape(f"{file}: staging record 0")):
+        list(read_records(str(file)))
+
+
+def test_staging_records_round_trip_dtypes(tmp_path):
+    area = StagingArea(str(tmp_path))
+    arrays = {
+        "a": np.arange(6, dtype=np.int16).reshape(3, 2),
+        "b": np.array([True, False, True]),
+        "c": np.zeros((3, 4, 4, 3), np.uint8),
+    }
+    (ended,) = area.stage([(("stream", 0), arrays, True)])
+    records = list(read_records(ended.file))
+    assert len(records) == 1 and records[0][0]["end"] is True
+    for key, value in arrays.items():
+        assert records[0][1][key].dtype == value.dtype
+        assert np.array_equal(records[0][1][key], value)

@@ -40,7 +40,7 @@ def _extra_streams(t):
     }
 
 
-@pytest.mark.parametrize("preset", ["lossless", "lossy", "ultra"])
+@pytest.mark.parametrize("preset", ["lossless", "lossy", "ultra", "lossless-fast", "lossy-fast"])
 def test_presets_round_trip(tmp_path, episode_factory, preset):
     ep = {**episode_factory(length=10, size=64), **_extra_streams(10)}
     ep["obs/odd_rgb"] = ep["obs/agentview_rgb"][:, 3:20, 5:24]
@@ -54,8 +54,12 @@ def test_presets_round_trip(tmp_path, episode_factory, preset):
             assert out[key].tobytes() == value.tobytes(), key  # non-image arrays always exact
         else:
             assert _psnr(value, out[key]) > 20, key
-    if preset != "lossless":
+    if not preset.startswith("lossless"):
         assert ds.nbytes < Dataset(tmp_path / "ds").raw_nbytes / 3
+    if preset.endswith("-fast"):  # one candidate per camera: the same chain every time
+        assert {ds.episode(0).codecs[k][0] for k in ep if k.endswith("_rgb")} == {
+            "x264rgb" if preset == "lossless-fast" else "x264"
+        }
 
 
 def test_lossless_picks_smallest_verified_candidate(episode_factory):

@@ -16,9 +16,9 @@ from torchrl.data import TensorDictReplayBuffer
 
 from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
 from knonik_torchrl.format import Dataset
+from knonik_torchrl.format.staging import STAGING_DIR, StagingArea, read_records
 from knonik_torchrl.samplers import KnonikWindowSampler
 from knonik_torchrl.storages import KnonikStorage
-from knonik_torchrl.storages.staging import STAGING_DIR, StagingArea, read_records
 
 pytest.importorskip("gymnasium")
 
@@ -294,3 +294,15 @@ def test_staging_records_round_trip_dtypes(tmp_path):
     for key, value in arrays.items():
         assert records[0][1][key].dtype == value.dtype
         assert np.array_equal(records[0][1][key], value)
+
+
+def test_info_reports_staged_steps(tmp_path):
+    from knonik_torchrl.format.inspect import dataset_info, format_info
+
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    storage.set(None, _stream(7, ends=(2,)))
+    storage.close()
+    info = dataset_info(tmp_path / "ds")
+    assert info["episodes"] == 1 and info["staged"]["trajectories"] == 1
+    assert info["staged"]["steps"] == 4
+    assert "staged: 1 unfinished trajectory file(s), 4 step(s)" in format_info(info)

@@ -11,6 +11,7 @@ from knonik_torchrl.errors import KnonikError
 from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
 from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 from knonik_torchrl.format.manifest import MANIFEST
+from knonik_torchrl.format.staging import staged_summary
 
 __all__ = ["dataset_info", "format_info", "verify_path", "VerifyReport"]
 
@@ -104,6 +105,7 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         "raw_nbytes": ds.raw_nbytes,
         "ratio": _ratio(ds.raw_nbytes, ds.nbytes),
         "keys": keys,
+        "staged": staged_summary(local) if (local := fs.local_path(p)) is not None else None,
     }
 
 
@@ -123,8 +125,15 @@ def format_info(info: dict[str, Any]) -> str:
         f"quarantined: {info['quarantined']}",
         f"on disk: {_size(info['nbytes'])}   raw: {_size(info['raw_nbytes'])}   "
         f"ratio: {_fmt_ratio(info['ratio'])}",
-        "",
     ]
+    staged = info.get("staged")
+    if staged and staged["trajectories"]:
+        lines.append(
+            f"staged: {staged['trajectories']} unfinished trajectory file(s), "
+            f"{staged['steps']} step(s), {_size(staged['nbytes'])} (not sampled; a writable "
+            "KnonikStorage continues or commits them)"
+        )
+    lines.append("")
     rows = [("key", "dtype", "step shape", "codecs", "on disk", "raw", "ratio")]
     for key, k in info["keys"].items():
         codecs = ", ".join(f"{c} x{n}" if n > 1 else c for c, n in k["codecs"].items())

@@ -272,3 +272,28 @@ register_preset(
         description="maximum ratio for cameras (AV1, about 34 dB PSNR); other arrays bit-exact",
     )
 )
+# For online writers (KnonikStorage(writable=True) fed by a collector), where the encode
+# must keep up with collection: one candidate per stream, x264's "veryfast" settings.
+# On 500x500 Pendulum frames (one core, a loaded machine): lossless 51 frames/s against
+# ~6 for "lossless" (four veryslow candidates), lossy 83 against 25 for "lossy".
+register_preset(
+    Preset(
+        "lossless-fast",
+        rgb=StreamPolicy(((X264RGB(preset="veryfast"),),), select="first"),
+        gray=StreamPolicy(((FFV1(),),), select="first"),
+        depth=StreamPolicy(((FFV1(),),), select="first"),
+        description="every key bit-exact; one fast candidate per camera (online writers)",
+    )
+)
+register_preset(
+    Preset(
+        "lossy-fast",
+        rgb=StreamPolicy(
+            ((X264(crf=23.0, pix_fmt_name="yuv444p", preset="veryfast", tune="psnr"),),),
+            select="first",
+        ),
+        gray=StreamPolicy(((FFV1(),),), select="first"),
+        depth=StreamPolicy(((FFV1(),),), select="first"),
+        description="4:4:4 H.264 crf 23 at x264's veryfast settings (online writers)",
+    )
+)

@@ -26,8 +26,8 @@ import numpy as np
 from knonik_torchrl.errors import KnonikError
 from knonik_torchrl.format.encode import check_key_layout, encode_episode
 from knonik_torchrl.format.spec import SUPPORTED_DTYPES
+from knonik_torchrl.format.staging import StagedTrajectory, StagingArea
 from knonik_torchrl.storages.episodes import trajectory_chunks
-from knonik_torchrl.storages.staging import StagedTrajectory, StagingArea
 
 __all__ = ["CLOSE_POLICIES", "RESUME_POLICIES", "EpisodeIngest"]
 

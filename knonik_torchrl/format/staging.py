@@ -36,7 +36,7 @@ import numpy as np
 from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
 from knonik_torchrl.format.spec import SUPPORTED_DTYPES
 
-__all__ = ["STAGING_DIR", "StagedTrajectory", "StagingArea"]
+__all__ = ["STAGING_DIR", "StagedTrajectory", "StagingArea", "read_records", "staged_summary"]
 
 #: Directory (inside the dataset) holding the staging files.
 STAGING_DIR = "staging"
@@ -147,6 +147,36 @@ def read_records(file: str) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarr
             pos += int(entry["nbytes"])
         yield header, arrays, pos
         n += 1
+
+
+def staged_summary(root: str) -> dict[str, int]:
+    """Staging files of the dataset ``root``: trajectories, steps and bytes (from the
+    record headers; payloads are skipped, not checked)."""
+    out = {"trajectories": 0, "steps": 0, "nbytes": 0}
+    folder = os.path.join(root, STAGING_DIR)
+    if not os.path.isdir(folder):
+        return out
+    for name in os.listdir(folder):
+        if not (name.startswith("traj-") and name.endswith(_SUFFIX)):
+            continue
+        file = os.path.join(folder, name)
+        out["trajectories"] += 1
+        out["nbytes"] += os.path.getsize(file)
+        with open(file, "rb") as f:
+            n = 0
+            while len(prefix := f.read(_PREFIX.size)) == _PREFIX.size:
+                magic, hlen, _ = _PREFIX.unpack(prefix)
+                if magic != _MAGIC or hlen > _MAX_HEADER:
+                    break
+                raw = f.read(hlen)
+                if len(raw) < hlen:
+                    break
+                header = _parse_header(file, raw, n)
+                f.seek(sum(int(e["nbytes"]) for e in header["arrays"]), os.SEEK_CUR)
+                arrays = header["arrays"]
+                out["steps"] += int(arrays[0]["shape"][0]) if arrays else 0
+                n += 1
+    return out
 
 
 class StagingArea:

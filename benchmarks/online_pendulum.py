@@ -112,6 +112,12 @@ def collect(
         storage.close()
     row["bytes_on_disk"] = _du(path)
     row["bytes_per_frame"] = row["bytes_on_disk"] / frames
+    if arm != "memmap":  # committed episodes vs the raw steps still staged
+        staged = _du(path / "staging") if (path / "staging").exists() else 0
+        row["bytes_staged"] = staged
+        row["bytes_committed"] = row["bytes_on_disk"] - staged
+        committed = sum(row["episodes"])
+        row["bytes_per_committed_frame"] = row["bytes_committed"] / max(committed, 1)
     return row, pixels
 
 
@@ -216,16 +222,21 @@ def main(argv: list[str] | None = None) -> None:
     for row in arms.values():
         row["frames_per_s_vs_memmap"] = row["frames_per_s"] / base["frames_per_s"]
         row["size_ratio_vs_memmap"] = base["bytes_on_disk"] / row["bytes_on_disk"]
+        if "bytes_per_committed_frame" in row:  # episodes alone, per frame
+            row["episode_ratio_vs_memmap"] = (
+                base["bytes_per_frame"] / row["bytes_per_committed_frame"]
+            )
     training = train_ddpg(root, presets[-1], args.train_steps, args.batch_size, args.seed)
     print(f"{'storage':<14} {'frames/s':>9} {'vs memmap':>9} {'flush s':>8} {'MB on disk':>11} "
-          f"{'x smaller':>9} {'frames':>14}")  # fmt: skip
+          f"{'x smaller':>9} {'episodes x':>10} {'frames':>14}")  # fmt: skip
     for arm, r in arms.items():
         check = ""
         if "bit_exact" in r:
             check = "bit-exact" if r["bit_exact"] else f"{r['psnr_db']:.1f} dB"
         print(f"{arm:<14} {r['frames_per_s']:>9.1f} {r['frames_per_s_vs_memmap']:>9.2f} "
               f"{r['flush_s']:>8.2f} {r['bytes_on_disk'] / 1e6:>11.1f} "
-              f"{r['size_ratio_vs_memmap']:>9.1f} {check:>14}")  # fmt: skip
+              f"{r['size_ratio_vs_memmap']:>9.1f} {r.get('episode_ratio_vs_memmap', 1.0):>10.1f} "
+              f"{check:>14}")  # fmt: skip
     print(f"DDPG from the {presets[-1]} storage: value loss {training['loss_value_first']:.3f} -> "
           f"{training['loss_value_last']:.3f} over {training['steps']} steps, batch fetch "
           f"{training['batch_fetch_ms_mean']:.2f} ms")  # fmt: skip

@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --upgrade pip
 	# torch==2.13.0 first: it is the CPU wheel on local disk; a bare torch would pull CUDA.
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e '.[libero,dev,bench,notebooks]'
+	$(PIP) install -q -e '.[libero,dev,bench,notebooks,distributed]'
 	# robomimic 0.3.0 is the HDF5 baseline loader; its declared deps pull torchvision
 	# (which breaks torch 2.13), and SequenceDataset needs none of them.
 	$(PIP) install -q --no-deps robomimic==0.3.0
@@ -42,6 +42,19 @@ typecheck: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check knonik_torchrl tests benchmarks
+
+# LeRobot's loader as a measured peer (benchmarks/bench_lerobot.py). LeRobot 0.4.4 pins
+# torch < 2.11, so its side runs in its own venv: torch 2.9.1 + torchvision 0.24.1 (CUDA
+# wheels on x86_64, ~8 GB, ~5 min here) and torchcodec 0.9.1 (the last built for torch
+# 2.9; it needs FFmpeg's shared libraries). BENCH_ARGS=--quick for a smoke run.
+bench-lerobot: $(STAMP)
+	@if ! ldconfig -p | grep -q 'libavcodec\.so\.'; then \
+		apt-get update -q && apt-get install -y -q --no-install-recommends ffmpeg; fi
+	test -x benchmarks/.venv-lerobot/bin/python || python3 -m venv benchmarks/.venv-lerobot
+	test -f benchmarks/.venv-lerobot/.installed || ( benchmarks/.venv-lerobot/bin/pip install -q \
+		torch==2.9.1 torchvision==0.24.1 torchcodec==0.9.1 lerobot==0.4.4 && \
+		touch benchmarks/.venv-lerobot/.installed )
+	$(PY) benchmarks/bench_lerobot.py --lerobot-python benchmarks/.venv-lerobot/bin/python $(BENCH_ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .mypy_cache

@@ -188,8 +188,15 @@ def _cmd_collect_libero(args: argparse.Namespace) -> int:
 
 def _cmd_convert(args: argparse.Namespace) -> int:
     from knonik_torchrl.envs.convert import convert
+    from knonik_torchrl.envs.lerobot import import_lerobot, is_lerobot_dataset
 
-    report = convert(args.src, args.dst, preset=args.preset, workers=args.workers)
+    if is_lerobot_dataset(args.src):  # SRC/meta/info.json: a LeRobot v3 dataset
+        report = import_lerobot(args.src, args.dst, preset=args.preset, workers=args.workers,
+                                engine=args.engine, ray_address=args.ray_address)
+        print(report.summary())
+        return 0
+    report = convert(args.src, args.dst, preset=args.preset, workers=args.workers,
+                     engine=args.engine, ray_address=args.ray_address)
     print(report.summary())
     return 0
 
@@ -202,21 +209,44 @@ def _cmd_export_hdf5(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_lerobot(args: argparse.Namespace) -> int:
+    from knonik_torchrl.envs.lerobot import export_lerobot
+
+    crf = "auto" if args.crf is None else args.crf
+    print(export_lerobot(args.src, args.dst, fps=args.fps, vcodec=args.vcodec, crf=crf,
+                         keys=args.keys, overwrite=args.overwrite))
+    return 0
+
+
 def _register_libero(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser(
         "convert",
-        help="LIBERO/robomimic HDF5 or a Knonik dataset -> Knonik dataset",
+        help="LIBERO/robomimic HDF5, a LeRobot v3 dataset or a Knonik dataset -> Knonik dataset",
         description="Encode every demonstration of SRC (an HDF5 file, a directory of HDF5 "
         "files, or a Knonik dataset) into the Knonik dataset DST with a preset. Episodes "
         "keep task, task_id, suite, language_instruction, demo_id and source_file as "
-        "metadata. Each episode is committed atomically; rerunning resumes, skipping the "
-        "episodes already in DST.",
+        "metadata. Each episode is committed atomically, in source order whichever engine "
+        "encodes it (the output is the same bytes with --engine local and --engine ray); "
+        "rerunning resumes, skipping the episodes already in DST.",
     )
-    c.add_argument("src", help="HDF5 file, directory of HDF5 files, or Knonik dataset")
+    c.add_argument("src", help="HDF5 file, directory of HDF5 files, Knonik dataset, or a "
+                   "local LeRobot v3 dataset (a directory with meta/info.json: features "
+                   "'a.b.c' become keys 'a/b/c', cameras are decoded from its mp4 files, and "
+                   "each episode keeps task, episode_index, fps and info.json as metadata)")
     c.add_argument("dst", help="Knonik dataset directory (created or resumed)")
     c.add_argument("--preset", default="lossless",
                    help="codec preset: lossless (bit-exact), lossy or ultra (default lossless)")
-    c.add_argument("--workers", type=int, default=1, help="encoding processes (default 1)")
+    c.add_argument("--workers", type=int, default=1,
+                   help="encoding processes, or the CPUs of the local Ray instance that "
+                   "--engine ray starts without --ray-address (default 1)")
+    c.add_argument("--engine", default="local", choices=["local", "ray"],
+                   help="where episodes are encoded: 'local' processes (default) or 'ray', one "
+                   "Ray task per episode (needs the 'distributed' extra: pip install "
+                   "'knonik-torchrl[distributed]')")
+    c.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="Ray cluster to run on with --engine ray ('auto', 'ray://HEAD:10001', "
+                   "'HEAD:6379'); its nodes must read SRC at the same path. Default: start a "
+                   "local Ray instance")
     c.set_defaults(func=_cmd_convert)
     e = sub.add_parser(
         "export-hdf5",
@@ -233,6 +263,31 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    help="replace output files that already exist in DST (default: refuse, "
                    "naming the file, and write nothing)")
     e.set_defaults(func=_cmd_export_hdf5)
+    x = sub.add_parser(
+        "export-lerobot",
+        help="Knonik dataset -> LeRobot v3 dataset (parquet + mp4)",
+        description="Write DS (a Knonik dataset) as a LeRobot v3 dataset in DST, which "
+        "lerobot's LeRobotDataset(repo_id, root=DST) opens: (T, H, W, 3) uint8 keys become "
+        "mp4 videos encoded as LeRobot encodes them (yuv420p, GOP 2, SVT-AV1 preset 12, crf "
+        "30; 20 for frames imported from LeRobot), every other key a parquet column with "
+        "its exact values; keys 'a/b' become features 'a.b' (a dataset imported from "
+        "LeRobot gets its names back).",
+    )
+    x.add_argument("src", metavar="DS", help="Knonik dataset directory")
+    x.add_argument("dst", metavar="DST", help="LeRobot dataset root to create")
+    x.add_argument("--fps", type=float, default=None,
+                   help="frame rate (default: the episodes' fps metadata, set on import)")
+    x.add_argument("--vcodec", default="libsvtav1", choices=["libsvtav1", "h264"],
+                   help="video encoder (default libsvtav1, LeRobot's default)")
+    x.add_argument("--crf", type=int, default=None,
+                   help="constant rate factor; lower is better quality (default: LeRobot's 30, "
+                   "or 20 for a dataset imported from LeRobot, whose frames are already "
+                   "lossy: re-exporting them kept 38.6 dB at 30 and 40.9 dB at 20 on LIBERO)")
+    x.add_argument("--keys", nargs="+", default=None, metavar="KEY",
+                   help="export only these keys (default: all)")
+    x.add_argument("--overwrite", action="store_true",
+                   help="replace DST if it holds a LeRobot dataset (default: refuse)")
+    x.set_defaults(func=_cmd_export_lerobot)
 
     p = sub.add_parser(
         "collect-libero",
@@ -257,6 +312,8 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
 
 # --- training and evaluation: train, eval, demo -------------------------------------
 def _cmd_train(args: argparse.Namespace) -> int:
+    import os
+
     from knonik_torchrl.trainers import TrainConfig, train
     from knonik_torchrl.trainers.summary import format_train_summary
 
@@ -293,7 +350,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=not args.no_progress,
     )
-    print(format_train_summary(train(config), args.out))
+    metrics = train(config)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun: rank 0 reports for the job
+        print(format_train_summary(metrics, args.out))
     return 0
 
 

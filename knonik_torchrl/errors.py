@@ -21,6 +21,7 @@ __all__ = [
     "DatasetExistsError",
     "VisionLanguageUnavailableError",
     "DiskFullError",
+    "DependencyUnavailableError",
 ]
 
 
@@ -73,6 +74,10 @@ class DatasetExistsError(KnonikError, FileExistsError):
 
 class VisionLanguageUnavailableError(KnonikError, ImportError):
     """A vision-language backend was asked for but cannot be loaded here."""
+
+
+class DependencyUnavailableError(KnonikError, ImportError):
+    """An optional dependency (one of the package's extras, e.g. Ray) is not installed."""
 
 
 class DiskFullError(KnonikError, OSError):

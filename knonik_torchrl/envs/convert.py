@@ -1,12 +1,15 @@
 """Convert LIBERO/robomimic HDF5 (or another Knonik dataset) to a Knonik dataset, and back.
 
 :func:`convert` encodes each demonstration with a preset (in worker processes when
-``workers > 1``: :func:`~knonik_torchrl.format.encode_episode` is pure) and commits it
-with :meth:`~knonik_torchrl.format.DatasetWriter.add_encoded`, one atomic episode at a
-time. Every episode carries the metadata ``task``, ``task_id``, ``suite``,
-``language_instruction``, ``demo_id`` and ``source_file``; a rerun skips the episodes
-whose ``(source_file, demo_id)`` is already present, so an interrupted conversion
-resumes.
+``workers > 1``, or one Ray task per episode with ``engine="ray"``:
+:func:`~knonik_torchrl.format.encode_episode` is pure; see
+:mod:`~knonik_torchrl.envs.engines`) and commits it with
+:meth:`~knonik_torchrl.format.DatasetWriter.add_encoded`, one atomic episode at a
+time and in source order whatever order the encodes finish in, so every engine and
+worker count writes the same bytes. Every episode carries the metadata ``task``,
+``task_id``, ``suite``, ``language_instruction``, ``demo_id`` and ``source_file``; a
+rerun (with either engine) skips the episodes whose ``(source_file, demo_id)`` is
+already present, so an interrupted or killed conversion resumes.
 
 :func:`export_hdf5` writes LIBERO's layout back: for a lossless dataset every array
 equals the source bit for bit (HDF5 attributes are restored too).
@@ -19,9 +22,10 @@ directory, and an existing output file is replaced only with ``overwrite=True``.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import re
 import time
@@ -35,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from knonik_torchrl.envs import hdf5
+from knonik_torchrl.envs.engines import check_engine, run_in_order
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
@@ -260,6 +265,7 @@ class ConvertReport:
     source_bytes: int = 0  # on-disk bytes of the source files/dataset
     encoded_bytes: int = 0  # bytes of the written episode files
     seconds: float = 0.0
+    engine: str = "local"  # where the episodes were encoded: "local" or "ray"
 
     @property
     def episodes_per_second(self) -> float:
@@ -274,7 +280,7 @@ class ConvertReport:
         ratio = self.raw_bytes / self.encoded_bytes if self.encoded_bytes else 0.0
         return (
             f"converted {self.episodes} episodes ({self.skipped} already present) in "
-            f"{self.seconds:.1f} s: {self.episodes_per_second:.2f} episodes/s, "
+            f"{self.seconds:.1f} s ({self.engine}): {self.episodes_per_second:.2f} episodes/s, "
             f"{self.mb_per_second:.1f} MB/s raw\n"
             f"bytes: source on disk {self.source_bytes / 1e6:.1f} MB, raw arrays "
             f"{self.raw_bytes / 1e6:.1f} MB -> encoded {self.encoded_bytes / 1e6:.1f} MB "
@@ -297,6 +303,8 @@ def convert(
     preset: str = "lossless",
     workers: int = 1,
     progress: bool = True,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> ConvertReport:
     """Convert LIBERO/robomimic HDF5 (a file or a directory) or a Knonik dataset.
 
@@ -306,20 +314,29 @@ def convert(
 
     Keyword Args:
         preset: ``"lossless"``, ``"lossy"``, ``"ultra"`` or any registered preset.
-        workers: encoding processes.
+        workers: encoding processes (``engine="ray"``: the CPUs of the local Ray
+            instance started when no ``ray_address`` is given).
         progress: show a tqdm bar.
+        engine: ``"local"`` (this machine's processes) or ``"ray"`` (one Ray task per
+            episode; :mod:`~knonik_torchrl.envs.engines`). The dataset written is the
+            same, bit for bit.
+        ray_address: the Ray cluster to run on (``"auto"``, ``"ray://head:10001"``...);
+            ``None`` starts a local instance. Its nodes read ``src`` at the same path.
 
     Returns:
         A :class:`ConvertReport` (episodes, bytes before/after, throughput).
 
     Raises:
         EpisodeNotFoundError: ``src`` does not exist or holds nothing to convert.
-        ValueError: ``dst`` already holds a dataset written with another preset.
+        ValueError: ``dst`` already holds a dataset written with another preset; an
+            unknown ``engine``; ``ray_address`` without ``engine="ray"``.
+        DependencyUnavailableError: ``engine="ray"`` and Ray is not installed.
     """
     from tqdm import tqdm
 
     from knonik_torchrl.format import Dataset, DatasetWriter, is_dataset
 
+    check_engine(engine, ray_address)  # before anything is written
     srcp, dstp = Path(src), Path(dst)
     if not srcp.exists():
         raise EpisodeNotFoundError(
@@ -345,33 +362,28 @@ def convert(
         writer = DatasetWriter(dstp, preset=preset, append=True)
     else:
         writer = DatasetWriter(dstp, preset=preset)
-    report = ConvertReport(source_bytes=_disk_bytes(srcp))
-    jobs = [(s, m, w, preset) for s, m, w in sources if (s.source_file, s.demo_id) not in done]
+    report = ConvertReport(source_bytes=_disk_bytes(srcp), engine=engine)
+    # Workers (a Ray node's included) open the sources by absolute path.
+    jobs = [(dataclasses.replace(s, path=os.path.abspath(s.path)), m, w, preset)
+            for s, m, w in sources if (s.source_file, s.demo_id) not in done]
     report.skipped = len(sources) - len(jobs)
     added: list[int] = []
     t0 = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc=f"convert ({preset})", unit="ep", disable=not progress)
-    pool = None
+    bar = tqdm(total=len(jobs), desc=f"convert ({preset}, {engine})", unit="ep",
+               disable=not progress)
+    results = run_in_order(_encode_job, jobs, engine=engine, workers=workers,
+                           ray_address=ray_address)
     try:
-        if workers > 1 and len(jobs) > 1:
-            pool = mp.get_context("spawn").Pool(workers)
-            results: Iterator[tuple[Any, float]] = pool.imap(_encode_job, jobs, chunksize=1)
-        else:
-            results = map(_encode_job, jobs)
-        with writer:
+        # In source order, one atomic commit each: a killed run leaves a prefix to resume.
+        with contextlib.closing(results), writer:
             for encoded, _ in results:
                 added.append(writer.add_encoded(encoded))
                 report.episodes += 1
                 report.raw_bytes += int(encoded.raw_nbytes)
                 bar.update(1)
                 bar.set_postfix(MBps=f"{report.raw_bytes / 1e6 / (time.perf_counter() - t0):.2f}")
-        if pool is not None:
-            pool.close()
-            pool.join()
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
     report.seconds = time.perf_counter() - t0
     if added:
         out = Dataset(dstp)

@@ -177,8 +177,8 @@ def make_dataloader(
     frame_stack: int = 1,
     without_replacement: bool = True,
     num_batches: int | None = None,
-    rank: int = 0,
-    world_size: int = 1,
+    rank: int | None = None,
+    world_size: int | None = None,
     warmup: bool = True,
     pin_memory: bool = False,
     multiprocessing_context: str | None = None,
@@ -197,7 +197,8 @@ def make_dataloader(
             share decoded episodes through the page cache.
         shuffle, seed, without_replacement, rank, world_size, warmup: the
             :class:`KnonikWindowSampler` order (default: epoch-style shuffled passes,
-            the first batches from a growing prefix of episodes while the cache warms).
+            the first batches from a growing prefix of episodes while the cache warms;
+            ``rank``/``world_size`` default to ``torch.distributed``'s when initialised).
         cache, max_active_episodes, cache_dir, keys, episodes, **storage_kwargs: the
             :class:`KnonikStorage` (with a cap, batches come from an active pool).
         num_batches: batches per pass (default: windows // batch_size).

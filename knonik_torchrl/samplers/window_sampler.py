@@ -33,7 +33,7 @@ from knonik_torchrl.samplers.shard import RankShard
 from knonik_torchrl.samplers.streams import draw_generator
 from knonik_torchrl.samplers.warmup import WarmupSchedule
 
-__all__ = ["KnonikWindowSampler"]
+__all__ = ["KnonikWindowSampler", "distributed_rank"]
 
 _STATE_FILE = "sampler_state.json"
 #: Constructor options a state must have been saved with (the warm-up ones only while
@@ -50,6 +50,25 @@ _OPTIONS = (
     "warmup_episodes",
 )
 _STATE_KEYS = ("seed", *_OPTIONS, "rng", "order", "pool", "warmup_schedule", "geometry")
+
+
+def distributed_rank(rank: int | None = None, world_size: int | None = None) -> tuple[int, int]:
+    """``(rank, world_size)``: each argument given, else ``torch.distributed``'s when its
+    default process group is initialised (under ``torchrun``), else ``0`` / ``1``.
+
+    Examples:
+        >>> distributed_rank()  # no process group here
+        (0, 1)
+        >>> distributed_rank(1, 4)
+        (1, 4)
+    """
+    if rank is None or world_size is None:
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            rank = dist.get_rank() if rank is None else rank
+            world_size = dist.get_world_size() if world_size is None else world_size
+    return (0 if rank is None else int(rank)), (1 if world_size is None else int(world_size))
 
 
 def _prefetch_hint(storage: Any, shard: RankShard) -> Hint | None:
@@ -131,7 +150,10 @@ class KnonikWindowSampler(Sampler):
         warmup_episodes: episodes the first batch draws from (it doubles every batch);
             pick how many episodes decode in about a second.
         rank, world_size: this process's share of the episodes (a seeded split, the same
-            on every rank): ranks never see each other's episodes.
+            on every rank): ranks never see each other's episodes. ``None`` (default):
+            ``torch.distributed``'s rank and world size when its process group is
+            initialised (every rank of a ``torchrun`` job), else ``0`` and ``1``
+            (:func:`distributed_rank`); an explicit value always wins.
 
     Examples:
         >>> import numpy as np
@@ -156,11 +178,12 @@ class KnonikWindowSampler(Sampler):
         without_replacement: bool = False,
         pool_size: int | None = None,
         prefetch_depth: int | None = None,
-        rank: int = 0,
-        world_size: int = 1,
+        rank: int | None = None,
+        world_size: int | None = None,
         warmup: bool = True,
         warmup_episodes: int = 1,
     ) -> None:
+        rank, world_size = distributed_rank(rank, world_size)
         if seq_len < 1 or frame_stack < 1:
             raise ValueError(
                 f"KnonikWindowSampler: seq_len and frame_stack must be >= 1, got "

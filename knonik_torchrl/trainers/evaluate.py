@@ -13,6 +13,7 @@ import json
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -191,6 +192,7 @@ def evaluate(
     videos: int = 0,
     out: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    indices: Sequence[int] | None = None,
 ) -> EvalResult:
     """Run ``rollouts`` episodes of ``policy`` on LIBERO task ``task_id``.
 
@@ -210,12 +212,15 @@ def evaluate(
         video_dir: where mp4s go; ``videos`` rollouts (the first ones) are recorded.
         out: optional JSON path for the result.
         progress: show a progress bar.
+        indices: run only these rollouts of ``range(rollouts)`` (a distributed run
+            spreads them over its ranks); ``None``: all of them.
 
     Returns:
         An :class:`EvalResult`.
 
     Raises:
         SimulatorUnavailableError: LIBERO is not installed.
+        ValueError: an index outside ``range(rollouts)``.
     """
     from knonik_torchrl.trainers.checkpoint import load_checkpoint
 
@@ -234,16 +239,18 @@ def evaluate(
         "video_dir": str(video_dir) if video_dir is not None else None,
         "video_indices": set(range(videos)) if video_dir is not None else set(),
     }
-    indices = list(range(rollouts))
+    chosen = _rollout_indices(rollouts, indices)
     t0 = time.perf_counter()
-    result = EvalResult(task_id=task_id, workers=max(1, min(workers, rollouts)))
-    if result.workers <= 1:
+    result = EvalResult(task_id=task_id, workers=max(1, min(workers, len(chosen))))
+    if not chosen:
+        pass  # this share is empty: no simulator to start
+    elif result.workers <= 1:
         result.rollouts = _evaluate_here(
-            policy, ckpt, task_id, policy_task, indices, kwargs, progress=progress
+            policy, ckpt, task_id, policy_task, chosen, kwargs, progress=progress
         )
     else:
         result.rollouts = _evaluate_in_workers(
-            policy, ckpt, task_id, policy_task, indices, kwargs,
+            policy, ckpt, task_id, policy_task, chosen, kwargs,
             workers=result.workers, progress=progress,
         )
     result.wall_time_s = time.perf_counter() - t0
@@ -253,6 +260,29 @@ def evaluate(
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         write_atomic(str(out), json.dumps(result.to_dict(), indent=2).encode())
     return result
+
+
+def _rollout_indices(rollouts: int, indices: Sequence[int] | None) -> list[int]:
+    """The sorted rollout indices to run: ``indices`` (checked), else all.
+
+    Examples:
+        >>> _rollout_indices(4, None), _rollout_indices(4, [3, 1])
+        ([0, 1, 2, 3], [1, 3])
+        >>> _rollout_indices(4, [4])
+        Traceback (most recent call last):
+        ...
+        ValueError: evaluate: rollout index 4 is outside range(rollouts=4); pass indices k with 0 <= k < 4
+    """  # noqa: E501
+    if indices is None:
+        return list(range(rollouts))
+    chosen = sorted({int(k) for k in indices})
+    bad = [k for k in chosen if not 0 <= k < rollouts]
+    if bad:
+        raise ValueError(
+            f"evaluate: rollout index {bad[0]} is outside range(rollouts={rollouts}); pass "
+            f"indices k with 0 <= k < {rollouts}"
+        )
+    return chosen
 
 
 def _evaluate_here(

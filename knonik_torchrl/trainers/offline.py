@@ -5,7 +5,8 @@ annealing over the epochs down to 1e-5 (per epoch, :func:`cosine_lr`), gradient 
 at 100, batch 32 of 10-step windows, augmentation on. Every step is timed
 (:class:`~knonik_torchrl.metrics.StepTimer`) and a 2 Hz hardware monitor runs
 alongside; ``RUN_DIR`` receives ``metrics.json``, ``timings.npz``, ``hardware.jsonl``,
-``history.jsonl`` and the ``best.pt`` / ``latest.pt`` checkpoints.
+``history.jsonl`` and the ``best.pt`` / ``latest.pt`` checkpoints. Under ``torchrun`` the
+run is one DDP job (:mod:`knonik_torchrl.trainers.distributed`): rank 0 writes the folder.
 """
 
 from __future__ import annotations
@@ -34,6 +35,19 @@ from knonik_torchrl.trainers.checkpoint import (
     set_rng_state,
 )
 from knonik_torchrl.trainers.data import TrainData, open_training_data, policy_keys
+from knonik_torchrl.trainers.distributed import (
+    DistributedContext,
+    distributed_metrics,
+    gather_rollouts,
+    init_distributed,
+    loader_seed,
+    own_rank_state,
+    rank_seed,
+    rank_states,
+    rank_summary,
+    rollout_share,
+    wrap_loss,
+)
 from knonik_torchrl.trainers.report import build_metrics
 from knonik_torchrl.trainers.state import TrainState
 
@@ -208,12 +222,20 @@ class Trainer:
     saved whole as each checkpoint's ``"trainer"`` entry; the policy and optimizer are
     saved beside it. A ``Trainer`` runs once.
 
+    Under ``torchrun`` (or in a process whose ``torch.distributed`` group is already
+    initialised) the run is one data-parallel job: :meth:`run` joins the group, the loss
+    goes through ``DistributedDataParallel``, every collective point (epoch end,
+    evaluation, checkpoint, metrics) is reached by every rank, and only rank 0 writes
+    ``RUN_DIR`` (see :mod:`knonik_torchrl.trainers.distributed`).
+
     Args:
         config: the run.
 
     Keyword Args:
         data: a ready :class:`TrainData`; by default ``config.data`` is opened with
             ``config.loader`` (and closed when the run ends).
+        dist: the job's :class:`DistributedContext`; by default :meth:`run` builds it
+            from ``torchrun``'s environment (``None`` outside it: one process).
     """
 
     policy_config: PolicyConfig
@@ -224,33 +246,54 @@ class Trainer:
     monitor: HardwareMonitor
     steps_per_epoch: int
 
-    def __init__(self, config: TrainConfig, *, data: TrainData | None = None) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        *,
+        data: TrainData | None = None,
+        dist: DistributedContext | None = None,
+    ) -> None:
         self.config = config
         self.out = Path(config.out)
-        self.device = _device(config.device)
+        self.dist = dist
+        self.device = dist.device if dist is not None else _device(config.device)
         self.state = TrainState()
         self._given_data = data
         self._instructions: list[str] = []
         self._known_instruction = False
         self._wall_t0 = 0.0
 
+    @property
+    def is_main(self) -> bool:
+        """True on the process that writes ``RUN_DIR`` (rank 0, or the only one)."""
+        return self.dist is None or self.dist.is_main
+
     def run(self) -> dict[str, Any]:
         """Set up, train the remaining epochs, and return the final ``metrics.json``."""
-        self.out.mkdir(parents=True, exist_ok=True)
+        if self.dist is None:
+            self.dist = init_distributed(self.config.device)
+            if self.dist is not None:
+                self.device = self.dist.device
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
         threads_before = torch.get_num_threads()
         if self.config.num_threads:
             torch.set_num_threads(self.config.num_threads)
         try:
             self.setup()
+            completed = False
             try:
                 for epoch in range(self.state.next_epoch, self.config.epochs):
                     if self.run_epoch(epoch):
                         break
+                completed = True
             finally:
-                result = self._finish()
+                result = self._finish(completed=completed)
             return result
         finally:
             torch.set_num_threads(threads_before)
+            if self.dist is not None:
+                self.dist.close()
 
     # -- setup ---------------------------------------------------------------------------
 
@@ -262,10 +305,12 @@ class Trainer:
         """
         cfg = self.config
         _seed_all(cfg.seed)
-        ckpt = load_checkpoint(cfg.resume) if cfg.resume else None
+        ckpt = self._load_resume()
         self.policy_config = self._policy_config(ckpt)
         self._wall_t0 = time.perf_counter()
         self.policy = self._build_policy()
+        if self.dist is not None:  # ranks draw their own augmentation (rank 0: as alone)
+            _seed_all(rank_seed(cfg.seed, self.dist.rank))
         # Time to first batch counts from opening the data.
         self.timer = StepTimer(sync=torch.cuda.synchronize if self.device.type == "cuda" else None)
         self.timer.start()
@@ -277,11 +322,36 @@ class Trainer:
         self.steps_per_epoch = self._epoch_length()
         if ckpt is not None:
             self._restore(ckpt, str(cfg.resume))
-        self.monitor = HardwareMonitor(hz=2.0, log_path=self.out / "hardware.jsonl").start()
+        # DDP after the restore: building it broadcasts rank 0's (restored) weights.
+        self._loss = self.policy.loss if self.dist is None else wrap_loss(self.policy, self.dist)
+        log = self.out / "hardware.jsonl" if self.is_main else None
+        self.monitor = HardwareMonitor(hz=2.0, log_path=log).start()
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         self._batches = _Batches(self.data.loader)
-        self._history_file = open(self.out / "history.jsonl", "a")  # noqa: SIM115
+        self._history_file = (
+            open(self.out / "history.jsonl", "a") if self.is_main else None  # noqa: SIM115
+        )
+
+    def _load_resume(self) -> dict[str, Any] | None:
+        """The ``resume`` checkpoint; in a job rank 0 reads it and hands it to every rank
+        (a path only rank 0's host may hold), or its error."""
+        resume = self.config.resume
+        if self.dist is None:
+            return load_checkpoint(resume) if resume else None
+        got: dict[str, Any] | None = None
+        failed: KnonikError | None = None
+        if resume and self.dist.is_main:
+            try:
+                got = load_checkpoint(resume)
+            except KnonikError as exc:
+                failed = exc
+        sent = self.dist.broadcast({"checkpoint": got, "error": str(failed) if failed else None})
+        if failed is not None:
+            raise failed
+        if sent["error"] is not None:
+            raise KnonikError(f"rank 0 could not resume: {sent['error']}")
+        return got if self.dist.is_main else sent["checkpoint"]
 
     def _policy_config(self, ckpt: dict[str, Any] | None) -> PolicyConfig:
         """The config's policy (its overrides checked even on resume), else the checkpoint's."""
@@ -312,7 +382,8 @@ class Trainer:
             raise ValueError("TrainConfig.data is None: pass a dataset path or data=TrainData(...)")
         return open_training_data(
             cfg.loader, cfg.data, task=cfg.task, batch_size=cfg.batch_size,
-            seq_len=cfg.seq_len, seed=cfg.seed, obs_keys=policy_keys(self.policy_config),
+            seq_len=cfg.seq_len, seed=loader_seed(cfg.seed, cfg.loader, self.dist),
+            obs_keys=policy_keys(self.policy_config),
             num_workers=cfg.num_workers, suite=cfg.suite, **cfg.loader_kwargs,
         )
 
@@ -332,8 +403,9 @@ class Trainer:
             return int(cfg.steps_per_epoch)
         if hasattr(data.loader, "__len__"):
             return len(data.loader)  # type: ignore[arg-type]
-        if data.windows:
-            return math.ceil(data.windows / cfg.batch_size)
+        if data.windows:  # one pass over the windows, shared by the ranks of a job
+            ranks = 1 if self.dist is None else self.dist.world_size
+            return math.ceil(data.windows / (cfg.batch_size * ranks))
         raise ValueError("cannot tell the epoch length of this loader: set steps_per_epoch")
 
     def _restore(self, ckpt: dict[str, Any], where: str) -> None:
@@ -344,6 +416,10 @@ class Trainer:
                 "RUN_DIR/latest.pt written by `knonik train`"
             )
         self.state = TrainState.from_dict(ckpt["trainer"], where=repr(where))
+        own = own_rank_state(ckpt, self.dist, repr(where))
+        if own is not None:  # this rank's position, RNGs and timer
+            self.state.loader_state, self.state.rng = own["loader_state"], own["rng"]
+            self.state.timer = own["timer"]
         self.policy.load_state_dict(ckpt["policy"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.timer.load_state_dict(self.state.timer)
@@ -361,6 +437,8 @@ class Trainer:
         """
         cfg, st = self.config, self.state
         losses, epoch_time = self._train_steps(epoch)
+        if self.dist is not None:  # the same records, hence decisions, on every rank
+            losses, epoch_time = self.dist.mean(losses), self.dist.max(epoch_time)
         st.epoch = epoch
         st.step_losses.extend(losses)
         st.train_time_s += epoch_time
@@ -384,7 +462,9 @@ class Trainer:
         self.checkpoint("latest.pt")
         if not st.evals and last:
             self.checkpoint("best.pt")  # without evaluation the latest is the best we know
-        _write_json(self.out / "metrics.json", self.metrics(final=False))
+        metrics = self.metrics(final=False)
+        if self.is_main:
+            _write_json(self.out / "metrics.json", metrics)
         self.timer.exclude_next_gap()
         return last
 
@@ -400,7 +480,7 @@ class Trainer:
         losses: list[float] = []
         bar = tqdm(
             range(self.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}",
-            disable=not cfg.progress, leave=False,
+            disable=not (cfg.progress and self.is_main), leave=False,
         )
         for _ in bar:
             value = self._step()
@@ -418,7 +498,7 @@ class Trainer:
         if self.state.time_to_first_batch_s is None:
             self.state.time_to_first_batch_s = self.timer.time_to_first_batch
         with self.timer.step():
-            loss = self.policy.loss(batch, cfg.task)
+            loss = self._loss(batch, cfg.task)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -429,6 +509,8 @@ class Trainer:
     def _log(self, rec: dict[str, Any], epoch_time: float) -> None:
         from tqdm.auto import tqdm
 
+        if self._history_file is None:  # not rank 0
+            return
         cfg, train_time = self.config, self.state.train_time_s
         msg = (f"epoch {rec['epoch']}/{cfg.epochs}: loss {rec['loss']:.4f}, "
                f"{epoch_time:.0f} s, training {train_time / 60:.1f} min")
@@ -452,8 +534,11 @@ class Trainer:
         res = evaluate(
             self.policy, cfg.task, rollouts=cfg.eval_rollouts, workers=cfg.eval_workers,
             seed=cfg.seed, max_steps=cfg.eval_max_steps, suite=cfg.suite,
-            policy_task=cfg.task, progress=cfg.progress,
+            policy_task=cfg.task, progress=cfg.progress and self.is_main,
+            indices=rollout_share(cfg.eval_rollouts, self.dist),
         )
+        if self.dist is not None:  # every rank ran its share; all of them see the whole
+            res = gather_rollouts(self.dist, res)
         ev = res.to_dict()
         ev["epoch"] = st.epoch + 1
         ev["train_time_s"] = st.train_time_s
@@ -467,38 +552,58 @@ class Trainer:
         """Write ``RUN_DIR/name``: policy, config, optimizer and the whole :attr:`state`.
 
         The timer, loader and RNG snapshots in :attr:`state` are taken now (the RNGs
-        last, after everything that could draw from them).
+        last, after everything that could draw from them). In a job every rank takes
+        its snapshots and rank 0 writes them all in the ``"distributed"`` entry.
         """
         st = self.state
         st.timer = self.timer.state_dict()
         st.loader_state = self.data.state_dict()
         st.rng = rng_state()
+        extra = {} if self.dist is None else {"distributed": rank_states(self.dist, st)}
+        if not self.is_main:
+            return self.out / name
         return save_checkpoint(
             self.out / name, self.policy,
             train_config=self.config.to_dict(),
             optimizer=self.optimizer.state_dict(),
             trainer=st.to_dict(),
+            **extra,
         )
 
-    def metrics(self, *, final: bool) -> dict[str, Any]:
-        """The ``metrics.json`` dict of the run so far (``complete`` is ``final``)."""
+    def metrics(self, *, final: bool, gather: bool = True) -> dict[str, Any]:
+        """The ``metrics.json`` dict of the run so far (``complete`` is ``final``).
+
+        In a job it adds ``world_size``, ``backend`` and ``ranks`` (every rank's timings,
+        gathered: a collective unless ``gather=False``).
+        """
         st = self.state
-        return build_metrics(
+        metrics = build_metrics(
             config=self.config, policy_config=self.policy_config, data=self.data,
             device=self.device, timer=self.timer, monitor=self.monitor, history=st.history,
             evals=st.evals, step_losses=st.step_losses, train_time_s=st.train_time_s,
             wall_time_s=time.perf_counter() - self._wall_t0,
             time_to_first_batch_s=st.time_to_first_batch_s, final=final,
         )
+        if self.dist is not None:
+            mine = rank_summary(self.dist, self.timer, batch_size=self.config.batch_size,
+                                train_time_s=st.train_time_s)
+            metrics.update(distributed_metrics(self.dist, mine, gather=gather))
+        return metrics
 
-    def _finish(self) -> dict[str, Any]:
-        """Close the logs, write ``timings.npz`` and the final ``metrics.json``."""
-        self._history_file.close()
+    def _finish(self, *, completed: bool = True) -> dict[str, Any]:
+        """Close the logs, write ``timings.npz`` and the final ``metrics.json``.
+
+        After a failure (``completed=False``) a job's ranks are not gathered: the others
+        may never reach this point.
+        """
+        if self._history_file is not None:
+            self._history_file.close()
         self.monitor.stop()
-        arrays = {"loss": np.asarray(self.state.step_losses), **self.timer.arrays()}
-        np.savez(self.out / "timings.npz", **arrays)  # type: ignore[arg-type]
-        result = self.metrics(final=True)
-        _write_json(self.out / "metrics.json", result)
+        result = self.metrics(final=True, gather=completed)
+        if self.is_main:
+            arrays = {"loss": np.asarray(self.state.step_losses), **self.timer.arrays()}
+            np.savez(self.out / "timings.npz", **arrays)  # type: ignore[arg-type]
+            _write_json(self.out / "metrics.json", result)
         if self._given_data is None:
             self.data.close()
         return result

@@ -49,6 +49,13 @@ def format_train_summary(m: dict[str, Any], run_dir: str) -> str:
         f"data wait gap/(step+gap): {100 * m['data_wait_fraction']:.2f}% "
         f"({m['utilisation_label']})",
     ]
+    if m.get("ranks"):
+        fetch = ", ".join(_ms(r["batch_fetch_s"]["mean"]) for r in m["ranks"])
+        wait = ", ".join(f"{100 * r['data_wait_fraction']:.2f}%" for r in m["ranks"])
+        lines.append(
+            f"ranks: {m['world_size']} ({m['backend']}); batch fetch mean per rank: {fetch}; "
+            f"data wait per rank: {wait}"
+        )
     if m.get("success_rate") is not None:
         lo, hi = m["success_wilson95"]
         lines.append(

@@ -1,0 +1,170 @@
+"""Where :func:`~knonik_torchrl.envs.convert.convert` encodes: a local pool or a Ray cluster.
+
+Both engines take the same jobs and yield their results **in job order**, whatever order
+they finish in, so the driver commits episode ``i`` as episode ``i`` of the dataset and
+the output is the same bytes with either engine and any number of workers.
+
+* ``local``: this process (``workers=1``) or a spawned ``multiprocessing`` pool.
+* ``ray``: one Ray task per job (``num_cpus=1``; a task whose worker dies is retried).
+  ``ray.init()`` starts a local instance of ``workers`` CPUs when no address is given
+  (and shuts it down afterwards); with an address (``"auto"``, ``"ray://host:10001"``,
+  ``"host:6379"``) it joins that cluster, whose nodes must have ``knonik-torchrl``
+  installed and read the source at the same path (a shared file system). A Ray instance
+  already initialised in this process is used as it is. At most two jobs per cluster
+  CPU are in flight or waiting to be committed, so the driver holds a bounded number
+  of encoded episodes.
+
+Ray is optional (``pip install 'knonik-torchrl[distributed]'``): :func:`require_ray`
+names the fix when it is missing.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Generator, Sequence
+from typing import Any, TypeVar
+
+from knonik_torchrl.errors import DependencyUnavailableError
+
+__all__ = ["ENGINES", "check_engine", "require_ray", "run_in_order"]
+
+#: The conversion engines, the default first.
+ENGINES: tuple[str, ...] = ("local", "ray")
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+
+def require_ray() -> Any:
+    """The ``ray`` module.
+
+    Raises:
+        DependencyUnavailableError: Ray is not installed; the message says how to get it.
+    """
+    try:
+        import ray
+    except ImportError as exc:
+        raise DependencyUnavailableError(
+            f"--engine ray needs Ray, which is not installed here ({exc}); install the "
+            "'distributed' extra: pip install 'knonik-torchrl[distributed]' (or pip install "
+            "'ray>=2.9'), or convert with --engine local"
+        ) from None
+    return ray
+
+
+def check_engine(engine: str, ray_address: str | None = None) -> None:
+    """Refuse an engine that cannot run here, before anything is written.
+
+    Raises:
+        ValueError: an unknown engine, or ``ray_address`` with ``engine="local"``.
+        DependencyUnavailableError: ``engine="ray"`` without Ray installed.
+
+    Examples:
+        >>> check_engine("local")
+        >>> check_engine("spark")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown engine 'spark'; expected one of ['local', 'ray']
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; expected one of {list(ENGINES)}")
+    if ray_address is not None and engine != "ray":
+        raise ValueError(
+            f"ray_address={ray_address!r} applies only with engine='ray' (--engine ray); "
+            "drop it or pass --engine ray"
+        )
+    if engine == "ray":
+        require_ray()
+
+
+def run_in_order(
+    fn: Callable[[J], R],
+    jobs: Sequence[J],
+    *,
+    engine: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+) -> Generator[R, None, None]:
+    """``fn(job)`` of every job, yielded in the order of ``jobs``.
+
+    ``fn`` and the jobs must be picklable (``fn`` a module-level function). Close the
+    iterator (or exhaust it) to release the pool or the Ray tasks still running.
+
+    Args:
+        fn: the work of one job.
+        jobs: the jobs.
+
+    Keyword Args:
+        engine: ``"local"`` or ``"ray"``.
+        workers: local processes, or the CPUs of a Ray instance started here.
+        ray_address: the Ray cluster to join (``None``: a local instance); ``ray`` only.
+
+    Raises:
+        ValueError: an unknown engine, or ``ray_address`` with ``engine="local"``.
+        DependencyUnavailableError: ``engine="ray"`` without Ray installed.
+
+    Examples:
+        >>> list(run_in_order(abs, [-2, 1, -3]))
+        [2, 1, 3]
+    """
+    check_engine(engine, ray_address)
+    if engine == "local":
+        return _local(fn, jobs, workers)
+    return _ray(fn, jobs, workers, ray_address)
+
+
+def _local(fn: Callable[[J], R], jobs: Sequence[J], workers: int) -> Generator[R, None, None]:
+    if workers <= 1 or len(jobs) <= 1:
+        yield from map(fn, jobs)
+        return
+    pool = mp.get_context("spawn").Pool(workers)
+    try:
+        yield from pool.imap(fn, jobs, chunksize=1)
+        pool.close()
+        pool.join()
+    finally:
+        pool.terminate()
+
+
+def _ray(
+    fn: Callable[[J], R], jobs: Sequence[J], workers: int, address: str | None
+) -> Generator[R, None, None]:
+    ray = require_ray()
+    started = not ray.is_initialized()
+    if started and address is None:
+        ray.init(num_cpus=max(1, workers), include_dashboard=False)
+    elif started:
+        ray.init(address=address)
+    pending: dict[Any, int] = {}
+    try:
+        task = ray.remote(num_cpus=1, max_retries=3)(fn)
+        window = max(2, 2 * int(ray.cluster_resources().get("CPU", workers)))
+        finished: dict[int, R] = {}
+        submitted = 0
+        for index in range(len(jobs)):
+            while index not in finished:
+                while submitted < len(jobs) and len(pending) + len(finished) < window:
+                    pending[task.remote(jobs[submitted])] = submitted
+                    submitted += 1
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    finished[pending.pop(ref)] = _get(ray, ref)
+            yield finished.pop(index)
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
+
+
+def _get(ray: Any, ref: Any) -> Any:
+    """``ray.get(ref)``; a task's :class:`~knonik_torchrl.errors.KnonikError` (bad data,
+    named by file and key) is raised as itself, as the local engine raises it."""
+    from knonik_torchrl.errors import KnonikError
+
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as exc:
+        if isinstance(exc.cause, KnonikError):
+            raise exc.cause from None
+        raise

@@ -1,0 +1,129 @@
+"""`convert --engine ray`: the bytes of `--engine local`, resumable, on a 2-CPU local Ray.
+
+One Ray instance serves the whole module (starting one takes seconds); ``convert`` uses
+an instance already initialised in the process as it is.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import sys
+
+import numpy as np
+import pytest
+
+from knonik_torchrl.cli import main
+from knonik_torchrl.envs import hdf5
+from knonik_torchrl.envs.convert import convert
+from knonik_torchrl.errors import DependencyUnavailableError, InvalidEpisodeError
+from knonik_torchrl.format import Dataset, DatasetWriter
+
+EPISODES = 5
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray = pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[distributed]'")
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory, episode_factory):
+    """Two LIBERO-layout files of 3 and 2 demos (episodes of different lengths)."""
+    root = tmp_path_factory.mktemp("ray_src")
+    for f, count in enumerate((3, 2)):
+        demos = {
+            f"demo_{i}": (episode_factory(length=10 + 3 * i, size=32, seed=10 * f + i),
+                          {"num_samples": np.int64(10 + 3 * i)})
+            for i in range(count)
+        }
+        hdf5.write_demos(root / f"task{f}_demo.hdf5", demos, file_attrs={"problem_info": "{}"})
+    return root
+
+
+@pytest.fixture(scope="module")
+def local_tree(source, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("ray_local") / "knk"
+    convert(source, dst, progress=False)
+    return _tree(dst)
+
+
+def _tree(root) -> dict[str, str]:
+    """SHA-256 of every episode file and of the manifest."""
+    files = [root / "manifest.json", *sorted((root / "episodes").iterdir())]
+    return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+
+
+@pytest.mark.slow
+def test_ray_engine_writes_the_bytes_of_the_local_engine(ray_instance, source, local_tree,
+                                                         tmp_path, capsys):
+    dst = tmp_path / "knk"
+    assert main(["convert", str(source), str(dst), "--engine", "ray", "--workers", "2"]) == 0
+    assert f"converted {EPISODES} episodes (0 already present)" in capsys.readouterr().out
+    assert len(local_tree) == EPISODES + 1
+    assert _tree(dst) == local_tree
+
+
+@pytest.mark.slow
+def test_interrupted_ray_run_resumes(ray_instance, source, local_tree, tmp_path, monkeypatch):
+    commit = DatasetWriter.add_encoded
+    calls = []
+
+    def killed_after_two(self, encoded, **kw):
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the driver dies between two atomic commits
+        calls.append(1)
+        return commit(self, encoded, **kw)
+
+    monkeypatch.setattr(DatasetWriter, "add_encoded", killed_after_two)
+    dst = tmp_path / "knk"
+    with pytest.raises(KeyboardInterrupt):
+        convert(source, dst, engine="ray", workers=2, progress=False)
+    monkeypatch.undo()
+    assert len(Dataset(dst)) == 2
+    report = convert(source, dst, engine="ray", workers=2, progress=False)
+    assert (report.episodes, report.skipped, report.engine) == (EPISODES - 2, 2, "ray")
+    assert _tree(dst) == local_tree
+
+
+@pytest.mark.slow
+def test_a_failing_ray_task_raises_its_error(ray_instance, tmp_path):
+    import h5py
+
+    src = tmp_path / "bad_demo.hdf5"
+    hdf5.write_demos(src, {"demo_0": ({"actions": np.zeros((5, 7))}, {})})
+    with h5py.File(src, "a") as f:
+        f["data/demo_0/obs/label"] = np.array([b"ab"] * 5)
+    with pytest.raises(InvalidEpisodeError, match=re.escape(
+            f"{str(src)!r} demo_0: key 'obs/label' has dtype |S2 and shape (5,); expected a "
+            "numeric per-step array")) as info:
+        convert(src, tmp_path / "knk", engine="ray", progress=False)
+    assert type(info.value) is InvalidEpisodeError  # as the local engine raises it
+
+
+def test_missing_ray_is_named_before_anything_is_written(source, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(DependencyUnavailableError, match=re.escape(
+            "--engine ray needs Ray, which is not installed here")) as info:
+        convert(source, tmp_path / "knk", engine="ray", progress=False)
+    assert "pip install 'knonik-torchrl[distributed]'" in str(info.value)
+    assert isinstance(info.value, ImportError)
+    assert not (tmp_path / "knk").exists()
+
+
+def test_engine_errors(source, tmp_path, capsys):
+    with pytest.raises(ValueError, match=re.escape(
+            "unknown engine 'spark'; expected one of ['local', 'ray']")):
+        convert(source, tmp_path / "a", engine="spark", progress=False)
+    with pytest.raises(ValueError, match=re.escape(
+            "ray_address='auto' applies only with engine='ray' (--engine ray)")):
+        convert(source, tmp_path / "b", ray_address="auto", progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    with pytest.raises(SystemExit):
+        main(["convert", str(source), str(tmp_path / "c"), "--engine", "spark"])
+    assert "invalid choice: 'spark'" in capsys.readouterr().err

@@ -8,6 +8,7 @@ named RNG streams.
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 
 import numpy as np
@@ -114,12 +115,13 @@ def test_uniform_order_is_uniform_over_windows_and_stateless():
 
 def test_uniform_order_with_a_prefix_draws_only_its_windows():
     shard = shard_of()
-    prefix = np.array([5, 2])
-    episodes, anchors = UniformOrder().draw(shard, np.random.default_rng(1), 4000, prefix)
-    assert set(episodes.tolist()) == {2, 5}
+    prefix = shard.warmup_order[:2].tolist()  # a prefix is a count into the warm-up order
+    episodes, anchors = UniformOrder().draw(shard, np.random.default_rng(1), 4000, 2)
+    assert set(episodes.tolist()) == set(prefix)
     assert all(0 <= a < shard.lengths[e] for e, a in zip(episodes, anchors, strict=True))
-    share = np.mean(episodes == 5)  # in proportion to window counts: 18 vs 20
-    assert share == pytest.approx(18 / 38, abs=0.03)
+    share = np.mean(episodes == prefix[0])  # in proportion to window counts
+    counts = shard.counts[prefix]
+    assert share == pytest.approx(counts[0] / counts.sum(), abs=0.03)
 
 
 # ------------------------------------------------------------------ epoch
@@ -141,9 +143,9 @@ def test_epoch_order_with_a_prefix_only_reorders_the_epoch():
     shard = shard_of()
     n = len(shard.windows)
     order = EpochOrder()
-    prefix = np.array([3])
+    prefix = int(np.searchsorted(shard.warmup_held, 6)) + 1  # episodes holding 6 windows
     first = order.draw(shard, None, 6, prefix)
-    assert set(first[0].tolist()) == {3}
+    assert set(first[0].tolist()) <= set(shard.warmup_order[:prefix].tolist())
     state = order.state_dict()
     assert len(state["taken"]) + state["cursor"] == 6  # taken ahead, or skipped already
     rest: list[int] = []
@@ -157,7 +159,7 @@ def test_epoch_order_with_a_prefix_only_reorders_the_epoch():
 def test_epoch_order_resumes_from_its_state_mid_warmup():
     shard = shard_of()
     a = EpochOrder()
-    a.draw(shard, None, 5, np.array([0, 4]))
+    a.draw(shard, None, 5, 2)
     state = json.loads(json.dumps(a.state_dict()))
     assert state["taken"]  # positions drawn ahead of the cursor travel in the state
     b = EpochOrder()
@@ -329,3 +331,93 @@ def test_warmup_state_round_trips():
     other = WarmupSchedule(episodes=2)
     other.load_state_dict(json.loads(json.dumps(schedule.state_dict())))
     assert other == schedule
+
+
+# ------------------------------------------------------------------ lazy epochs (issue 18)
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 7, 64, 65, 1000, 4097], ids=lambda n: f"n{n}")
+@pytest.mark.parametrize("shuffle", [True, False], ids=["shuffled", "ordered"])
+def test_seeded_bijection_is_a_permutation_read_by_slot(n, shuffle):
+    perm = streams.SeededBijection(5, streams.EPOCH_STREAM, 2, n=n, shuffle=shuffle)
+    values, slots = perm.scan(0, perm.slots)
+    assert sorted(values.tolist()) == list(range(n)) and n <= perm.slots < max(4 * n, 4)
+    assert perm.slot_of(values).tolist() == slots.tolist()  # the exact inverse
+    chunked = np.concatenate([perm.scan(s, s + 5)[0] for s in range(0, perm.slots, 5)] or [[]])
+    assert chunked.tolist() == values.tolist() == perm.order().tolist()
+    if shuffle and n > 8:
+        assert values.tolist() != list(range(n))
+        other = streams.SeededBijection(5, streams.EPOCH_STREAM, 3, n=n).order()
+        assert other.tolist() != values.tolist()  # another key, another order
+    if not shuffle:
+        assert values.tolist() == list(range(n))
+
+
+def test_seeded_bijection_orders_are_uniform_over_seeds():
+    firsts = Counter()
+    pairs = Counter()
+    for seed in range(3000):
+        order = streams.SeededBijection(seed, streams.EPOCH_STREAM, 0, n=6).order().tolist()
+        firsts[order[0]] += 1
+        pairs[tuple(order[:2])] += 1
+    assert min(firsts.values()) > 0.8 * 500 and max(firsts.values()) < 1.2 * 500
+    assert len(pairs) == 30 and min(pairs.values()) > 0.6 * 100  # 30 ordered pairs, ~100 each
+
+
+def test_epoch_order_never_materialises_the_windows():
+    """A trillion windows: only O(batch x log episodes) work and memory per batch."""
+    shard = shard_of([10**12, 3 * 10**11, 7, 5 * 10**11], seq_len=4)
+    order = EpochOrder()
+    drawn = []
+    for prefix in (1, 2, 3, None, None):
+        drawn += window_ids(shard, order.draw(shard, None, 32, prefix))
+    assert len(set(drawn)) == len(drawn) == 5 * 32
+    assert all(0 <= w < len(shard.windows) for w in drawn)
+    assert len(order.state_dict()["taken"]) <= 3 * 32
+
+
+@pytest.mark.parametrize("lengths, batch", [(LENGTHS, 7), ([3] * 40, 32), ([2, 50, 1, 9], 5)],
+                         ids=["mixed", "short-episodes", "uneven"])
+@pytest.mark.parametrize("world_size", [1, 2], ids=["1rank", "2ranks"])
+def test_epochs_with_warmup_yield_each_window_once_and_resume(lengths, batch, world_size):
+    """Warm-up prefixes (the fallback to the cursor included), epochs, ranks, resume."""
+    per_rank = []
+    for rank in range(world_size):
+        shard = shard_of(lengths, seed=3, rank=rank, world_size=world_size)
+        n = len(shard.windows)
+        order, schedule, drawn = EpochOrder(), WarmupSchedule(episodes=1), []
+        resumed = None
+        while len(drawn) < 3 * n:
+            prefix = schedule.prefix_held(shard.warmup_held, batch)
+            schedule.advance()
+            if resumed is None and len(drawn) > n // 3:  # resume a copy from the state
+                resumed = EpochOrder()
+                resumed.load_state_dict(json.loads(json.dumps(order.state_dict())))
+            ids = window_ids(shard, order.draw(shard, None, batch, prefix))
+            if resumed is not None:
+                assert window_ids(shard, resumed.draw(shard, None, batch, prefix)) == ids
+            drawn += ids
+        for k in range(3):  # each epoch: every window exactly once
+            assert sorted(drawn[k * n : (k + 1) * n]) == list(range(n))
+        k = -(-schedule.batches * batch // n)  # the first epoch begun after the warm-up
+        if k < 3:  # the plain permutation there
+            assert drawn[k * n : (k + 1) * n] == shard.epoch_permutation(k).tolist()
+        per_rank.append(set(shard.episodes.tolist()))
+    assert sum(len(e) for e in per_rank) == len(set().union(*per_rank))  # disjoint ranks
+
+
+def test_epoch_order_refuses_a_state_of_the_earlier_layout():
+    with pytest.raises(ValueError, match=re.escape(
+        "EpochOrder.load_state_dict: the state has layout None, expected 'bijection-1'")):
+        EpochOrder().load_state_dict({"epoch": 0, "cursor": 3, "taken": [], "ran_out": False})
+
+
+def test_warmup_prefix_held_matches_prefix():
+    counts = np.array([5, 1, 1, 9, 2, 2, 30, 4])
+    for batch in (1, 6, 8, 20):
+        a, b = WarmupSchedule(episodes=1), WarmupSchedule(episodes=1)
+        while True:
+            size = a.prefix(counts, batch)
+            assert size == b.prefix_held(np.cumsum(counts), batch)
+            if size is None:
+                break
+            a.advance()
+            b.advance()

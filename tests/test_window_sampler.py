@@ -498,3 +498,44 @@ def test_warmup_false_samples_strictly_from_batch_0(mode):
         episodes = {many_owner(s) for s in ids.tolist()}
         assert len(episodes) > 8
     assert not warming(sampler)
+
+
+# ------------------------------------------------------------------ scale (issue 18)
+def libero_like(episodes: int) -> np.ndarray:
+    return np.random.default_rng(0).integers(100, 301, episodes).astype(np.int64)
+
+
+@pytest.mark.parametrize(
+    "episodes, options",
+    [(300_000, {}), (100_000, {"without_replacement": True}),
+     (100_000, {"without_replacement": True, "rank": 1, "world_size": 2})],
+    ids=["uniform-300k", "epoch-100k", "epoch-100k-rank1of2"],
+)
+def test_first_40_batches_cost_no_more_than_the_episodes_once(episodes, options):
+    """The bar of issue 18 at a smaller scale: setup O(episodes) once, then every batch
+    (the warm-up's included) O(batch x log episodes): 40 batches of 32 well within 2 s
+    (they took 63 s for 17 batches at 100k episodes without replacement), and every
+    warm-up hint names a bounded number of episodes (it named all of them each batch)."""
+    import time
+
+    storage = FakeStorage(libero_like(episodes))
+    sampler = KnonikWindowSampler(10, seed=0, **options)
+    start = time.perf_counter()
+    drawn = np.concatenate([sampler.sample_windows(storage, 32) for _ in range(40)])
+    elapsed = time.perf_counter() - start
+    assert elapsed < 2.0, f"{elapsed:.2f} s for the first 40 batches"
+    assert not warming(sampler)  # the whole warm-up ran (log2(episodes) batches)
+    assert max(len(h) for h in storage.prefetched) <= 1024
+    assert drawn.min() >= 0 and drawn.max() < sum(storage.episode_lengths)
+    if options.get("without_replacement"):
+        assert len(set(drawn.tolist())) == drawn.size  # never a window twice in an epoch
+        assert len(sampler.state_dict()["order"]["taken"]) <= drawn.size
+
+
+def test_a_storage_changed_in_place_is_seen():
+    lengths = np.array(LENGTHS, dtype=np.int64)
+    storage = FakeStorage(lengths)
+    sampler = KnonikWindowSampler(4, seed=0, pad=False)
+    before = sampler.sampleable_count(storage)
+    storage.episode_lengths[0] += 10  # the same array object, another total
+    assert sampler.sampleable_count(storage) == before + 10

@@ -2,10 +2,13 @@
 
 An order draws a batch of windows of a :class:`~knonik_torchrl.samplers.shard.RankShard`
 as ``(sub_episode, anchor)`` arrays. During the warm-up the sampler passes a ``prefix``
-(the sub-episodes the batch may draw from, see
+(the batch may draw from the first ``prefix`` episodes of ``shard.warmup_order``, see
 :class:`~knonik_torchrl.samplers.warmup.WarmupSchedule`); ``None`` means the strict
 order. Random draws come from the generator the sampler passes (its ``DRAW_STREAM``),
 seeded permutations from the shard; an order's own state is only its position.
+
+Every draw is O(batch x log episodes), whatever the number of windows: no array over
+all windows (or all episodes) is built or scanned per batch.
 """
 
 from __future__ import annotations
@@ -25,8 +28,7 @@ class WindowOrder(Protocol):
     ran_out: bool
 
     def draw(
-        self, shard: RankShard, rng: np.random.Generator, batch_size: int,
-        prefix: np.ndarray | None,
+        self, shard: RankShard, rng: np.random.Generator, batch_size: int, prefix: int | None,
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
     def state_dict(self) -> dict[str, Any]: ...
@@ -37,33 +39,29 @@ class WindowOrder(Protocol):
 class UniformOrder:
     """Uniform over every window of the rank, with replacement: a true global shuffle.
 
-    With a warm-up ``prefix``: uniform over the windows of the prefix episodes. Stateless
-    (every draw comes from ``rng``); ``ran_out`` is always False.
+    With a warm-up ``prefix``: uniform over the windows of the first ``prefix`` episodes
+    of ``shard.warmup_order``. Stateless (every draw comes from ``rng``); ``ran_out`` is
+    always False.
 
     Examples:
         >>> shard = RankShard(np.array([3, 5]), seq_len=2, seed=0)
         >>> episodes, anchors = UniformOrder().draw(shard, np.random.default_rng(0), 4, None)
         >>> bool(((anchors >= 0) & (anchors < shard.lengths[episodes])).all())
         True
-        >>> episodes, _ = UniformOrder().draw(shard, np.random.default_rng(0), 4, np.array([1]))
-        >>> episodes.tolist()
-        [1, 1, 1, 1]
+        >>> episodes, _ = UniformOrder().draw(shard, np.random.default_rng(0), 4, 1)
+        >>> episodes.tolist() == [int(shard.warmup_order[0])] * 4
+        True
     """
 
     ran_out = False
 
     def draw(
-        self, shard: RankShard, rng: np.random.Generator, batch_size: int,
-        prefix: np.ndarray | None,
+        self, shard: RankShard, rng: np.random.Generator, batch_size: int, prefix: int | None,
     ) -> tuple[np.ndarray, np.ndarray]:
         if prefix is None:
             return shard.windows.locate(rng.integers(0, len(shard.windows), batch_size))
-        counts = shard.counts[prefix]
-        held = np.cumsum(counts)
-        flat = rng.integers(0, int(held[-1]), batch_size)
-        k = np.searchsorted(held, flat, side="right")
-        anchors = flat - (held[k] - counts[k]) + shard.windows.anchor0
-        return prefix[k].astype(np.int64), anchors.astype(np.int64)
+        held = int(shard.warmup_held[prefix - 1])
+        return shard.warmup_locate(rng.integers(0, held, batch_size))
 
     def state_dict(self) -> dict[str, Any]:
         return {}
@@ -72,14 +70,23 @@ class UniformOrder:
         pass
 
 
+#: The epoch order's layout (kept in its state; a state without it is refused).
+_EPOCH_LAYOUT = "bijection-1"
+
+
 class EpochOrder:
     """Epochs: each a seeded permutation of all the rank's windows (in order without shuffle).
 
-    Every window comes exactly once per epoch; :attr:`ran_out` is True after the draw
-    that ended an epoch (the rest of that batch begins the next one). With a warm-up
-    ``prefix`` a batch takes the next windows of the epoch that lie in the prefix
-    episodes (then the next others, if too few), and the cursor later skips those
-    positions ("taken"), so the warm-up only reorders the epoch.
+    The permutation is ``shard.epoch_order(epoch)``, a
+    :class:`~knonik_torchrl.samplers.streams.SeededBijection` read from a cursor (its
+    next slot), never materialised. Every window comes exactly once per epoch;
+    :attr:`ran_out` is True after the draw that ended an epoch (the rest of that batch
+    begins the next one). With a warm-up ``prefix`` a batch takes windows of the first
+    ``prefix`` episodes of the warm-up order that the epoch has not yielded yet, in the
+    order ``shard.warmup_permutation(epoch, windows)`` gives them (then the next windows
+    at the cursor, if too few), and the cursor later skips them ("taken"), so the
+    warm-up only reorders the epoch. ``taken`` holds at most a batch per warm-up batch
+    (``log2(episodes)`` of them).
 
     Examples:
         >>> shard = RankShard(np.array([3, 5]), seq_len=2, seed=0)
@@ -92,62 +99,129 @@ class EpochOrder:
 
     def __init__(self) -> None:
         self.epoch = 0
-        self.cursor = 0  # next position in the epoch's permutation
-        self.taken: set[int] = set()  # positions ahead of the cursor drawn by the warm-up
+        self.cursor = 0  # next slot of the epoch's order
+        self.yielded = 0  # windows of the epoch drawn so far (at the cursor or taken ahead)
+        # window ids drawn ahead of the cursor by the warm-up, sorted (a few hundred at most)
+        self.taken = np.empty(0, dtype=np.int64)
         self.ran_out = False
 
     def draw(
         self, shard: RankShard, rng: np.random.Generator | None, batch_size: int,
-        prefix: np.ndarray | None,
+        prefix: int | None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The next ``batch_size`` windows of the epoch order (``rng`` is not used)."""
         return shard.windows.locate(self._next_ids(shard, batch_size, prefix))
 
-    def _next_ids(self, shard: RankShard, batch_size: int, prefix: np.ndarray | None) -> np.ndarray:
+    def _next_ids(self, shard: RankShard, batch_size: int, prefix: int | None) -> np.ndarray:
         n = len(shard.windows)
-        ids = np.empty(batch_size, dtype=np.int64)
+        if n == 0:
+            raise ValueError(
+                f"EpochOrder: the shard holds no window (lengths "
+                f"{shard.lengths[:8].tolist()}); use pad=True or a shorter seq_len."
+            )
         self.ran_out = False
-        perm = shard.epoch_permutation(self.epoch)
-        if prefix is not None and batch_size < n - self.cursor - len(self.taken):
-            # Take the batch from the rest of this epoch, prefix episodes first, and mark
-            # those positions so the cursor skips them later: each window still comes once.
-            positions = np.arange(self.cursor, n)
-            free = ~np.isin(positions, np.fromiter(self.taken, np.int64, len(self.taken)))
-            inside = np.isin(shard.windows.locate(perm[positions])[0], prefix)
-            chosen = positions[free & inside][:batch_size]
-            if chosen.size < batch_size:
-                chosen = np.concatenate(
-                    [chosen, positions[free & ~inside][: batch_size - chosen.size]]
-                )
-            ids[:] = perm[chosen]
-            self.taken.update(int(p) for p in chosen)
-            self._skip_taken()
+        if prefix is not None and batch_size < n - self.yielded:
+            # Take the batch from the prefix windows this epoch has not yielded, and mark
+            # them so the cursor skips them later: each window still comes once.
+            ids = self._from_prefix(shard, batch_size, prefix)
+            if ids.size < batch_size:  # too few left there: the next ones at the cursor
+                ids = np.concatenate([ids, self._from_cursor(shard, batch_size - ids.size)])
             return ids
-        for i in range(batch_size):
-            perm = shard.epoch_permutation(self.epoch)
-            ids[i] = perm[self.cursor]
-            self.cursor += 1
-            self._skip_taken()
-            if self.cursor == n:
-                self.epoch, self.cursor, self.ran_out = self.epoch + 1, 0, True
-                self.taken.clear()
-        return ids
+        parts = []
+        need = batch_size
+        while need > 0:
+            got = self._from_cursor(shard, need)
+            parts.append(got)
+            need -= got.size
+            if self.yielded >= n or self.cursor >= shard.epoch_order(self.epoch).slots:
+                self.epoch, self.cursor, self.yielded, self.ran_out = self.epoch + 1, 0, 0, True
+                self.taken = np.empty(0, dtype=np.int64)
+        return np.concatenate(parts)
 
-    def _skip_taken(self) -> None:
-        while self.cursor in self.taken:
-            self.taken.discard(self.cursor)
-            self.cursor += 1
+    def _is_taken(self, ids: np.ndarray) -> np.ndarray:
+        """Whether each of ``ids`` is taken: O(len(ids) x log taken)."""
+        taken = self.taken
+        if not taken.size:
+            return np.zeros(ids.shape, dtype=bool)
+        at = np.minimum(np.searchsorted(taken, ids), taken.size - 1)
+        return taken[at] == ids
+
+    def _from_cursor(self, shard: RankShard, count: int) -> np.ndarray:
+        """Up to ``count`` windows of this epoch from the cursor on, skipping taken ones."""
+        order = shard.epoch_order(self.epoch)
+        n = len(shard.windows)
+        need = min(count, n - self.yielded)
+        parts = []
+        while need > 0 and self.cursor < order.slots:
+            # about ``n / slots`` of the slots hold a window: scan a little more than that
+            span = -(-need * order.slots // n) * 5 // 4 + 16
+            stop = min(self.cursor + span, order.slots)
+            values, slots = order.scan(self.cursor, stop)
+            ahead = self._is_taken(values)
+            fresh, fresh_slots = values[~ahead], slots[~ahead]
+            if fresh.size > need:  # the cursor stops right after the last one used
+                stop = int(fresh_slots[need - 1]) + 1
+                fresh = fresh[:need]
+            passed = values[ahead & (slots < stop)]
+            if passed.size:  # the cursor passed them: nothing to skip any more
+                self.taken = np.setdiff1d(self.taken, passed)
+            self.cursor = stop
+            self.yielded += int(fresh.size)
+            need -= int(fresh.size)
+            parts.append(fresh)
+        return np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
+
+    def _from_prefix(self, shard: RankShard, count: int, prefix: int) -> np.ndarray:
+        """Up to ``count`` windows of the prefix the epoch has not yielded; marks them taken.
+
+        Scans the prefix's warm-up permutation from its start: a window is skipped when
+        taken already or behind the cursor. The scan stops after ``4 * (count + taken)``
+        windows' worth of slots (plus a few): enough unless the cursor has passed most of
+        the prefix, and then the batch is completed from the cursor.
+        """
+        windows = int(shard.warmup_held[prefix - 1])
+        perm = shard.warmup_permutation(self.epoch, windows)
+        epoch_order = shard.epoch_order(self.epoch)
+        taken = self.taken.size
+        limit = min(perm.slots, -(-4 * (count + taken) * perm.slots // windows) + 64)
+        parts: list[np.ndarray] = []
+        found, start = 0, 0
+        while found < count and start < limit:
+            span = -(-(count - found + taken) * perm.slots // windows) * 5 // 4 + 16
+            stop = min(start + span, limit)
+            ids = shard.windows.window_id(*shard.warmup_locate(perm.scan(start, stop)[0]))
+            free = ~self._is_taken(ids)
+            if self.cursor:
+                free &= epoch_order.slot_of(ids) >= self.cursor
+            ids = ids[free][: count - found]
+            parts.append(ids)
+            found += int(ids.size)
+            start = stop
+        chosen = np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
+        self.taken = np.union1d(self.taken, chosen)
+        self.yielded += int(chosen.size)
+        return chosen
 
     def state_dict(self) -> dict[str, Any]:
         return {
+            "layout": _EPOCH_LAYOUT,
             "epoch": self.epoch,
             "cursor": self.cursor,
-            "taken": sorted(self.taken),
+            "yielded": self.yielded,
+            "taken": self.taken.tolist(),
             "ran_out": self.ran_out,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("layout") != _EPOCH_LAYOUT:
+            raise ValueError(
+                f"EpochOrder.load_state_dict: the state has layout "
+                f"{state.get('layout')!r}, expected {_EPOCH_LAYOUT!r} (epochs as seeded "
+                "bijections, taken windows by id): it was saved by an earlier version whose "
+                "epoch order differs; start the epoch afresh (a new sampler) instead."
+            )
         self.epoch = int(state["epoch"])
         self.cursor = int(state["cursor"])
-        self.taken = {int(p) for p in state["taken"]}
+        self.yielded = int(state["yielded"])
+        self.taken = np.unique(np.asarray(state["taken"], dtype=np.int64))
         self.ran_out = bool(state["ran_out"])

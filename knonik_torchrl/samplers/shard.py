@@ -3,6 +3,11 @@
 Pure numpy and immutable once built (the memoised orders are caches of pure functions of
 the seed), so every sampling order can be tested on a shard built from a list of lengths.
 A storage that grows needs a new shard.
+
+Building a shard is O(episodes) (the rank split, the window offsets, the warm-up order
+and its cumulative window counts); nothing in it is O(windows): the epoch orders over
+all windows are :class:`~knonik_torchrl.samplers.streams.SeededBijection` s, evaluated
+a batch at a time.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from knonik_torchrl.samplers.streams import (
     QUEUE_STREAM,
     RANK_STREAM,
     VISIT_STREAM,
+    WARMUP_STREAM,
+    SeededBijection,
     seeded_permutation,
 )
 from knonik_torchrl.samplers.windows import WindowIndex
@@ -79,8 +86,10 @@ class RankShard:
         self.windows = WindowIndex(self.lengths, seq_len, frame_stack=frame_stack, pad=pad)
         self._queues: dict[int, np.ndarray] = {}
         self._visits: dict[tuple[int, int], np.ndarray] = {}
-        self._epoch: tuple[int, np.ndarray] | None = None
+        self._epoch: tuple[int, SeededBijection] | None = None
         self._warmup_order: np.ndarray | None = None
+        self._warmup_held: np.ndarray | None = None
+        self._warmup_perm: tuple[tuple[int, int], SeededBijection] | None = None
 
     @property
     def counts(self) -> np.ndarray:
@@ -117,13 +126,22 @@ class RankShard:
             self._visits[key] = order
         return order
 
-    def epoch_permutation(self, epoch: int) -> np.ndarray:
-        """Flat window ids of the rank in the order ``epoch`` yields them."""
+    def epoch_order(self, epoch: int) -> SeededBijection:
+        """The order of the rank's flat window ids in ``epoch``, evaluated lazily."""
         if self._epoch is None or self._epoch[0] != epoch:
-            n = len(self.windows)
-            self._epoch = (epoch, seeded_permutation(self.seed, EPOCH_STREAM, epoch, n=n,
-                                                     shuffle=self.shuffle))
+            order = SeededBijection(
+                self.seed, EPOCH_STREAM, epoch, n=len(self.windows), shuffle=self.shuffle
+            )
+            self._epoch = (epoch, order)
         return self._epoch[1]
+
+    def epoch_permutation(self, epoch: int) -> np.ndarray:
+        """Flat window ids of the rank in the order ``epoch`` yields them.
+
+        The whole array (O(windows)): for tests and inspection; sampling evaluates
+        :meth:`epoch_order` a batch at a time.
+        """
+        return self.epoch_order(epoch).order()
 
     @property
     def warmup_order(self) -> np.ndarray:
@@ -135,3 +153,34 @@ class RankShard:
             queue = self.queue(0)
             self._warmup_order = queue[self.counts[queue] > 0]
         return self._warmup_order
+
+    @property
+    def warmup_held(self) -> np.ndarray:
+        """Cumulative window counts along :attr:`warmup_order` (computed once).
+
+        ``warmup_held[p - 1]`` windows lie in a prefix of ``p`` episodes; a prefix's
+        "warm-up window" ``j`` (``0 <= j < warmup_held[p - 1]``) is :meth:`warmup_locate`.
+        """
+        if self._warmup_held is None:
+            self._warmup_held = np.cumsum(self.counts[self.warmup_order])
+        return self._warmup_held
+
+    def warmup_locate(self, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(sub_episode, anchor)`` of warm-up windows ``j``: windows numbered along
+        :attr:`warmup_order`, episode after episode. O(log episodes) each."""
+        held = self.warmup_held
+        j = np.asarray(j, dtype=np.int64)
+        k = np.searchsorted(held, j, side="right")
+        order = self.warmup_order
+        before = held[k] - self.counts[order[k]]
+        return order[k].astype(np.int64), j - before + self.windows.anchor0
+
+    def warmup_permutation(self, epoch: int, windows: int) -> SeededBijection:
+        """The order in which ``epoch``'s warm-up takes the first ``windows`` warm-up windows."""
+        key = (epoch, windows)
+        if self._warmup_perm is None or self._warmup_perm[0] != key:
+            order = SeededBijection(
+                self.seed, WARMUP_STREAM, epoch, windows, n=windows, shuffle=self.shuffle
+            )
+            self._warmup_perm = (key, order)
+        return self._warmup_perm[1]

@@ -69,13 +69,20 @@ class WarmupSchedule:
             The prefix length, or None once the warm-up is over (it ends here when the
             prefix would cover every episode).
         """
+        return self.prefix_held(np.cumsum(counts), batch_size)
+
+    def prefix_held(self, held: np.ndarray, batch_size: int) -> int | None:
+        """:meth:`prefix` from the cumulative counts ``held = np.cumsum(counts)``.
+
+        O(log episodes): the sampler computes ``held`` once per storage
+        (:attr:`~knonik_torchrl.samplers.shard.RankShard.warmup_held`).
+        """
         if not self.warming:
             return None
         size = self.limit
-        if size < counts.size:  # at least a batch of distinct windows
-            held = np.cumsum(counts)
+        if size < held.size:  # at least a batch of distinct windows
             size = max(size, int(np.searchsorted(held, batch_size)) + 1)
-        if size >= counts.size:
+        if size >= held.size:
             self.warming = False
             return None
         return size

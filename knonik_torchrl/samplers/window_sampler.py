@@ -50,6 +50,10 @@ _OPTIONS = (
     "warmup_episodes",
 )
 _STATE_KEYS = ("seed", *_OPTIONS, "rng", "order", "pool", "warmup_schedule", "geometry")
+#: Most episodes a warm-up hint names after the first batch: the permutation's first ones,
+#: decoded in the background (a hint of every episode would cost the storage more than a
+#: batch on a large dataset: each batch must stay O(batch x log episodes)).
+_WARMUP_HINT = 1024
 
 
 def distributed_rank(rank: int | None = None, world_size: int | None = None) -> tuple[int, int]:
@@ -98,7 +102,9 @@ class KnonikWindowSampler(Sampler):
     * default: uniform over every window start of the (rank's share of the) dataset, with
       replacement: a true global shuffle;
     * ``without_replacement=True``: epoch-style, a seeded permutation of all windows per
-      epoch (``shuffle=False``: in order); ``ran_out`` turns True when an epoch ends;
+      epoch (``shuffle=False``: in order); ``ran_out`` turns True when an epoch ends. The
+      permutation is a seeded bijection evaluated a batch at a time, never an array of
+      all windows;
     * an active pool, when ``pool_size`` is given or the storage has
       ``max_active_episodes=k`` (the pool then holds at most ``k - prefetch_depth``
       episodes and at most as many mean-sized episodes' steps, ``storage.budget.
@@ -116,12 +122,13 @@ class KnonikWindowSampler(Sampler):
     sampler draw only from a growing prefix of the seeded episode permutation: batch
     ``b`` draws from the first ``warmup_episodes * 2**b`` episodes (at least enough to
     hold ``batch_size`` windows), uniformly over their windows, and the storage is asked
-    to ``prefetch`` the episodes in that same order, so the background decoders work
-    ahead of the prefix (the first batch asks only for its own episodes, so no other
-    decode competes with them). With an active pool the same schedule bounds how many
-    pool episodes are live. The warm-up ends at the first batch whose prefix would cover
-    every episode (the pool): about ``log2(episodes)`` batches. During it the batches
-    are **not** uniform: windows of early episodes of the permutation are
+    to ``prefetch`` the episodes in that same order (at most the first 1024), so the
+    background decoders work ahead of the prefix (the first batch asks only for its own
+    episodes, so no other decode competes with them). Setup is O(episodes), once; every
+    batch, the warm-up's included, O(batch x log episodes). With an active pool the same
+    schedule bounds how many pool episodes are live. The warm-up ends at the first batch
+    whose prefix would cover every episode (the pool): about ``log2(episodes)`` batches.
+    During it the batches are **not** uniform: windows of early episodes of the permutation are
     over-represented and batches are correlated; with ``without_replacement=True`` the
     warm-up only reorders the first epoch (each window still comes exactly once).
     Afterwards the order is exactly the strict one: uniform over every window start (or
@@ -228,12 +235,23 @@ class KnonikWindowSampler(Sampler):
         self._active_pool = ActivePoolOrder()
         self._schedule = WarmupSchedule(self.warmup_episodes, warming=self.warmup)
         self._shard: RankShard | None = None
+        # the storage's lengths object and len() the shard was last checked against
+        self._seen: tuple[Any, int] = (None, -1)
 
     def _ensure_geometry(self, storage: Any) -> RankShard:
-        """The shard of ``storage`` (rebuilt when its episodes changed)."""
-        lengths = np.asarray(storage.episode_lengths, dtype=np.int64)
+        """The shard of ``storage`` (rebuilt when its episodes changed).
+
+        O(1) while the storage hands out the same lengths array and ``len(storage)``
+        stays the same; otherwise the lengths are summed (O(episodes)) and compared.
+        """
+        raw = storage.episode_lengths
+        steps = len(storage)
+        if self._shard is not None and raw is self._seen[0] and steps == self._seen[1]:
+            return self._shard
+        lengths = np.asarray(raw, dtype=np.int64)
         sig = (int(lengths.size), int(lengths.sum()))
         if self._shard is not None and sig == self._shard.signature:
+            self._seen = (raw, steps)
             return self._shard
         expected, self._expected_geometry = self._expected_geometry, None
         if expected is not None and expected != sig:
@@ -258,6 +276,7 @@ class KnonikWindowSampler(Sampler):
                 f"{shard.episodes.size} episode(s) of rank {self.rank}/{self.world_size} "
                 f"(lengths {shown}{more}): {self._no_window_fix(lengths)}."
             )
+        self._seen = (raw, steps)
         return shard
 
     def _no_window_fix(self, lengths: np.ndarray) -> str:
@@ -295,12 +314,12 @@ class KnonikWindowSampler(Sampler):
             self._schedule.stop()  # in order, windows already come one episode after another
         prefix = None
         if self._schedule.warming:
-            order = shard.warmup_order
-            size = self._schedule.prefix(shard.counts[order], batch_size)
+            size = self._schedule.prefix_held(shard.warmup_held, batch_size)
             if size is not None:
-                prefix = order[:size]
+                prefix = size
                 if hint is not None:  # the first batch asks only for its own episodes
-                    hint(prefix if self._schedule.first else order)
+                    order = shard.warmup_order
+                    hint(order[: size if self._schedule.first else _WARMUP_HINT])
                 self._schedule.advance()
         sub_eps, anchors = self._order.draw(shard, self._np_rng, batch_size, prefix)
         return shard, sub_eps, anchors

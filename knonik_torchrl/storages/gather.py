@@ -202,18 +202,25 @@ def gather(
         ep2 = episodes.reshape(rows, width)
         loc2 = local.reshape(rows, width)
         ok, lo, hi, front = _window_rows(loc2, ep2)
-        for row in np.flatnonzero(ok):
-            source = arrays(int(ep2[row, 0]))
-            a, b, f = int(lo[row]), int(hi[row]) + 1, int(front[row])
-            base = row * width
-            m = b - a
-            for key, view in views.items():
+        rows_ok = np.flatnonzero(ok)
+        # one pass per key (streaming writes into one output at a time), the windows'
+        # layout worked out once: a window is one contiguous slice of its episode, plus
+        # the edge step repeated where it is padded
+        plan = [
+            (arrays(int(e)), base, base + f, base + f + (b - a), base + width, a, b)
+            for e, base, f, a, b in zip(
+                ep2[rows_ok, 0].tolist(), (rows_ok * width).tolist(), front[rows_ok].tolist(),
+                lo[rows_ok].tolist(), (hi[rows_ok] + 1).tolist(), strict=True,
+            )
+        ]
+        for key, view in views.items():
+            for source, begin, first, last, end, a, b in plan:
                 arr = source[key]
-                view[base + f : base + f + m] = arr[a:b]
-                if f:
-                    view[base : base + f] = arr[a]
-                if f + m < width:
-                    view[base + f + m : base + width] = arr[b - 1]
+                view[first:last] = arr[a:b]
+                if first > begin:
+                    view[begin:first] = arr[a]
+                if last < end:
+                    view[last:end] = arr[b - 1]
         done = np.repeat(ok, width)
     rest = np.flatnonzero(~done)
     if rest.size:

@@ -306,3 +306,15 @@ def test_info_reports_staged_steps(tmp_path):
     assert info["episodes"] == 1 and info["staged"]["trajectories"] == 1
     assert info["staged"]["steps"] == 4
     assert "staged: 1 unfinished trajectory file(s), 4 step(s)" in format_info(info)
+
+
+def test_padded_split_trajs_output_keeps_only_masked_steps(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    a, b = _stream(4, ends=(3,)), _stream(4, start=100, ends=(101,))
+    batch = torch.stack([a, b])  # [2 trajectories, 4 steps], the second padded after 2
+    batch["collector", "traj_ids"] = torch.tensor([[3, 3, 3, 3], [4, 4, -1, -1]])
+    batch["collector", "mask"] = torch.tensor([[True] * 4, [True, True, False, False]])
+    storage.set(None, batch)
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [2, 4]  # in the order they ended
+    assert storage[torch.arange(2)]["observation"][:, 0].tolist() == [100, 101]

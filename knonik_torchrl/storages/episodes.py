@@ -176,8 +176,9 @@ def trajectory_chunks(
     flags). Steps with an ``"episode"`` id (and no ``traj_ids``) are whole episodes:
     each run of one id is one, whatever the flags say. Chunks come in the order their
     last step was collected (time, then row), so episodes are committed in that order.
-    Stored keys are every leaf but :data:`BOOKKEEPING_KEYS` and the ``collector``
-    subtree, named by their ``/`` paths (``("next", "observation")`` ->
+    Steps whose ``("collector", "mask")`` is False (the padding of ``split_trajs=True``
+    output) are left out. Stored keys are every leaf but :data:`BOOKKEEPING_KEYS` and the
+    ``collector`` subtree, named by their ``/`` paths (``("next", "observation")`` ->
     ``"next/observation"``).
 
     Raises:
@@ -217,18 +218,28 @@ def trajectory_chunks(
         if path_of(key).split("/")[0] not in BOOKKEEPING_KEYS
         and path_of(key).split("/")[0] not in COLLECTOR_KEYS
     }
+    valid = None  # split_trajs=True output pads trajectories: ("collector", "mask") False
+    if ("collector", "mask") in present:
+        valid = data.get(("collector", "mask")).reshape(shape).cpu().numpy().astype(bool)
     runs = []
     for row in range(shape[0]):
-        cut = ends[row].copy()
-        cut[:-1] |= ids[row, 1:] != ids[row, :-1]
+        steps = np.arange(shape[1]) if valid is None else np.flatnonzero(valid[row])
+        if steps.size == 0:
+            continue
+        cut = ends[row, steps].copy()
+        cut[:-1] |= ids[row, steps[1:]] != ids[row, steps[:-1]]
         start = 0
-        for stop in (np.flatnonzero(cut) + 1).tolist() + [shape[1]]:
+        for stop in (np.flatnonzero(cut) + 1).tolist() + [steps.size]:
             if stop > start:
-                runs.append((stop, row, start))
+                runs.append((int(steps[stop - 1]), row, steps[start:stop]))
                 start = stop
     out = []
-    for stop, row, start in sorted(runs):
-        key = (kind, row) if kind == "stream" else (kind, int(ids[row, start]))
-        chunk = {k: v[row, start:stop] for k, v in arrays.items()}
-        out.append((key, chunk, bool(ends[row, stop - 1])))
+    for last, row, where_ in sorted(runs, key=lambda r: (r[0], r[1])):
+        first = int(where_[0])
+        key = (kind, row) if kind == "stream" else (kind, int(ids[row, first]))
+        if where_.size == last - first + 1:  # contiguous: views, no copy
+            chunk = {k: v[row, first : last + 1] for k, v in arrays.items()}
+        else:
+            chunk = {k: v[row, where_] for k, v in arrays.items()}
+        out.append((key, chunk, bool(ends[row, last])))
     return out

@@ -218,7 +218,8 @@ _CRASH = textwrap.dedent(
     import os, sys, time, torch
     sys.path.insert(0, {tests!r})
     from test_ingest import _stream
-    from knonik_torchrl.storages import KnonikStorage, ingest, staging
+    from knonik_torchrl.format import staging
+    from knonik_torchrl.storages import KnonikStorage, ingest
     mode = sys.argv[1]
     if mode == "before_commit":  # the encode of the ended trajectory never finishes
         ingest.EpisodeIngest._encode = lambda *a: time.sleep(60)

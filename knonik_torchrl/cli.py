@@ -142,6 +142,16 @@ def _register_format(sub: argparse._SubParsersAction) -> None:
     verify.add_argument("path", metavar="PATH", help="dataset directory or one .knk episode file")
     verify.add_argument("--deep", action="store_true", help="also decode every array (slower)")
     verify.set_defaults(func=_cmd_verify)
+    upgrade = sub.add_parser(
+        "upgrade",
+        help="rewrite an old dataset's manifest in the current layout",
+        description="Rewrite the manifest of a dataset written by format version 1 (one "
+        "manifest.json holding every entry) as the current layout: a small index plus "
+        "manifest segments. Episode files are kept; the index is replaced in one atomic "
+        "write. A current dataset is left as it is.",
+    )
+    upgrade.add_argument("path", metavar="DS", help="dataset directory")
+    upgrade.set_defaults(func=_cmd_upgrade)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -151,6 +161,14 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     info = dataset_info(args.path)
     print(json.dumps(info, indent=1) if args.json else format_info(info))
+    return 0
+
+
+def _cmd_upgrade(args: argparse.Namespace) -> int:
+    from knonik_torchrl.format.dataset import upgrade_dataset
+
+    changed = upgrade_dataset(args.path)
+    print(f"{args.path}: " + ("upgraded the manifest" if changed else "already current"))
     return 0
 
 

@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from manifest_edits import edit_manifest, manifest_document
 
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
@@ -146,8 +147,7 @@ def test_append_metadata_quarantine(small_dataset, episode_factory):
     again = Dataset(path)
     assert again.episode(0).metadata == {"task": "pick", "demo_id": 0, "score": 0.5}
     assert again.quarantined == frozenset({0, 2})
-    manifest = json.loads((path / "manifest.json").read_text())
-    assert manifest["quarantine"] == [0, 2]
+    assert manifest_document(path)["quarantine"] == [0, 2]
     assert not [f for f in os.listdir(path) if f.endswith(".tmp")]
 
 
@@ -303,10 +303,11 @@ def _fix_manifest_checksum(path, i, file):
 
     data = open(file, "rb").read()
     header = data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
-    manifest = json.loads((path / "manifest.json").read_text())
-    manifest["episodes"][i]["checksum"] = blob_checksum(header)
-    manifest["episodes"][i]["nbytes"] = len(data)
-    (path / "manifest.json").write_text(json.dumps(manifest))
+    def change(manifest):
+        manifest["episodes"][i]["checksum"] = blob_checksum(header)
+        manifest["episodes"][i]["nbytes"] = len(data)
+
+    edit_manifest(path, change)
 
 
 def test_corrupt_truncated_foreign(small_dataset):

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from manifest_edits import edit_manifest, legacy_document
 
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
@@ -65,9 +66,7 @@ def dataset(tmp_path):
 
 
 def _edit(path, change) -> None:
-    manifest = json.loads((path / "manifest.json").read_text())
-    change(manifest)
-    (path / "manifest.json").write_text(json.dumps(manifest))
+    edit_manifest(path, change)
 
 
 # -- path escapes -------------------------------------------------------------------------
@@ -422,7 +421,7 @@ def fuzz_dataset(tmp_path_factory):
             w.add_episode(_episode(n, n), metadata={"demo_id": i, "score": 0.5})
     ds = Dataset(path)
     truth = {ds.episode(i).checksum: ds.read_episode(i) for i in range(len(ds))}
-    return path, json.loads((path / "manifest.json").read_text()), truth
+    return path, legacy_document(path), truth
 
 
 @settings(
@@ -617,6 +616,7 @@ def test_creation_rechecks_for_a_manifest_under_the_lock(tmp_path, append):
     with DatasetWriter(other, preset=FAST) as w:
         w.add_episode(_episode(3, 0), metadata={"writer": "first"})
     shutil.copytree(other / "episodes", path / "episodes", dirs_exist_ok=True)
+    shutil.copytree(other / "segments", path / "segments", dirs_exist_ok=True)
     shutil.copy(other / "manifest.json", path / "manifest.json")
     fcntl.flock(fd, fcntl.LOCK_UN)
     os.close(fd)
@@ -642,7 +642,7 @@ def test_disk_full_names_file_and_dataset_and_leaves_nothing(dataset, monkeypatc
 
     def fsync(fd):
         calls.append(fd)
-        if len(calls) == failing:  # 1: the episode file, 2: its directory, 3: the manifest
+        if len(calls) == failing:  # 1: the episode file, 2: its directory, 3: the segment
             raise OSError(code, os.strerror(code))
         return real_fsync(fd)
 
@@ -652,7 +652,8 @@ def test_disk_full_names_file_and_dataset_and_leaves_nothing(dataset, monkeypatc
             w.add_episode(_episode(5, 5))
         monkeypatch.undo()
         assert len(w) == 2
-    target = path / ("episodes/episode_000002.knk" if failing == 1 else "manifest.json")
+    segment = "segments/segment_000000000003.jsonl"  # the third commit's manifest segment
+    target = path / ("episodes/episode_000002.knk" if failing == 1 else segment)
     assert info.value.errno == code and isinstance(info.value, OSError)
     text = str(info.value)
     assert text.startswith(
@@ -662,7 +663,11 @@ def test_disk_full_names_file_and_dataset_and_leaves_nothing(dataset, monkeypatc
     assert re.search(r"writing it needs \d+ bytes, \d+ bytes are free on its filesystem", text)
     assert (path / "manifest.json").read_bytes() == before
     assert sorted(os.listdir(path / "episodes")) == ["episode_000000.knk", "episode_000001.knk"]
-    for d in (path, path / "episodes"):
+    assert sorted(os.listdir(path / "segments")) == [
+        "segment_000000000001.jsonl",
+        "segment_000000000002.jsonl",
+    ]
+    for d in (path, path / "episodes", path / "segments"):
         assert not [f for f in os.listdir(d) if f.endswith(".tmp")]
     assert [_same(Dataset(path).read_episode(i), episodes[i]) for i in range(2)] == [True, True]
 
@@ -728,8 +733,11 @@ def test_files_honour_the_umask(tmp_path, umask):
         ".manifest.lock",
         "episodes",
         "episodes/episode_000000.knk",
+        "segments",
+        "segments/segment_000000000001.jsonl",  # the episode's commit
+        "segments/segment_000000000002.jsonl",  # the metadata update's
     }
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o777 & ~umask
     for name, mode in modes.items():
-        expected = (0o777 if name == "episodes" else 0o666) & ~umask
+        expected = (0o777 if name in ("episodes", "segments") else 0o666) & ~umask
         assert mode == expected, (name, oct(mode))

@@ -476,7 +476,9 @@ def test_nan_metadata_never_reaches_a_file(tmp_path):
         InvalidEpisodeError, match=re.escape("cannot write nan at ['metadata']['stats']['mean']")
     ):
         bad.to_bytes()
-    manifest = _strict_json((path / "manifest.json").read_text())  # still strict JSON
-    assert [e["metadata"] for e in manifest["episodes"]] == [{"score": 0.5}]
+    _strict_json((path / "manifest.json").read_text())  # the index: still strict JSON
+    (segment,) = (path / "segments").iterdir()  # the one commit's manifest segment
+    records = [_strict_json(line) for line in segment.read_text().splitlines()]
+    assert [e["metadata"] for e in records] == [{"score": 0.5}]
     (file,) = (path / "episodes").iterdir()
     assert _strict_json(header_text(file.read_bytes()))["metadata"] == {"score": 0.5}

@@ -1,8 +1,10 @@
-"""A dataset directory: ``manifest.json`` + ``episodes/episode_XXXXXX.knk``.
+"""A dataset directory: ``manifest.json`` + ``segments/`` + ``episodes/episode_XXXXXX.knk``.
 
-The manifest (:mod:`knonik_torchrl.format.manifest`: its entries and their validation)
-is rewritten atomically (temporary file, fsync, rename) under a lock file, after the
-episode file itself is in place, so a crash never leaves a half-written episode visible.
+The manifest (:mod:`knonik_torchrl.format.manifest`: its entries and their validation;
+:mod:`knonik_torchrl.format.manifest_log`: the index and its immutable segments) grows
+by one segment per commit under a lock file, after the episode file itself is in place,
+and the index that lists the segment is replaced atomically last, so a crash never
+leaves a half-written episode visible.
 
 Nothing read from a dataset is trusted: the manifest's fields are validated when it is
 read (types, ranges, paths that stay inside the dataset directory), and each episode
@@ -22,7 +24,6 @@ import fcntl
 import json
 import os
 import re
-import stat
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -34,7 +35,6 @@ from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     DiskFullError,
-    EpisodeNotFoundError,
     KnonikError,
     SchemaMismatchError,
 )
@@ -58,13 +58,26 @@ from knonik_torchrl.format.io import (
     remove_stale_temps,
 )
 from knonik_torchrl.format.manifest import (
+    LEGACY_FORMAT_VERSION,
     MANIFEST,
+    SEGMENTS_DIR,
     EpisodeInfo,
     empty_manifest,
     manifest_error,
     show_value,
-    validate_manifest,
 )
+from knonik_torchrl.format.manifest_log import (
+    SEGMENT_NAME,
+    commit,
+    load_document,
+    read_index,
+    remove_unlisted_segments,
+    upgrade,
+    writable_index,
+)
+from knonik_torchrl.format.manifest_log import check_regular as _check_regular
+from knonik_torchrl.format.manifest_log import outside as _outside
+from knonik_torchrl.format.manifest_log import real_root as _real_root
 from knonik_torchrl.format.presets import Preset, get_preset
 from knonik_torchrl.format.spec import ArraySpec, validate_arrays
 
@@ -74,6 +87,7 @@ __all__ = [
     "EpisodeInfo",
     "MANIFEST",
     "is_dataset",
+    "upgrade_dataset",
     "read_episode_file",
     "verify_episode_bytes",
 ]
@@ -88,15 +102,6 @@ _EPISODE_NAME = re.compile(r"episode_[0-9]{6,}\.knk")
 
 
 # -- paths inside the dataset directory ---------------------------------------------------
-def _real_root(fs: FileSystem, path: str) -> str | None:
-    local = fs.local_path(path)
-    return None if local is None else os.path.realpath(local)
-
-
-def _outside(root: str, target: str) -> bool:
-    return not (target == root or target.startswith(root.rstrip("/") + "/"))
-
-
 def _resolved(fs: FileSystem, full: str) -> str | None:
     """Where ``full`` leads on the local disk, links followed (``None`` off the local disk)."""
     local = fs.local_path(full)
@@ -117,43 +122,6 @@ def _check_inside(fs: FileSystem, path: str, root: str | None, index: int, rel: 
         )
     _check_regular(target, f"{join(path, MANIFEST)}: episode {index}: file {rel!r}")
     return full
-
-
-def _check_regular(target: str, what: str) -> None:
-    """Refuse directories, FIFOs (a read would block forever) and devices; absent is fine."""
-    try:
-        mode = os.stat(target).st_mode
-    except OSError:
-        return  # missing (or unreadable): the read itself reports it
-    if not stat.S_ISREG(mode):
-        raise CorruptEpisodeError(
-            f"{what} is not a regular file (mode {stat.filemode(mode)}); restore the file"
-        )
-
-
-def _read_manifest(fs: FileSystem, path: str) -> dict[str, Any]:
-    file = join(path, MANIFEST)
-    if not fs.exists(file):
-        raise EpisodeNotFoundError(
-            f"{path}: no {MANIFEST}; expected a Knonik dataset directory (create one with DatasetWriter)"  # noqa: E501
-        )
-    root = _real_root(fs, path)
-    target = _resolved(fs, file)
-    if root is not None and target is not None:
-        if _outside(root, target):
-            raise CorruptEpisodeError(
-                f"{file}: resolves outside the dataset directory {root} (to {target}, through "
-                "a symbolic link); the manifest must be a file inside it: replace the link"
-            )
-        _check_regular(target, file)
-    try:
-        obj = json.loads(fs.read_bytes(file).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, integers too long
-        raise CorruptEpisodeError(f"{file}: corrupt manifest JSON: {exc}") from None
-    except RecursionError:
-        raise CorruptEpisodeError(f"{file}: corrupt manifest JSON: nested too deeply") from None
-    validate_manifest(file, obj)
-    return obj
 
 
 @contextlib.contextmanager
@@ -201,7 +169,11 @@ def _write_manifest(fs: FileSystem, path: str, manifest: Mapping[str, Any]) -> N
 
 
 def _owned_temp(target: str) -> bool:
-    return target == MANIFEST or _EPISODE_NAME.fullmatch(target) is not None
+    return (
+        target == MANIFEST
+        or _EPISODE_NAME.fullmatch(target) is not None
+        or SEGMENT_NAME.fullmatch(target) is not None
+    )
 
 
 def _remove_stale_temps(fs: FileSystem, path: str) -> list[str]:
@@ -210,7 +182,7 @@ def _remove_stale_temps(fs: FileSystem, path: str) -> list[str]:
     if local is None:
         return []
     removed = []
-    for sub in ("", EPISODES_DIR):
+    for sub in ("", EPISODES_DIR, SEGMENTS_DIR):
         directory = os.path.join(local, sub) if sub else local
         if os.path.islink(directory):
             continue  # never delete through a link (refused by the writer anyway)
@@ -290,6 +262,35 @@ def is_dataset(path: str | os.PathLike[str]) -> bool:
     return os.path.isfile(local) if local is not None else fs.exists(manifest)
 
 
+def upgrade_dataset(path: str | os.PathLike[str]) -> bool:
+    """Rewrite a format-version-1 dataset's manifest in the current layout, in place.
+
+    The episodes and their files are kept; the entries move into one manifest segment
+    and ``manifest.json`` becomes the index, replaced in one atomic write. Appending to
+    a version-1 dataset (or updating its metadata) does the same first.
+
+    Returns:
+        ``True`` if the manifest was rewritten, ``False`` if it was already current.
+
+    Examples:
+        >>> import json, tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> with DatasetWriter(d) as w:
+        ...     w.add_episode({"x": np.arange(4)})
+        0
+        >>> upgrade_dataset(d)
+        False
+    """
+    fs, root = get_filesystem(path)
+    with _manifest_lock(fs, root):
+        index = read_index(fs, root)
+        if index["format_version"] != LEGACY_FORMAT_VERSION:
+            return False
+        with _naming_dataset(root, "cannot upgrade the manifest (it is unchanged)"):
+            upgrade(fs, root, index)
+    return True
+
+
 class Dataset:
     """Read a Knonik dataset directory.
 
@@ -323,6 +324,7 @@ class Dataset:
         self.verify = verify
         self._lock = threading.Lock()
         self._headers: OrderedDict[int, EpisodeHeader] = OrderedDict()
+        self._segments: dict[str, Any] = {}  # parsed manifest segments (immutable files)
         self.refresh()
 
     # -- pickling: reopen in workers ------------------------------------------
@@ -338,14 +340,18 @@ class Dataset:
         self._fs, self.path, self.verify = state["fs"], state["path"], state["verify"]
         self._lock = threading.Lock()
         self._headers = OrderedDict()
+        self._segments = {}
         self._set_manifest(state["manifest"])
 
     def refresh(self) -> None:
-        """Re-read the manifest (to see episodes appended since opening)."""
-        self._set_manifest(_read_manifest(self._fs, self.path))
+        """Re-read the manifest (to see episodes appended since opening).
+
+        Only the index and the segments not read before are read (segments never change).
+        """
+        self._set_manifest(load_document(self._fs, self.path, self._segments))
 
     def _set_manifest(self, manifest: dict[str, Any]) -> None:
-        """Adopt a manifest that :func:`_read_manifest` validated."""
+        """Adopt a manifest document that :func:`load_document` validated."""
         self._manifest = manifest
         self._episodes = [EpisodeInfo.from_json(i, e) for i, e in enumerate(manifest["episodes"])]
         self._lengths = np.array([e.length for e in self._episodes], dtype=np.int64)
@@ -473,7 +479,7 @@ class Dataset:
         self.update_metadata_many({i: metadata})
 
     def update_metadata_many(self, updates: Mapping[int, Mapping[str, Any]]) -> None:
-        """Merge metadata into several episodes with one atomic manifest rewrite.
+        """Merge metadata into several episodes with one commit (one manifest segment).
 
         Args:
             updates: ``{episode index: metadata to merge}``. Every entry is validated
@@ -482,24 +488,21 @@ class Dataset:
         checked = {self._index(i): check_metadata(meta) for i, meta in updates.items()}
         if not checked:
             return
-        with _manifest_lock(self._fs, self.path):
-            manifest = _read_manifest(self._fs, self.path)
-            for j, meta in checked.items():
-                manifest["episodes"][j].setdefault("metadata", {}).update(meta)
-            with _naming_dataset(self.path, "cannot update metadata (the manifest is unchanged)"):
-                _write_manifest(self._fs, self.path, manifest)
-        self._set_manifest(manifest)
+        records = [{"update": j, "metadata": meta} for j, meta in checked.items()]
+        self._commit(records, "cannot update metadata (the manifest is unchanged)")
 
     def set_quarantine(self, episodes: Iterable[int]) -> None:
-        """Replace the quarantine list with ``episodes`` (manifest rewritten atomically)."""
+        """Replace the quarantine list with ``episodes`` (one commit, one manifest segment)."""
         ids = sorted({self._index(i) for i in episodes})
+        self._commit([{"quarantine": ids}], "cannot set the quarantine (the manifest is unchanged)")
+
+    def _commit(self, records: list[dict[str, Any]], what: str) -> None:
+        """Commit records that add no episode under the lock, then refresh the view."""
         with _manifest_lock(self._fs, self.path):
-            manifest = _read_manifest(self._fs, self.path)
-            manifest["quarantine"] = ids
-            what = "cannot set the quarantine (the manifest is unchanged)"
+            index = writable_index(self._fs, self.path)
             with _naming_dataset(self.path, what):
-                _write_manifest(self._fs, self.path, manifest)
-        self._set_manifest(manifest)
+                commit(self._fs, self.path, index, records, count=0)
+        self.refresh()
 
     # -- reading ---------------------------------------------------------------------
     def _check_header(self, j: int, header: EpisodeHeader) -> EpisodeHeader:
@@ -676,7 +679,8 @@ class DatasetWriter:
             if self._fs.exists(join(self.path, MANIFEST)):  # again, under the lock
                 if not append:
                     raise DatasetExistsError(exists)
-                self._manifest = _read_manifest(self._fs, self.path)
+                self._manifest = read_index(self._fs, self.path)
+                self.removed_temps += remove_unlisted_segments(self._fs, self.path, self._manifest)
                 if chosen is None:
                     chosen = self._dataset_preset()
             else:
@@ -732,7 +736,9 @@ class DatasetWriter:
         self._closed = True
 
     def __len__(self) -> int:
-        return len(self._manifest["episodes"])
+        if self._manifest["format_version"] == LEGACY_FORMAT_VERSION:
+            return len(self._manifest["episodes"])
+        return int(self._manifest["num_episodes"])
 
     def add_episode(
         self, arrays: Mapping[str, np.ndarray], *, metadata: Mapping[str, Any] | None = None
@@ -765,23 +771,22 @@ class DatasetWriter:
         meta = {**encoded.metadata, **check_metadata(metadata)}
         self._check_schema_of({k: a.spec for k, a in encoded.arrays.items()}, where="episode")
         with _manifest_lock(self._fs, self.path):
-            manifest = _read_manifest(self._fs, self.path)
-            self._manifest = manifest
+            index = writable_index(self._fs, self.path)
+            self._manifest = index
             self._check_schema_of({k: a.spec for k, a in encoded.arrays.items()}, where="episode")
-            index = len(manifest["episodes"])
-            rel = f"{EPISODES_DIR}/episode_{index:06d}.knk"
+            n = index["num_episodes"]
+            rel = f"{EPISODES_DIR}/episode_{n:06d}.knk"
             data, checksum = encoded.to_bytes(meta)
             self._episodes_dir()
-            full = join(self.path, rel)
-            what = f"cannot commit episode {index} (the dataset keeps its {index} episodes)"
+            what = f"cannot commit episode {n} (the dataset keeps its {n} episodes)"
             with _naming_dataset(self.path, what):
-                self._fs.write_atomic(full, data)
-            schema = manifest["schema"] or {
+                self._fs.write_atomic(join(self.path, rel), data)
+            schema = index["schema"] or {
                 k: ArraySpec(a.spec.dtype, a.spec.shape[1:]).to_json()
                 for k, a in encoded.arrays.items()
             }
             entry = EpisodeInfo(
-                index=index,
+                index=n,
                 file=rel,
                 length=encoded.length,
                 checksum=checksum,
@@ -791,23 +796,28 @@ class DatasetWriter:
                 codecs={k: [c.name for c in a.chain] for k, a in encoded.arrays.items()},
                 metadata=meta,
             ).to_json()
-            updated = {**manifest, "schema": schema, "episodes": [*manifest["episodes"], entry]}
             try:
                 with _naming_dataset(self.path, what):
-                    _write_manifest(self._fs, self.path, updated)
+                    self._manifest = commit(
+                        self._fs,
+                        self.path,
+                        index,
+                        [{"episode": n, **entry}],
+                        count=1,
+                        schema=schema,
+                    )
             except BaseException:
-                self._drop_unlisted(rel, checksum)
+                self._drop_unlisted(rel, n)
                 raise
-            self._manifest = updated
-        return index
+        return n
 
-    def _drop_unlisted(self, rel: str, checksum: str) -> None:
-        """After a failed manifest write, remove the episode file it would have listed."""
+    def _drop_unlisted(self, rel: str, n: int) -> None:
+        """After a failed commit, remove the episode file the manifest would have listed."""
         try:
-            listed = _read_manifest(self._fs, self.path)["episodes"]
-        except (KnonikError, OSError):
+            listed = read_index(self._fs, self.path)["num_episodes"]
+        except (KnonikError, OSError, KeyError):
             return  # unsure what the manifest says: keep the file (it is overwritten later)
-        if not any(e["file"] == rel and e["checksum"] == checksum for e in listed):
+        if listed <= n:
             with contextlib.suppress(OSError):
                 self._fs.remove(join(self.path, rel))
 

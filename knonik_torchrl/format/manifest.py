@@ -1,8 +1,13 @@
-"""The dataset manifest (``manifest.json``): its entries and their validation.
+"""The dataset manifest (``manifest.json`` + ``segments/``): its entries and their validation.
 
 The manifest holds the format version, the preset, the schema (dtype and per-step
 shape per key), one entry per episode (:class:`EpisodeInfo`: file, length, checksum,
-bytes, codec chains, metadata) and the quarantine list. Nothing read from it is
+bytes, codec chains, metadata) and the quarantine list. Since format version 2 the
+top-level ``manifest.json`` is a small index (header fields and the list of segment
+files, :func:`validate_index`) and the entries live in immutable JSON-lines segments
+(:func:`validate_segment`; written and compacted by
+:mod:`knonik_torchrl.format.manifest_log`); version 1 kept everything in the one
+document and is still read. Nothing read from it is
 trusted: :func:`validate_manifest` checks every field the library reads (types,
 ranges, sizes that agree with the schema, paths that stay inside the dataset
 directory) and raises :class:`~knonik_torchrl.errors.CorruptEpisodeError` naming the
@@ -29,25 +34,42 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from knonik_torchrl.errors import CorruptEpisodeError, UnsupportedFormatVersionError
-from knonik_torchrl.format.episode import FORMAT_VERSION, PREAMBLE_SIZE
+from knonik_torchrl.format.episode import PREAMBLE_SIZE
 from knonik_torchrl.format.presets import Preset
 from knonik_torchrl.format.spec import ArraySpec
 
 __all__ = [
+    "DATASET_FORMAT_VERSION",
+    "LEGACY_FORMAT_VERSION",
     "MANIFEST",
+    "MAX_SEGMENT_NBYTES",
+    "SEGMENTS_DIR",
     "EpisodeInfo",
     "empty_manifest",
     "manifest_error",
     "show_value",
+    "validate_index",
     "validate_manifest",
+    "validate_segment",
 ]
 
-#: The manifest's file name inside a dataset directory.
+#: The manifest's file name inside a dataset directory (the top-level index).
 MANIFEST = "manifest.json"
+#: The dataset layout written now: a small index plus immutable manifest segments.
+DATASET_FORMAT_VERSION = 2
+#: The single-document layout (every entry inside ``manifest.json``): still read.
+LEGACY_FORMAT_VERSION = 1
 _CHECKSUM = re.compile(r"[0-9a-f]{32}")
 _MAX_INT = 2**62
 _ABSENT = object()
 _KIND_NAMES: dict[type, str] = {dict: "an object", list: "a list", str: "a string"}
+_EPISODE_EXAMPLE = "episodes/episode_000000.knk"
+#: The folder of the manifest segments inside a dataset directory.
+SEGMENTS_DIR = "segments"
+_SEGMENT_EXAMPLE = f"{SEGMENTS_DIR}/segment_000000000001.jsonl"
+#: Largest manifest segment read (a hostile ``nbytes`` must not size an allocation).
+MAX_SEGMENT_NBYTES = 2**31
+_MAX_LEVEL = 64
 
 
 @dataclass(frozen=True)
@@ -93,15 +115,16 @@ class EpisodeInfo:
 
 
 def empty_manifest(preset: Preset) -> dict[str, Any]:
-    """The manifest of a new dataset written with ``preset``: no schema, no episodes."""
+    """The index of a new dataset written with ``preset``: no schema, no segments."""
     return {
         "format": "knonik-dataset",
-        "format_version": FORMAT_VERSION,
+        "format_version": DATASET_FORMAT_VERSION,
         "preset": preset.name,
         "preset_config": preset.to_json(),
         "schema": {},
-        "episodes": [],
-        "quarantine": [],
+        "generation": 0,
+        "num_episodes": 0,
+        "segments": [],
     }
 
 
@@ -163,22 +186,24 @@ def _typed_field(
     return value
 
 
-def _relative_file(file: str, index: int, rel: Any) -> str:
+def _relative_file(
+    file: str, index: int, rel: Any, *, what: str = "episode", example: str = _EPISODE_EXAMPLE
+) -> str:
     """``rel`` normalised, if it is a relative path that stays inside the dataset directory."""
-    where = f"episode {index}: "
+    where = f"{what} {index}: "
     if not isinstance(rel, str) or not rel or "\0" in rel:
         raise manifest_error(
             file,
             where,
             f"field 'file': expected a path relative to the dataset directory such as "
-            f"'episodes/episode_000000.knk', got {show_value(rel)}",
+            f"{example!r}, got {show_value(rel)}",
         )
     if rel.startswith("/") or os.path.isabs(rel):
         raise manifest_error(
             file,
             where,
             f"file {_REPR.repr(rel)} is an absolute path; entries must name files inside the "
-            "dataset directory, such as 'episodes/episode_000000.knk'",
+            f"dataset directory, such as {example!r}",
         )
     norm = posixpath.normpath(rel)
     if norm in (".", "..") or norm.startswith("../"):
@@ -186,10 +211,15 @@ def _relative_file(file: str, index: int, rel: Any) -> str:
             file,
             where,
             f"file {_REPR.repr(rel)} resolves outside the dataset directory "
-            f"{posixpath.dirname(file)}; entries must name files inside it, such as "
-            "'episodes/episode_000000.knk'",
+            f"{_dataset_dir(file)}; entries must name files inside it, such as {example!r}",
         )
     return norm
+
+
+def _dataset_dir(file: str) -> str:
+    """The dataset directory of the manifest or segment ``file`` (for messages)."""
+    parent = posixpath.dirname(file)
+    return posixpath.dirname(parent) if posixpath.basename(parent) == SEGMENTS_DIR else parent
 
 
 def _validate_schema(file: str, schema: dict[str, Any]) -> int:
@@ -259,17 +289,7 @@ def _validate_episode(
     _typed_field(file, where, entry, "metadata", dict, required=False)
 
 
-def validate_manifest(file: str, obj: Any) -> None:
-    """Check types and ranges of every field the library reads (raises, never returns data).
-
-    ``file`` names the manifest in messages; ``obj`` is its parsed JSON. Nothing from a
-    manifest is trusted before this passed: :class:`~knonik_torchrl.format.Dataset`
-    calls it on every read of the manifest.
-
-    Raises:
-        CorruptEpisodeError: names the manifest, the entry and field, expected and actual.
-        UnsupportedFormatVersionError: a well-formed manifest of another version.
-    """
+def _check_version(file: str, obj: Any) -> int:
     if not isinstance(obj, dict) or obj.get("format") != "knonik-dataset":
         raise CorruptEpisodeError(
             f'{file}: not a Knonik manifest (expected "format": "knonik-dataset")'
@@ -279,11 +299,42 @@ def validate_manifest(file: str, obj: Any) -> None:
         raise manifest_error(
             file, "", f"field 'format_version': expected an integer, got {show_value(version)}"
         )
-    if version != FORMAT_VERSION:
+    if version not in (LEGACY_FORMAT_VERSION, DATASET_FORMAT_VERSION):
         raise UnsupportedFormatVersionError(
-            f"{file}: dataset format version {version} is not supported; this "
-            f"library reads version {FORMAT_VERSION}. Upgrade knonik-torchrl or re-convert."
+            f"{file}: dataset format version {version} is not supported; this library reads "
+            f"versions {LEGACY_FORMAT_VERSION} and {DATASET_FORMAT_VERSION}. Upgrade "
+            "knonik-torchrl or re-convert."
         )
+    return version
+
+
+def _check_quarantine(file: str, where: str, quarantine: Any, n: int) -> None:
+    for q in quarantine:
+        if isinstance(q, bool) or not isinstance(q, int) or not 0 <= q < n:
+            raise manifest_error(
+                file,
+                where,
+                f"field 'quarantine': expected episode indices in [0, {n}), got {show_value(q)}",
+            )
+
+
+def validate_manifest(file: str, obj: Any) -> int:
+    """Check types and ranges of every field the library reads; returns the format version.
+
+    ``file`` names the manifest in messages; ``obj`` is its parsed JSON: a version-2
+    index (checked by :func:`validate_index`; its segments by :func:`validate_segment`)
+    or a version-1 single document holding every entry. Nothing from a manifest is
+    trusted before this passed: :class:`~knonik_torchrl.format.Dataset` calls it on
+    every read of the manifest.
+
+    Raises:
+        CorruptEpisodeError: names the manifest, the entry and field, expected and actual.
+        UnsupportedFormatVersionError: a well-formed manifest of another version.
+    """
+    version = _check_version(file, obj)
+    if version == DATASET_FORMAT_VERSION:
+        validate_index(file, obj)
+        return version
     _typed_field(file, "", obj, "preset", str, required=True)
     _typed_field(file, "", obj, "preset_config", dict, required=False)
     schema = _typed_field(file, "", obj, "schema", dict, required=True)
@@ -298,11 +349,119 @@ def validate_manifest(file: str, obj: Any) -> None:
         _validate_episode(file, i, entry, schema, step_bytes, seen)
     quarantine = _typed_field(file, "", obj, "quarantine", list, required=False)
     if quarantine is not _ABSENT:
-        for q in quarantine:
-            if isinstance(q, bool) or not isinstance(q, int) or not 0 <= q < len(episodes):
+        _check_quarantine(file, "", quarantine, len(episodes))
+    return version
+
+
+def validate_index(file: str, obj: Any) -> None:
+    """Check a version-2 index: header fields and the list of segments.
+
+    Segments are contiguous (each starts where the previous one ended), their files are
+    distinct paths inside the dataset, and their episode counts add up to
+    ``num_episodes``.
+
+    Examples:
+        >>> validate_index("ds/manifest.json", {"format": "knonik-dataset",
+        ...     "format_version": 2, "preset": "lossless", "schema": {}, "generation": 1,
+        ...     "num_episodes": 1, "segments": []})
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.CorruptEpisodeError: ds/manifest.json: field 'num_episodes': the segments list 0 episodes, the index claims 1; restore the manifest from a backup or re-convert the dataset
+    """  # noqa: E501
+    _check_version(file, obj)
+    _typed_field(file, "", obj, "preset", str, required=True)
+    _typed_field(file, "", obj, "preset_config", dict, required=False)
+    schema = _typed_field(file, "", obj, "schema", dict, required=True)
+    _validate_schema(file, schema)
+    _int_field(file, "", obj, "generation")
+    n = _int_field(file, "", obj, "num_episodes")
+    segments = _typed_field(file, "", obj, "segments", list, required=True)
+    seen: set[str] = set()
+    first = 0
+    for k, seg in enumerate(segments):
+        where = f"segment {k}: "
+        if not isinstance(seg, dict):
+            raise manifest_error(file, where, f"expected an object, got {show_value(seg)}")
+        rel = _field(file, where, seg, "file", True)
+        norm = _relative_file(file, k, rel, what="segment", example=_SEGMENT_EXAMPLE)
+        if norm in seen:
+            raise manifest_error(file, where, f"file {_REPR.repr(rel)} is listed twice")
+        seen.add(norm)
+        _int_field(file, where, seg, "first", lo=first, hi=first)
+        first += _int_field(file, where, seg, "count")
+        _int_field(file, where, seg, "level", hi=_MAX_LEVEL)
+        _int_field(file, where, seg, "nbytes", hi=MAX_SEGMENT_NBYTES)
+        checksum = _field(file, where, seg, "checksum", True)
+        if not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
+            raise manifest_error(
+                file,
+                where,
+                f"field 'checksum': expected 32 lowercase hex digits (BLAKE2b-128), got "
+                f"{show_value(checksum)}",
+            )
+    if first != n:
+        raise manifest_error(
+            file,
+            "",
+            f"field 'num_episodes': the segments list {first} episodes, the index claims {n}",
+        )
+    if n and not schema:
+        raise manifest_error(
+            file, "", f"field 'schema' is empty but the manifest lists {n} episodes"
+        )
+
+
+def validate_segment(
+    file: str,
+    records: list[Any],
+    *,
+    schema: dict[str, Any],
+    first: int,
+    count: int,
+    seen: dict[str, int],
+) -> None:
+    """Check the records of one manifest segment (``schema`` comes from a checked index).
+
+    A segment holds, in order, episode records (``{"episode": i, "file": ..., ...}``,
+    numbered ``first``, ``first + 1``, ... up to ``count`` of them), metadata updates
+    (``{"update": i, "metadata": {...}}``, merged into an earlier episode) and quarantine
+    records (``{"quarantine": [i, ...]}``, replacing the list). ``seen`` maps episode
+    files already listed to their episode (filled in).
+
+    Raises:
+        CorruptEpisodeError: names the segment, the record and field, expected and actual.
+    """
+    step_bytes = _validate_schema(file, schema)
+    listed = first
+    for line, record in enumerate(records, 1):
+        where = f"line {line}: "
+        if not isinstance(record, dict):
+            raise manifest_error(file, where, f"expected an object, got {show_value(record)}")
+        kinds = [k for k in ("episode", "update", "quarantine") if k in record]
+        if len(kinds) != 1:
+            raise manifest_error(
+                file,
+                where,
+                f"expected exactly one of the fields 'episode', 'update', 'quarantine', got "
+                f"{show_value(sorted(record))}",
+            )
+        if kinds[0] == "episode":
+            if listed >= first + count:
                 raise manifest_error(
-                    file,
-                    "",
-                    f"field 'quarantine': expected episode indices in [0, {len(episodes)}), "
-                    f"got {show_value(q)}",
+                    file, where, f"more than the {count} episodes the index lists for it"
                 )
+            _int_field(file, where, record, "episode", lo=listed, hi=listed)
+            _validate_episode(file, listed, record, schema, step_bytes, seen)
+            listed += 1
+        elif kinds[0] == "update":
+            if listed == 0:
+                raise manifest_error(file, where, "a metadata update before any episode")
+            _int_field(file, where, record, "update", hi=listed - 1)
+            _typed_field(file, where, record, "metadata", dict, required=True)
+        else:
+            quarantine = _typed_field(file, where, record, "quarantine", list, required=True)
+            _check_quarantine(file, where, quarantine, listed)
+    if listed != first + count:
+        raise manifest_error(
+            file, "", f"holds {listed - first} episodes, the index lists {count} for it"
+        )

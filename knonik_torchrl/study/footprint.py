@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from knonik_torchrl.format.manifest import MANIFEST
+from knonik_torchrl.format.manifest import MANIFEST, SEGMENTS_DIR
 
 __all__ = ["hdf5_footprint", "knonik_footprint", "is_camera_key"]
 
@@ -63,17 +63,19 @@ def hdf5_footprint(files: Sequence[str | os.PathLike[str]]) -> dict[str, Any]:
 
 
 def knonik_footprint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Footprint of a Knonik dataset (episode files; the manifest is counted too)."""
+    """Footprint of a Knonik dataset (episode files; the manifest index and its segments
+    are counted too)."""
     from knonik_torchrl.format import Dataset
 
     ds = Dataset(path)
     kb = {k: int(v) for k, v in ds.key_nbytes().items()}
     cam = sum(v for k, v in kb.items() if is_camera_key(k))
-    manifest = Path(path) / MANIFEST
+    root = Path(path)
+    manifest = [root / MANIFEST, *sorted((root / SEGMENTS_DIR).glob("*.jsonl"))]
     return {
         "format": ds.preset, "path": str(path), "episodes": len(ds),
         "steps": int(np.sum(ds.episode_lengths)),
-        "bytes": int(ds.nbytes) + (manifest.stat().st_size if manifest.exists() else 0),
+        "bytes": int(ds.nbytes) + sum(f.stat().st_size for f in manifest if f.exists()),
         "raw_bytes": int(ds.raw_nbytes), "camera_bytes": cam,
         "lowdim_bytes": sum(kb.values()) - cam, "key_bytes": kb,
     }

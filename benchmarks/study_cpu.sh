@@ -18,6 +18,19 @@ TASKS=${TASKS:-0-2}
 SEEDS=${SEEDS:-0}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 
+# Every cell runs the same code: the package as of STUDY_COMMIT, extracted once into
+# data/study_code/<commit> and put in front of the editable install (a sitecustomize
+# remaps it), so later commits (the sampler's state layout, the manifest layout) and edits in
+# the working tree never reach a running study or its simulator workers.
+STUDY_COMMIT=${STUDY_COMMIT:-0673f03}
+SNAP=data/study_code/$STUDY_COMMIT
+if [ ! -f "$SNAP/sitecustomize.py" ]; then
+    rm -rf "$SNAP" && mkdir -p "$SNAP"
+    git archive "$STUDY_COMMIT" knonik_torchrl | tar -x -C "$SNAP"
+    cp benchmarks/study_sitecustomize.py "$SNAP/sitecustomize.py"
+fi
+export PYTHONPATH="$PWD/$SNAP${PYTHONPATH:+:$PYTHONPATH}"
+
 # 20 scripted demos per task from seeded random placements (never the fixed init states).
 nice -n 10 "$(dirname "$PY")/knonik" collect-libero --tasks "$TASKS" --demos 20 --seed 11 \
     --out "$SOURCE" --workers 2

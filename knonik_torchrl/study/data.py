@@ -124,7 +124,7 @@ class HDF5FrameStorage(KnonikStorage):
 
     def _open(self) -> None:
         dataset = _HDF5Episodes(self.files)
-        self._dataset = dataset  # type: ignore[assignment]
+        self._dataset = dataset
         lengths = dataset.episode_lengths
         if self.episodes_requested is None:
             ids = np.arange(lengths.size, dtype=np.int64)

@@ -319,3 +319,11 @@ def test_padded_split_trajs_output_keeps_only_masked_steps(tmp_path):
     storage.flush()
     assert storage.episode_lengths.tolist() == [2, 4]  # in the order they ended
     assert storage[torch.arange(2)]["observation"][:, 0].tolist() == [100, 101]
+
+
+def test_a_batch_of_padding_only_stores_nothing(tmp_path):
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram", encode_workers=0)
+    batch = _stream(3, ends=(2,))
+    batch["collector", "mask"] = torch.zeros(3, dtype=torch.bool)
+    storage.set(None, batch)
+    assert len(storage) == 0 and storage.staged_steps == 0

@@ -130,6 +130,8 @@ class EpisodeIngest:
         """
         self.raise_error()
         chunks = trajectory_chunks(data, where=self.where)
+        if not chunks:  # every step masked out (split_trajs padding only)
+            return
         first = chunks[0][1]
         check_key_layout(list(first), where=self.where)
         for key, value in first.items():

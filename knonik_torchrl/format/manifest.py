@@ -155,6 +155,19 @@ def _field(file: str, where: str, obj: Mapping[str, Any], name: str, required: b
     return _ABSENT
 
 
+def _checksum_field(file: str, where: str, obj: Mapping[str, Any]) -> str:
+    """``obj["checksum"]``: 32 lowercase hex digits (a BLAKE2b-128 digest)."""
+    checksum = _field(file, where, obj, "checksum", True)
+    if not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
+        raise manifest_error(
+            file,
+            where,
+            f"field 'checksum': expected 32 lowercase hex digits (BLAKE2b-128), got "
+            f"{show_value(checksum)}",
+        )
+    return checksum
+
+
 def _int_field(
     file: str,
     where: str,
@@ -245,14 +258,7 @@ def _validate_episode(
         )
     seen[norm] = i
     length = _int_field(file, where, entry, "length", lo=1)
-    checksum = _field(file, where, entry, "checksum", True)
-    if not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
-        raise manifest_error(
-            file,
-            where,
-            f"field 'checksum': expected 32 lowercase hex digits (BLAKE2b-128), got "
-            f"{show_value(checksum)}",
-        )
+    _checksum_field(file, where, entry)
     nbytes = _int_field(file, where, entry, "nbytes", lo=PREAMBLE_SIZE)
     raw = _int_field(file, where, entry, "raw_nbytes")
     if raw != length * step_bytes:
@@ -391,14 +397,7 @@ def validate_index(file: str, obj: Any) -> None:
         first += _int_field(file, where, seg, "count")
         _int_field(file, where, seg, "level", hi=_MAX_LEVEL)
         _int_field(file, where, seg, "nbytes", hi=MAX_SEGMENT_NBYTES)
-        checksum = _field(file, where, seg, "checksum", True)
-        if not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
-            raise manifest_error(
-                file,
-                where,
-                f"field 'checksum': expected 32 lowercase hex digits (BLAKE2b-128), got "
-                f"{show_value(checksum)}",
-            )
+        _checksum_field(file, where, seg)
     if first != n:
         raise manifest_error(
             file,

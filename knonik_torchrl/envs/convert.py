@@ -31,7 +31,7 @@ import re
 import time
 import unicodedata
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Generator, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -367,14 +367,25 @@ def convert(
     jobs = [(dataclasses.replace(s, path=os.path.abspath(s.path)), m, w, preset)
             for s, m, w in sources if (s.source_file, s.demo_id) not in done]
     report.skipped = len(sources) - len(jobs)
-    added: list[int] = []
-    t0 = time.perf_counter()
     bar = tqdm(total=len(jobs), desc=f"convert ({preset}, {engine})", unit="ep",
                disable=not progress)
     results = run_in_order(_encode_job, jobs, engine=engine, workers=workers,
                            ray_address=ray_address)
+    return commit_in_order(results, writer, report, bar)
+
+
+def commit_in_order(
+    results: Generator[tuple[Any, float], None, None], writer: Any, report: ConvertReport,
+    bar: Any,
+) -> ConvertReport:
+    """Commit ``(encoded, seconds)`` results as they come (in source order, one atomic
+    commit each: a killed run leaves a prefix to resume); fill ``report``; close
+    ``results``, ``writer`` and the tqdm ``bar``."""
+    from knonik_torchrl.format import Dataset
+
+    added: list[int] = []
+    t0 = time.perf_counter()
     try:
-        # In source order, one atomic commit each: a killed run leaves a prefix to resume.
         with contextlib.closing(results), writer:
             for encoded, _ in results:
                 added.append(writer.add_encoded(encoded))
@@ -386,7 +397,7 @@ def convert(
         bar.close()
     report.seconds = time.perf_counter() - t0
     if added:
-        out = Dataset(dstp)
+        out = Dataset(writer.path)
         report.encoded_bytes = sum(out.episode(i).nbytes for i in added)
     return report
 

@@ -29,7 +29,6 @@ episodes are encoded in ``workers`` processes and a rerun resumes, skipping the
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 from collections.abc import Generator, Mapping, Sequence
@@ -41,7 +40,7 @@ import numpy as np
 
 from knonik_torchrl.envs import lerobot_meta as meta
 from knonik_torchrl.envs import lerobot_video as video
-from knonik_torchrl.envs.convert import ConvertReport
+from knonik_torchrl.envs.convert import ConvertReport, commit_in_order
 from knonik_torchrl.envs.engines import check_engine, run_in_order
 from knonik_torchrl.envs.lerobot_export import export_lerobot
 from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError
@@ -326,7 +325,7 @@ def import_lerobot(
     """
     from tqdm import tqdm
 
-    from knonik_torchrl.format import Dataset, DatasetWriter, is_dataset
+    from knonik_torchrl.format import DatasetWriter, is_dataset
 
     check_engine(engine, ray_address)  # before anything is read or written
     srcp, dstp = Path(src).absolute(), Path(dst)
@@ -338,24 +337,9 @@ def import_lerobot(
     todo = [j for j in jobs if (j.metadata["source_file"], j.row["episode_index"]) not in done]
     report = ConvertReport(skipped=len(jobs) - len(todo), engine=engine, source_bytes=sum(
         _dir_bytes(srcp / d) for d in ("data", "videos", "meta", "images") if (srcp / d).is_dir()))
-    added: list[int] = []
-    t0 = time.perf_counter()
     bar = tqdm(total=len(todo), desc=f"import-lerobot ({preset}, {engine})", unit="ep",
                disable=not progress)
     results = cast(Generator[tuple[Any, float], None, None], run_in_order(
         _import_job, todo, engine=engine, workers=workers, ray_address=ray_address))
-    try:
-        with contextlib.closing(results), DatasetWriter(
-                dstp, preset=preset, append=is_dataset(dstp)) as writer:
-            for encoded, _ in results:
-                added.append(writer.add_encoded(encoded))
-                report.episodes += 1
-                report.raw_bytes += int(encoded.raw_nbytes)
-                bar.update(1)
-    finally:
-        bar.close()
-    report.seconds = time.perf_counter() - t0
-    if added:
-        out = Dataset(dstp)
-        report.encoded_bytes = sum(out.episode(i).nbytes for i in added)
-    return report
+    writer = DatasetWriter(dstp, preset=preset, append=is_dataset(dstp))
+    return commit_in_order(results, writer, report, bar)

@@ -132,6 +132,27 @@ class _Vanished(Exception):
     """A listed segment is gone (a concurrent compaction removed it)."""
 
 
+def _checked_records(
+    fs: FileSystem,
+    path: str,
+    index: Mapping[str, Any],
+    seg: Mapping[str, Any],
+    cache: dict[str, Any] | None,
+    seen: dict[str, int],
+) -> list[Any]:
+    """The records of segment ``seg``, validated against the index's schema and range."""
+    records = _segment_records(fs, path, seg, cache)
+    validate_segment(
+        join(path, seg["file"]),
+        records,
+        schema=index["schema"],
+        first=seg["first"],
+        count=seg["count"],
+        seen=seen,
+    )
+    return records
+
+
 def _segment_records(
     fs: FileSystem, path: str, seg: Mapping[str, Any], cache: dict[str, Any] | None
 ) -> list[Any]:
@@ -183,15 +204,7 @@ def _assemble(
     quarantine: list[int] = []
     seen: dict[str, int] = {}
     for seg in index["segments"]:
-        records = _segment_records(fs, path, seg, cache)
-        validate_segment(
-            join(path, seg["file"]),
-            records,
-            schema=index["schema"],
-            first=seg["first"],
-            count=seg["count"],
-            seen=seen,
-        )
+        records = _checked_records(fs, path, index, seg, cache, seen)
         for r in records:
             if "episode" in r:
                 episodes.append(dict(r))
@@ -314,16 +327,7 @@ def _compact(
             break
         records: list[Any] = []
         for seg in run:
-            part = _segment_records(fs, path, seg, None)
-            validate_segment(
-                join(path, seg["file"]),
-                part,
-                schema=index["schema"],
-                first=seg["first"],
-                count=seg["count"],
-                seen={},
-            )
-            records += part
+            records += _checked_records(fs, path, index, seg, None, {})
         generation += 1
         count = sum(s["count"] for s in run)
         merged = _write_segment(

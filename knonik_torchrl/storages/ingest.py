@@ -21,8 +21,6 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
-import numpy as np
-
 from knonik_torchrl.errors import KnonikError
 from knonik_torchrl.format.encode import check_key_layout, encode_episode
 from knonik_torchrl.format.spec import SUPPORTED_DTYPES
@@ -242,7 +240,3 @@ class EpisodeIngest:
     def staged_steps(self) -> int:
         """Steps of open (unfinished) trajectories."""
         return self.staging.steps
-
-    def staged_lengths(self) -> np.ndarray:
-        """Steps so far of each open trajectory."""
-        return np.asarray([t.steps for t in self.staging.open.values()], dtype=np.int64)

@@ -280,3 +280,32 @@ def test_a_budget_or_its_parts_not_both(tmp_path):
         "EpisodeCache: pass either budget= or ['capacity'], not both"
     )):
         make("ram", tmp_path, budget=ResidencyBudget(capacity=1), capacity=1)
+
+
+def test_a_cache_limit_evicts_the_episode_no_cache_mapped_for_longest(tmp_path):
+    # Two caches on one directory stand for two processes: the lock file and the access
+    # times (directory mtimes) are shared through the file system.
+    shared = tmp_path / "shared"
+
+    def files():
+        return sorted(p for p in os.listdir(shared) if not p.startswith("."))
+
+    _, probe = make("mmap", tmp_path / "probe")
+    probe.get(0)
+    one = sum(f.stat().st_size for f in (tmp_path / "probe" / "tok0").iterdir())
+    _, first = make("mmap", shared, cache_limit=2 * one)
+    _, second = make("mmap", shared, cache_limit=2 * one)
+    early = first.get(0)
+    first.get(1)
+    assert files() == ["tok0", "tok1"]
+    os.utime(shared / "tok0", ns=(1, 1))  # make the order unambiguous: 0 is older
+    second.get(1)  # mapped by the other cache: 1 is now the most recently used
+    assert second.decodes == 0
+    second.get(2)  # needs room: 0 goes, the episode no cache mapped for longest
+    assert files() == ["tok1", "tok2"] and second.backend.disk.evictions == 1
+    assert early["a"][0, 0] == 0 and early["obs/b"].sum() == 0  # still mapped: still read
+    first.clear()
+    assert first.get(0)["a"][0, 0] == 0 and first.decodes == 3  # decoded again
+    assert files() == ["tok0", "tok2"]  # and 1, least recently used then, made room
+    for cache in (probe, first, second):
+        cache.close()

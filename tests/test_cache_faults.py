@@ -343,7 +343,8 @@ def test_a_full_cache_disk_serves_episodes_from_memory(
                 assert np.array_equal(got[b, t].numpy(), want)
     cache = storage.cache
     assert cache.fallbacks >= 1 and cache.fallbacks == cache.decodes
-    assert [f for _, _, fs in os.walk(cache_dir) for f in fs] == []  # no partial file left
+    files = [f for _, _, fs in os.walk(cache_dir) for f in fs]
+    assert files == [".knonik-cache.lock"]  # the disk budget's lock file, no partial file
     storage.close()
 
     monkeypatch.undo()  # space again: entries are written as usual

@@ -40,6 +40,13 @@ When an entry cannot be written (``ENOSPC``/``EDQUOT`` on a full cache disk, or 
 ``OSError``), the episode is served from the arrays just decoded, in process memory, with
 a :class:`CacheWarning`; no partial file is left and sampling carries on.
 
+With ``cache_limit`` the entries under ``cache_dir`` stay within a disk budget shared by
+every process using the directory, whole episodes evicted least recently used first
+(:mod:`~knonik_torchrl.storages.disk_budget`); every mmap backend, limited or not, marks
+the episode it is writing so that no process evicts it meanwhile. A ram backend may keep
+decoded episodes compressed beside the cache (``tier_limit``,
+:mod:`~knonik_torchrl.storages.tier`), so that an evicted episode is rebuilt, not decoded.
+
 Sharing a cache directory between users: entry files are created ``0o666 & ~umask`` and
 directories ``0o777 & ~umask`` (the umask is read once per process, at the first write),
 so under umask 022 every user can read the entries but only their creator can add or
@@ -68,6 +75,7 @@ from typing import Protocol
 
 import numpy as np
 
+from knonik_torchrl.storages.disk_budget import DiskBudget
 from knonik_torchrl.storages.entries import (
     FULL_DISK_ERRNOS,
     BadEntry,
@@ -76,9 +84,12 @@ from knonik_torchrl.storages.entries import (
     drop_entry,
     entry_file,
     entry_name,
+    entry_size,
     open_entry,
     write_entry,
 )
+from knonik_torchrl.storages.sizes import parse_size
+from knonik_torchrl.storages.tier import CompressedTier
 
 __all__ = [
     "CACHE_MODES",
@@ -87,6 +98,7 @@ __all__ = [
     "Loaded",
     "MmapBackend",
     "RamBackend",
+    "cache_limits",
     "decode_arrays",
     "default_cache_dir",
     "make_backend",
@@ -170,17 +182,33 @@ class RamBackend:
 
     Keyword Args:
         transform: applied to each decoded array (e.g. cast to float32).
+        tier: a :class:`~knonik_torchrl.storages.tier.CompressedTier` that keeps decoded
+            episodes compressed: an episode it holds is rebuilt from it (``decoded`` is
+            then False) instead of decoded, and each decoded episode is offered to it.
     """
 
     def __init__(
-        self, decode: Decoder, keys: Sequence[str], *, transform: Transform | None = None
+        self,
+        decode: Decoder,
+        keys: Sequence[str],
+        *,
+        transform: Transform | None = None,
+        tier: CompressedTier | None = None,
     ) -> None:
         self._decode = decode
         self.keys = list(keys)
         self._transform = transform
+        self.tier = tier
 
     def load(self, episode: int) -> Loaded:
-        return Loaded(decode_arrays(self._decode, episode, self.keys, self._transform))
+        if self.tier is not None:
+            arrays = self.tier.get(episode)
+            if arrays is not None:
+                return Loaded(arrays, decoded=False)
+        arrays = decode_arrays(self._decode, episode, self.keys, self._transform)
+        if self.tier is not None:
+            self.tier.put(episode, arrays)
+        return Loaded(arrays)
 
 
 class MmapBackend:
@@ -201,9 +229,13 @@ class MmapBackend:
         expect: ``expect(episode, key) -> (dtype, shape)``, what an entry must hold
             (after ``transform``); another dtype or shape is dropped and re-decoded.
             ``None``: the entry's own header is trusted for both.
+        cache_limit: most bytes of entries under ``cache_dir``, shared with every process
+            using it: least recently used episodes are evicted to make room
+            (:mod:`~knonik_torchrl.storages.disk_budget`); ``None``: no limit.
 
     Thread safety: ``load`` may run in several threads at once; the memo of verified
-    files has its own lock, held only to read or update it.
+    files has its own lock, held only to read or update it; the disk budget takes its
+    lock file.
     """
 
     def __init__(
@@ -216,6 +248,7 @@ class MmapBackend:
         transform: Transform | None = None,
         suffix: str = "",
         expect: Expectation | None = None,
+        cache_limit: int | None = None,
     ) -> None:
         self._decode = decode
         self._token = token
@@ -224,6 +257,7 @@ class MmapBackend:
         self.cache_dir = cache_dir or default_cache_dir()
         self.suffix = check_suffix(suffix)
         self._expect = expect
+        self.disk = DiskBudget(self.cache_dir, cache_limit)
         self._verified: dict[str, Identity] = {}  # path -> identity of the file checked
         self._verified_lock = threading.Lock()
 
@@ -240,6 +274,7 @@ class MmapBackend:
                 arrays[key] = array
         missing = {key: paths[key] for key in self.keys if key not in arrays}
         if not missing:
+            self.disk.touch(os.path.basename(directory))  # the budget's access time
             return Loaded(arrays, decoded=False, rejected=rejected)
         stored, bad_after_write, fallback = self._store(episode, token, directory, missing)
         arrays.update(stored)
@@ -284,40 +319,54 @@ class MmapBackend:
         """Decode ``paths``' keys, write their entries and map them: ``(arrays, rejected,
         fallback)``.
 
-        An entry that cannot be written (full disk, quota, permissions) is served from
-        the decoded array in memory, with one :class:`CacheWarning` for the episode.
+        The entries' bytes are reserved in the disk budget first (:meth:`DiskBudget.writing`:
+        least recently used episodes make room; this directory is not evicted while it is
+        written). An entry that cannot be written (full disk, quota, permissions) is
+        served from the decoded array in memory, with one :class:`CacheWarning` for the
+        episode.
         """
         decoded = decode_arrays(self._decode, episode, list(paths), self._transform)
         out: dict[str, np.ndarray] = {}
         rejected = 0
         failure: tuple[str, OSError] | None = None
+        need = sum(entry_size(token, key, self.suffix, decoded[key]) for key in paths)
         try:
-            os.makedirs(directory, exist_ok=True)
-        except OSError as exc:
-            failure = (directory, exc)
-        for key, path in paths.items():
-            array = decoded[key]
-            if failure is None:
-                try:
-                    ident = write_entry(path, token=token, key=key, variant=self.suffix,
-                                        array=array)
-                except OSError as exc:
-                    failure = (path, exc)
-                else:
-                    with self._verified_lock:  # our own bytes: their CRC was taken as written
-                        self._verified[path] = ident
-                    mapped, bad = self._map(
-                        episode, token, key, path, then="serving the decoded arrays from memory"
-                    )
-                    rejected += bad
-                    if mapped is not None:
-                        out[key] = mapped
-                        continue
-            out[key] = array
+            with self.disk.writing(os.path.basename(directory), need):
+                rejected, failure = self._write(episode, token, paths, decoded, out)
+        except OSError as exc:  # no reservation: the directory, lock or marker failed
+            failure = failure or (directory, exc)
+        for key in paths:
+            out.setdefault(key, decoded[key])
         if failure is not None:
             kept = sum(out[k].nbytes for k in paths if out[k] is decoded[k])
             self._warn_fallback(episode, kept, *failure)
         return out, rejected, failure is not None
+
+    def _write(
+        self,
+        episode: int,
+        token: str,
+        paths: Mapping[str, str],
+        decoded: Mapping[str, np.ndarray],
+        out: dict[str, np.ndarray],
+    ) -> tuple[int, tuple[str, OSError] | None]:
+        """Write and map each entry into ``out`` until one fails: ``(rejected, failure)``."""
+        rejected = 0
+        for key, path in paths.items():
+            try:
+                ident = write_entry(path, token=token, key=key, variant=self.suffix,
+                                    array=decoded[key])
+            except OSError as exc:
+                return rejected, (path, exc)
+            with self._verified_lock:  # our own bytes: their CRC was taken as written
+                self._verified[path] = ident
+            mapped, bad = self._map(
+                episode, token, key, path, then="serving the decoded arrays from memory"
+            )
+            rejected += bad
+            if mapped is not None:
+                out[key] = mapped
+        return rejected, None
 
     def _warn_fallback(self, episode: int, kept: int, where: str, error: OSError) -> None:
         fix = (
@@ -336,6 +385,42 @@ class MmapBackend:
         )
 
 
+def cache_limits(
+    mode: str, cache_limit: int | str | None, tier_limit: int | str | None
+) -> tuple[int | None, int | None]:
+    """``(cache_limit, tier_limit)`` in bytes, checked against cache mode ``mode``.
+
+    ``cache_limit`` bounds the files of an ``"mmap"`` cache, ``tier_limit`` the
+    compressed second tier of a ``"ram"`` cache (:mod:`~knonik_torchrl.storages.tier`);
+    each is an int of bytes or a string such as ``"20GB"``
+    (:func:`~knonik_torchrl.storages.sizes.parse_size`).
+
+    Raises:
+        ValueError: an unknown mode, a size that is not one, or a limit of the other mode.
+
+    Examples:
+        >>> cache_limits("mmap", "2GiB", None), cache_limits("ram", None, 10**9)
+        ((2147483648, None), (None, 1000000000))
+    """
+    if mode not in CACHE_MODES:
+        raise ValueError(f"cache={mode!r} is not a cache mode; use one of {CACHE_MODES}.")
+    disk = parse_size(cache_limit, name="cache_limit")
+    tier = parse_size(tier_limit, name="tier_limit")
+    if disk is not None and mode == "ram":
+        raise ValueError(
+            f"cache_limit={cache_limit!r} bounds the files of an mmap cache, and cache='ram' "
+            "writes none: bound a ram cache with max_active_episodes (and its compressed "
+            "tier with tier_limit), or use cache='mmap'."
+        )
+    if tier is not None and mode == "mmap":
+        raise ValueError(
+            f"tier_limit={tier_limit!r} sizes the compressed tier of a ram cache; an mmap "
+            "cache maps evicted episodes from its files instead (bound them with "
+            "cache_limit): use cache='ram' with tier_limit, or drop tier_limit."
+        )
+    return disk, tier
+
+
 def make_backend(
     mode: str,
     decode: Decoder,
@@ -346,15 +431,40 @@ def make_backend(
     transform: Transform | None = None,
     suffix: str = "",
     expect: Expectation | None = None,
+    cache_limit: int | str | None = None,
+    tier_limit: int | str | None = None,
 ) -> Backend:
-    """The backend of cache mode ``mode`` (one of :data:`CACHE_MODES`).
+    """The backend of cache mode ``mode`` (one of :data:`CACHE_MODES`), with its limits
+    (:func:`cache_limits`).
 
     Raises:
-        ValueError: an unknown mode, or (``"mmap"``) a suffix that cannot name files.
+        ValueError: an unknown mode, a bad limit, or (``"mmap"``) a suffix that cannot
+            name files.
     """
+    disk, tier = cache_limits(mode, cache_limit, tier_limit)
     if mode == "ram":
-        return RamBackend(decode, keys, transform=transform)
-    if mode == "mmap":
-        return MmapBackend(decode, token, keys, cache_dir=cache_dir, transform=transform,
-                           suffix=suffix, expect=expect)
-    raise ValueError(f"cache={mode!r} is not a cache mode; use one of {CACHE_MODES}.")
+        return RamBackend(
+            decode, keys, transform=transform,
+            tier=None if tier is None else CompressedTier(tier),
+        )  # fmt: skip
+    return MmapBackend(decode, token, keys, cache_dir=cache_dir, transform=transform,
+                       suffix=suffix, expect=expect, cache_limit=disk)
+
+
+def warn_unbounded_mapping(
+    cache_limit: int | None, capped: bool, decoded_nbytes: int, where: str
+) -> None:
+    """Warn when a ``cache_limit`` cannot bound the disk: no residency cap, and more
+    decoded bytes than the limit (the process keeps every episode it read mapped, and an
+    evicted entry's blocks stay allocated until its last mapping goes)."""
+    if cache_limit is None or capped or decoded_nbytes <= cache_limit:
+        return
+    warnings.warn(
+        f"{where}: cache_limit={cache_limit} bytes bounds the cache directory, but without "
+        "max_active_episodes this process keeps every episode it reads mapped, and an "
+        "evicted entry's blocks stay allocated until its last mapping goes: up to the "
+        f"{decoded_nbytes} decoded bytes of the visible episodes may stay on disk. Pass "
+        "max_active_episodes=k (k mean-sized decoded episodes within cache_limit).",
+        CacheWarning,
+        stacklevel=3,
+    )

@@ -37,6 +37,7 @@ from knonik_torchrl.storages.backends import (
 from knonik_torchrl.storages.budget import Plan, ResidencyBudget, Sizer
 from knonik_torchrl.storages.entries import CACHE_FORMAT_VERSION, entry_file, entry_name
 from knonik_torchrl.storages.memory import trim_malloc
+from knonik_torchrl.storages.tier import CompressedTier
 
 __all__ = [
     "EpisodeCache",
@@ -92,6 +93,14 @@ class EpisodeCache:
         expect: ``expect(episode, key) -> (dtype, shape)``, what a cached array must be
             (after ``transform``); an mmap entry of another dtype or shape is dropped and
             re-decoded. ``None``: the entry's own header is trusted for both.
+        cache_limit: ``"mmap"``: most bytes of entry files under ``cache_dir``, shared by
+            every process using it (least recently used episodes are evicted:
+            :mod:`~knonik_torchrl.storages.disk_budget`); an int or ``"20GB"``.
+        tier_limit: ``"ram"``: most bytes of the compressed second tier
+            (:class:`~knonik_torchrl.storages.tier.CompressedTier`), from which an evicted
+            episode is rebuilt instead of decoded; an int or ``"2GB"``. Neither limit
+            changes the budget: the cache still holds at most ``capacity`` decoded
+            episodes.
 
     The cache sets no process-wide malloc option; with a cap, call
     :func:`~knonik_torchrl.storages.memory.release_freed_memory_to_os` once (a
@@ -135,6 +144,8 @@ class EpisodeCache:
         transform: Callable[[str, np.ndarray], np.ndarray] | None = None,
         suffix: str = "",
         expect: Expectation | None = None,
+        cache_limit: int | str | None = None,
+        tier_limit: int | str | None = None,
     ) -> None:
         parts = {"capacity": capacity, "capacity_bytes": capacity_bytes, "nbytes": nbytes,
                  "workspace": workspace}
@@ -148,7 +159,7 @@ class EpisodeCache:
             )
         self.backend: Backend = make_backend(
             mode, decode, token, keys, cache_dir=cache_dir, transform=transform,
-            suffix=suffix, expect=expect,
+            suffix=suffix, expect=expect, cache_limit=cache_limit, tier_limit=tier_limit,
         )
         self.keys = list(keys)
         self.mode = mode
@@ -176,6 +187,11 @@ class EpisodeCache:
     def budget(self, budget: ResidencyBudget) -> None:
         with self._lock:
             self._budget = budget
+
+    @property
+    def tier(self) -> CompressedTier | None:
+        """The compressed second tier of a ``ram`` cache with a ``tier_limit`` (else None)."""
+        return getattr(self.backend, "tier", None)
 
     @property
     def capacity(self) -> int | None:
@@ -348,7 +364,8 @@ class EpisodeCache:
             raise errors[0]
 
     def clear(self) -> None:
-        """Drop every resident episode (mmap files stay on disk).
+        """Drop every resident episode (mmap files stay on disk, the compressed tier keeps
+        its episodes).
 
         The standing prefetch hint is dropped first and queued decodes are cancelled,
         so only the decodes already running finish (and are dropped too); the errors of
@@ -365,12 +382,14 @@ class EpisodeCache:
             self._errors.clear()
 
     def close(self) -> None:
-        """:meth:`clear`, then stop the decode threads."""
+        """:meth:`clear`, then stop the decode threads and empty the compressed tier."""
         self.clear()
         with self._lock:
             pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=True)
+        if self.tier is not None:
+            self.tier.clear()
 
     def __len__(self) -> int:
         with self._lock:

@@ -37,6 +37,7 @@ __all__ = [
     "drop_entry",
     "entry_file",
     "entry_name",
+    "entry_size",
     "check_suffix",
     "open_entry",
     "write_entry",
@@ -169,9 +170,8 @@ def _identity(st: os.stat_result) -> Identity:
     return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
-def _entry_bytes(token: str, key: str, variant: str, array: np.ndarray) -> bytes:
-    """Preamble + JSON header + padding of ``array``'s entry (its data follows)."""
-    header = json.dumps(
+def _header_json(token: str, key: str, variant: str, array: np.ndarray, crc: int) -> bytes:
+    return json.dumps(
         {
             "token": token,
             "key": key,
@@ -179,12 +179,27 @@ def _entry_bytes(token: str, key: str, variant: str, array: np.ndarray) -> bytes
             "dtype": array.dtype.str,
             "shape": [int(n) for n in array.shape],
             "nbytes": int(array.nbytes),
-            "crc32": zlib.crc32(_raw(array)),
+            "crc32": crc,
         },
         separators=(",", ":"),
     ).encode()
+
+
+def _entry_bytes(token: str, key: str, variant: str, array: np.ndarray) -> bytes:
+    """Preamble + JSON header + padding of ``array``'s entry (its data follows)."""
+    header = _header_json(token, key, variant, array, zlib.crc32(_raw(array)))
     head = _PREAMBLE.pack(_MAGIC, CACHE_FORMAT_VERSION, len(header)) + header
     return head + bytes(_data_offset(len(header)) - len(head))
+
+
+def entry_size(token: str, key: str, variant: str, array: np.ndarray) -> int:
+    """Bytes of ``array``'s entry file, at most (its CRC-32 counted at its widest).
+
+    Examples:
+        >>> entry_size("tok", "a", "", np.zeros((4, 3)))
+        224
+    """
+    return _data_offset(len(_header_json(token, key, variant, array, 0xFFFFFFFF))) + array.nbytes
 
 
 def _raw(array: np.ndarray) -> memoryview:

@@ -21,7 +21,9 @@ from knonik_torchrl.format.codecs import (
     X264RGB,
     X265,
     YCOCGX264,
+    Alias,
     Bytes,
+    Constant,
     Delta,
     Shuffle,
     Zstd,
@@ -33,8 +35,10 @@ from knonik_torchrl.format.codecs import (
     get_codec,
     registered_codecs,
 )
+from knonik_torchrl.format.codecs.array import MAX_LZMA_DICT, Lzma, ZigZag
+from knonik_torchrl.format.codecs.rank import shortlist
 from knonik_torchrl.format.codecs.video import ycocg_r_forward, ycocg_r_inverse
-from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+from knonik_torchrl.format.presets import LOWDIM_CANDIDATES
 from knonik_torchrl.metrics import peak_rss, process_tree_rss, reset_peak_rss
 
 
@@ -65,7 +69,7 @@ def _psnr(a, b):
 # -- registry and JSON ----------------------------------------------------------------
 def test_registry_has_every_codec():
     assert set(registered_codecs()) >= {
-        "bytes", "shuffle", "delta", "zstd",
+        "bytes", "shuffle", "delta", "zigzag", "zstd", "lzma", "alias", "constant",
         "ycocg_x264", "x264rgb", "ffv1", "x264", "x265", "svtav1",
     }  # fmt: skip
 
@@ -77,12 +81,17 @@ def test_registry_has_every_codec():
         Shuffle(),
         Delta(op="xor"),
         Zstd(5),
+        ZigZag(),
+        Lzma(6),
+        Shuffle(order="F", msb_first=True),
         YCOCGX264(),
         X264RGB(),
         FFV1(),
         X264(crf=20),
         X265(),
         SVTAV1(),
+        Alias(columns=(0, 3), sources=(("obs/ee_pos", 0), ("states", 1))),
+        Constant(columns=(2,), values="000000000000f87f"),
     ],
     ids=str,
 )
@@ -93,9 +102,10 @@ def test_json_round_trip(codec):
 
 def test_unknown_codec():
     with pytest.raises(
-        UnknownCodecError, match=re.escape("unknown codec 'lzma': expected one of bytes, delta")
+        UnknownCodecError,
+        match=re.escape("unknown codec 'brotli': expected one of alias, bytes, constant, delta"),
     ):
-        get_codec({"name": "lzma", "configuration": {}})
+        get_codec({"name": "brotli", "configuration": {}})
 
 
 def test_invalid_configuration():
@@ -115,6 +125,14 @@ def test_invalid_configuration():
         CodecError, match=re.escape("codec 'bytes': order must be 'C' or 'F', got 'X'")
     ):
         Bytes(order="X")
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'lzma': level must be an integer in [0, 9], got 12")
+    ):
+        Lzma(12)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'shuffle': msb_first must be true or false, got 'yes'")
+    ):
+        get_codec({"name": "shuffle", "configuration": {"msb_first": "yes"}})
 
 
 def test_invalid_chain():
@@ -133,7 +151,7 @@ def test_invalid_chain():
         dtype=st.sampled_from(SUPPORTED_DTYPES).map(np.dtype),
         shape=hnp.array_shapes(min_dims=1, max_dims=3, min_side=1, max_side=6),
     ),
-    chain=st.sampled_from(ARRAY_CANDIDATES),
+    chain=st.sampled_from(LOWDIM_CANDIDATES),
 )
 def test_array_chains_exact(array, chain):
     _, back = _roundtrip(chain, array)
@@ -147,6 +165,135 @@ def test_delta_exact_on_special_floats():
     for op in ("sub", "xor"):
         _, back = _roundtrip((Delta(op=op), Shuffle(order="F"), Zstd(3)), x)
         assert back.tobytes() == x.tobytes()
+
+
+def test_column_codecs_alone():
+    x = np.array([[np.nan, 1.0, -0.0], [np.inf, 1.0, -0.0]])
+    spec = ArraySpec.of(x)
+    constant = Constant(columns=(1, 2), values=x[0, 1:].tobytes().hex())
+    assert constant.encoded_spec(spec) == ArraySpec("float64", (2, 1))
+    back = constant.decode(constant.encode(x), spec)
+    assert back.tobytes() == x.tobytes() and back.flags.writeable
+    with pytest.raises(
+        CodecError, match=re.escape("'constant': the columns do not hold the configured values")
+    ):
+        Constant(columns=(0,), values=x[0, 1:2].tobytes().hex()).encode(x)
+    with pytest.raises(
+        CodecError, match=re.escape("codec 'constant': values hold 8 byte(s), expected 16 for 2")
+    ):
+        Constant(columns=(1, 2), values="00" * 8).decode(x[:, :1], spec)
+    alias = Alias(columns=(1,), sources=(("obs/k", 0),))
+    assert alias.encoded_spec(ArraySpec("int8", (5, 2, 3))) == ArraySpec("int8", (5, 5))
+    assert alias.decode_workspace(spec) == spec.nbytes
+    with pytest.raises(
+        CodecError,
+        match=re.escape(
+            "codec 'alias': columns [1] repeat columns of ['obs/k'], which the episode reader "
+            "resolves (knonik_torchrl.format.episode.decode_keys)"
+        ),
+    ):
+        alias.decode(alias.encode(x), spec)
+    with pytest.raises(CodecError, match=re.escape("codec 'alias': 2 column(s) but 1 source(s)")):
+        Alias(columns=(0, 1), sources=(("k", 0),))
+    with pytest.raises(CodecError, match=re.escape("lowercase hex digits, got 'ABCD'")):
+        Constant(columns=(0,), values="ABCD")
+
+
+def test_zigzag_and_msb_first_planes():
+    # small differences of either sign become small unsigned numbers: zero high bytes
+    x = np.array([0, -1, 1, -2, 2**62, -(2**63)], dtype=np.int64)
+    z = ZigZag().encode(x).view(np.uint64)
+    assert z.tolist() == [0, 1, 2, 3, 2**63, 2**64 - 1]
+    assert ZigZag().decode(ZigZag().encode(x), ArraySpec.of(x)).tolist() == x.tolist()
+    # on floats it works on the bit patterns: exact for NaN payloads, -0.0 and subnormals
+    bits = np.array([0x7FF8000000000001, 0x8000000000000000, 1, 0xFFF0000000000000], np.uint64)
+    f = bits.view(np.float64).reshape(2, 2)
+    _, back = _roundtrip((Delta(), ZigZag(), Shuffle(order="F", msb_first=True), Zstd(3)), f)
+    assert back.tobytes() == f.tobytes()
+    walk = 1.0 + np.cumsum(np.random.default_rng(0).normal(0, 1e-3, (64, 2)), axis=0)
+    plain = encode_chain((Delta(), Shuffle(order="F"), Zstd(19)), walk)  # deltas of both signs
+    zig = encode_chain((Delta(), ZigZag(), Shuffle(order="F"), Zstd(19)), walk)
+    assert len(zig) < 0.97 * len(plain)  # 797 against 840 bytes
+    msb = Shuffle(order="F", msb_first=True).encode(np.array([[1, 2]], dtype=np.uint16))
+    assert msb == b"\x00\x00\x01\x02"
+
+
+def _lzma_stream(data: bytes) -> bytes:
+    return Lzma().encode(data)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: _lzma_stream(bytes(1 << 16)), "the {n}-byte stream holds more than 100 bytes; expected 100 bytes for ArraySpec(dtype='uint8', shape=(100,))"),  # noqa: E501
+        (lambda: _lzma_stream(bytes(100))[:-4], "the {n}-byte stream is truncated; expected 100 bytes"),  # noqa: E501
+        (lambda: _lzma_stream(bytes(100)) + b"\x00", "1 byte(s) after the end of the stream"),
+        (lambda: b"\xe0\xff\xff" + bytes(20), "cannot decompress {n} bytes: "),
+    ],
+    ids=["inflates-to-64KiB", "truncated", "trailing-byte", "garbage"],
+)  # fmt: skip
+def test_lzma_decodes_at_most_the_declared_size(make, message):
+    data = make()
+    with pytest.raises(CodecError, match=re.escape("codec 'lzma': " + message.format(n=len(data)))):
+        Lzma().decode(data, ArraySpec("uint8", (100,)))
+
+
+def test_lzma_dictionary_follows_the_declared_size():
+    # the decoder's only allocation besides its output: bounded by the spec, not the blob
+    assert Lzma().decode_workspace(ArraySpec("uint8", (100,))) == 4096
+    assert Lzma().decode_workspace(ArraySpec("float64", (1000, 110))) == 1 << 20
+    assert Lzma().decode_workspace(ArraySpec("uint8", (1 << 32,))) == MAX_LZMA_DICT
+    data = np.random.default_rng(0).normal(size=(300, 4))
+    assert _roundtrip((Delta(), ZigZag(), Shuffle(order="F"), Lzma()), data)[1].tobytes() == (
+        data.tobytes()
+    )
+
+
+# -- ranking candidates by a quick proxy ------------------------------------------------------
+_RANKED = (
+    (Bytes(), Zstd(19)),
+    (Delta(), Shuffle(order="F"), Zstd(19)),
+    (Delta(), Shuffle(order="F"), Lzma()),
+    (Bytes(),),
+)
+
+
+def test_shortlist_keeps_the_best_group_in_order():
+    smooth = np.cumsum(np.full((400, 3), 0.25), axis=0)
+    assert shortlist(_RANKED, smooth) == _RANKED[1:3]  # both coders of the delta layout
+    noise = np.random.default_rng(0).integers(0, 256, (400, 3), dtype=np.uint8)
+    assert (Bytes(),) in shortlist(_RANKED, noise)  # raw stays a candidate for noise
+    assert shortlist(_RANKED, smooth, tolerance=100.0) == _RANKED
+    assert shortlist(_RANKED[:1], smooth) == _RANKED[:1]  # one group: nothing to rank
+
+
+def test_shortlist_returns_everything_when_no_proxy_encodes():
+    frames = np.zeros((2, 8, 8, 3), dtype=np.uint8)
+    video = ((FFV1(), Zstd(19)), (FFV1(), Lzma()), (FFV1(level=1),))
+    assert shortlist(video, np.zeros((2, 3, 5, 5), dtype=np.float32)) == video
+    assert shortlist(video, frames) != video
+
+
+def test_encode_episode_encodes_only_the_shortlist(monkeypatch):
+    """Only the best group's chains are encoded in full (the others once, at zstd 3), and
+    the result is the exhaustive search's on this key."""
+    import knonik_torchrl.format.presets as presets
+    from knonik_torchrl.format import Preset, StreamPolicy, encode_episode
+
+    full: list = []
+    real = presets.encode_chain
+
+    def spy(chain, array):
+        full.append(tuple(chain))
+        return real(chain, array)
+
+    preset = Preset("ranked", array=StreamPolicy(_RANKED))
+    x = np.cumsum(np.random.default_rng(1).normal(0, 1e-3, (200, 4)), axis=0)
+    exhaustive = StreamPolicy(_RANKED).encode("x", x)
+    monkeypatch.setattr(presets, "encode_chain", spy)
+    enc = encode_episode({"x": x}, preset=preset)
+    assert set(full) == set(shortlist(_RANKED, x)) and len(full) < len(_RANKED)
+    assert enc.arrays["x"].chain == exhaustive[0] and enc.arrays["x"].data == exhaustive[1]
 
 
 def test_zstd_corrupt_data():

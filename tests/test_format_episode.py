@@ -2,7 +2,9 @@
 
 Hostile files are built from real episodes (``episode_factory``) by rewriting the JSON
 header and fixing its CRC-32 and the preamble's sizes, so that the check under test is
-the one that fires rather than the header CRC.
+the one that fires rather than the header CRC. Writers store the header zstd-compressed
+(format version 3); the helpers read it through ``header_json`` and write it back as
+plain JSON (which version 3 also reads) unless a test asks for a compressed one.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import zlib
 
 import numpy as np
 import pytest
+import zstandard
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -42,6 +45,7 @@ from knonik_torchrl.format.episode import (
     _align,
     blob_checksum,
     dumps_json,
+    header_json,
     parse_header,
 )
 
@@ -58,17 +62,26 @@ FILE = "ep.knk"
 def split_file(data: bytes) -> tuple[dict, bytes]:
     """``(header JSON object, bytes from data_start on)`` of a ``.knk`` file."""
     header_len = int.from_bytes(data[12:16], "little")
-    obj = json.loads(data[PREAMBLE_SIZE : PREAMBLE_SIZE + header_len])
+    obj = json.loads(header_text(data))
     return obj, data[_align(PREAMBLE_SIZE + header_len) :]
 
 
-def build_file(header: dict | bytes, body: bytes) -> bytes:
+def build_file(
+    header: dict | bytes, body: bytes, version: int | None = None, *, compress: bool = False
+) -> bytes:
     """A ``.knk`` file of ``header`` (an object or raw JSON bytes) and ``body``, with a
-    valid CRC-32 and file size, so only the header's contents can be wrong."""
+    valid CRC-32 and file size, so only the header's contents can be wrong. The
+    preamble's version is ``version``, else the header's (else 1); ``compress`` stores
+    the header as a zstd frame (version 3 unless the header says otherwise)."""
     raw = header if isinstance(header, bytes) else json.dumps(header).encode()
+    if version is None:
+        default = 3 if compress else 1
+        version = header.get("format_version", default) if isinstance(header, dict) else default
+    if compress:
+        raw = zstandard.compress(raw)
     start = _align(PREAMBLE_SIZE + len(raw))
     size = start + len(body)
-    pre = _PREAMBLE.pack(MAGIC, 1, len(raw), zlib.crc32(raw), 0, size)
+    pre = _PREAMBLE.pack(MAGIC, version, len(raw), zlib.crc32(raw), 0, size)
     return pre + raw + b"\0" * (start - PREAMBLE_SIZE - len(raw)) + body
 
 
@@ -113,7 +126,9 @@ def actions_only(episode_factory) -> bytes:
 
 
 def header_text(data: bytes) -> str:
-    return data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")].decode()
+    """The header JSON of a file, decompressed where it is stored compressed."""
+    stored = data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
+    return header_json(FILE, stored, int.from_bytes(data[8:12], "little")).decode()
 
 
 def test_helpers_rebuild_a_valid_file(episode_bytes):
@@ -218,12 +233,13 @@ HEADER_CASES = [
 ]  # fmt: skip
 
 
+@pytest.mark.parametrize("compress", [False, True], ids=["json", "zstd"])
 @pytest.mark.parametrize(
     ("mutate", "message"), [c[1:] for c in HEADER_CASES], ids=[c[0] for c in HEADER_CASES]
 )
-def test_header_sanity(episode_bytes, mutate, message):
+def test_header_sanity(episode_bytes, mutate, message, compress):
     obj, body = split_file(episode_bytes)
-    data = build_file(mutate(obj), body)
+    data = build_file(mutate(obj), body, compress=compress)
     with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
         parse_header(FILE, data, len(data))
 
@@ -289,6 +305,77 @@ def test_header_dtype_that_does_not_fit_the_blob(actions_only):
         match=re.escape(f"{FILE}: key 'actions': cannot decode: codec 'zstd': frame of "),
     ):
         verify_episode_bytes(FILE, build_file(obj, body), deep=True)
+
+
+# -- the compressed header of format version 3 ---------------------------------------------
+def test_header_is_stored_compressed_and_reads_like_plain_json(episode_factory, tmp_path):
+    arrays = episode_factory(length=6, size=16, seed=3)
+    enc = encode_episode(arrays, preset=FAST)
+    meta = {"task": "pick up the alphabet soup", "demo_id": 7}
+    packed, checksum = enc.to_bytes(meta)
+    plain, plain_checksum = enc.to_bytes(meta, compress_header=False)
+    stored = packed[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(packed[12:16], "little")]
+    assert stored.startswith(b"\x28\xb5\x2f\xfd") and int.from_bytes(packed[8:12], "little") == 3
+    assert len(packed) < len(plain) and checksum == blob_checksum(stored) != plain_checksum
+    a, b = (verify_episode_bytes(FILE, d, deep=True) for d in (packed, plain))
+    assert (a.version, b.version) == (3, enc.format_version)
+    assert a.metadata == b.metadata == meta and a.blobs == b.blobs
+    assert a.header_nbytes == len(stored) and a.checksum == checksum
+    plain_obj = json.loads(header_text(plain))
+    assert json.loads(header_text(packed)) == {**plain_obj, "format_version": 3}
+    # a dataset reads the header by its stored length (ranged reads), then key subsets
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        w.add_episode(arrays, metadata=meta)
+    ds = Dataset(path)
+    assert ds.read_header(0).version == 3 and ds.episode(0).checksum == ds.read_header(0).checksum
+    got = ds.read_episode(0, ["actions"])["actions"]
+    assert got.tobytes() == arrays["actions"].tobytes()
+
+
+def _stored_header(data: bytes) -> bytes:
+    return data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
+
+
+C = f"{FILE}: corrupt compressed header"
+COMPRESSED_CASES = [
+    ("declares-over-the-limit", lambda h: zstd_rle_frame(MAX_HEADER_NBYTES + 1, MAX_HEADER_NBYTES + 1), 3, f"{C}: its 530-byte zstd frame declares 16777217 decompressed bytes, more than the limit of 16777216 bytes"),  # noqa: E501
+    ("declares-no-size", lambda h: zstandard.ZstdCompressor(write_content_size=False).compress(h), 3, f"{C}: its "),  # noqa: E501
+    ("inflates-past-its-size", lambda h: zstd_rle_frame(3 << 30, len(h)), 3, f"{C}: cannot decompress its 98318-byte zstd frame (declaring "),  # noqa: E501
+    ("truncated", lambda h: zstandard.compress(h)[:-3], 3, f"{C}: cannot decompress its "),
+    ("trailing-bytes", lambda h: zstandard.compress(h) + b"\0", 3, f"{C}: cannot decompress its "),
+    ("bad-frame-header", lambda h: b"\x28\xb5\x2f\xfd\xff", 3, f"{C}: 5-byte zstd frame: "),
+    ("frame-in-a-version-2-file", lambda h: zstandard.compress(h), 2, f"{FILE}: corrupt header JSON: "),  # noqa: E501
+    ("frame-of-not-json", lambda h: zstandard.compress(b"\xff" + h), 3, f"{FILE}: corrupt header JSON: "),  # noqa: E501
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("make", "version", "message"),
+    [c[1:] for c in COMPRESSED_CASES],
+    ids=[c[0] for c in COMPRESSED_CASES],
+)
+def test_hostile_compressed_headers(episode_bytes, make, version, message):
+    """Bombs, truncation and trailing bytes in a header frame with a valid CRC-32: each a
+    CorruptEpisodeError naming the file and the sizes, before anything large is allocated."""
+    obj, body = split_file(episode_bytes)
+    obj["format_version"] = version
+    frame = make(json.dumps(obj).encode())
+    data = build_file(frame, body, version=version)
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        parse_header(FILE, data, len(data))
+
+
+def test_compressed_header_with_a_wrong_crc(episode_bytes):
+    stored = _stored_header(episode_bytes)
+    assert stored.startswith(b"\x28\xb5\x2f\xfd")
+    flipped = bytearray(episode_bytes)
+    flipped[PREAMBLE_SIZE + len(stored) // 2] ^= 0x10
+    with pytest.raises(
+        CorruptEpisodeError,
+        match=re.escape(f"{FILE}: corrupt header: CRC-32 {zlib.crc32(bytes(flipped)[PREAMBLE_SIZE : PREAMBLE_SIZE + len(stored)]):08x}, expected {zlib.crc32(stored):08x}"),  # noqa: E501
+    ):
+        parse_header(FILE, bytes(flipped), len(flipped))
 
 
 # -- decompression bombs, under a 1 GiB address-space limit ---------------------------------
@@ -482,3 +569,185 @@ def test_nan_metadata_never_reaches_a_file(tmp_path):
     assert [e["metadata"] for e in records] == [{"score": 0.5}]
     (file,) = (path / "episodes").iterdir()
     assert _strict_json(header_text(file.read_bytes()))["metadata"] == {"score": 0.5}
+
+
+# -- column codecs (alias / constant) in hostile headers -----------------------------------
+def _column_episode():
+    """A version-2 file built by hand: an all-alias key, an alias + constant key and an
+    all-constant bool key (``encode_episode`` would judge these tiny stages too costly)."""
+    from knonik_torchrl.format.codecs import Alias, Constant, encode_chain
+    from knonik_torchrl.format.episode import EncodedArray, EncodedEpisode
+
+    rng = np.random.default_rng(5)
+    pos = rng.normal(size=(6, 3))
+    mixed = np.stack([pos[:, 0], rng.normal(size=6), np.full(6, 7.5), rng.normal(size=6)], 1)
+    arrays = {
+        "obs/ee_pos": pos,
+        "obs/ee_states": np.concatenate([pos, rng.normal(size=(6, 3))], axis=1),
+        "mixed": mixed,
+        "flags": np.tile(np.array([True, False]), (6, 1)),
+    }
+    three = tuple(("obs/ee_pos", c) for c in range(3))
+    stages = {
+        "obs/ee_pos": (),
+        "obs/ee_states": (Alias((0, 1, 2), three),),
+        "mixed": (
+            Alias((0,), (("obs/ee_pos", 0),)),
+            Constant((1,), np.float64(7.5).tobytes().hex()),
+        ),
+        "flags": (Constant((0, 1), "0100"),),
+    }
+    encoded = {}
+    for key, a in arrays.items():
+        stored = a
+        for codec in stages[key]:
+            stored = codec.encode(stored)
+        encoded[key] = EncodedArray(
+            ArraySpec.of(a), (*stages[key], Bytes()), encode_chain((Bytes(),), stored)
+        )
+    return arrays, EncodedEpisode(6, encoded, "hand")
+
+
+@pytest.fixture(scope="module")
+def column_bytes() -> bytes:
+    return _column_episode()[1].to_bytes()[0]
+
+
+def test_hand_built_column_file_decodes(column_bytes):
+    from knonik_torchrl.format.episode import decode_keys
+
+    arrays = _column_episode()[0]
+    header = verify_episode_bytes(FILE, column_bytes, deep=True)
+    assert header.version == 3 and set(header.stages) == {"obs/ee_states", "mixed", "flags"}
+    plain = _column_episode()[1].to_bytes(compress_header=False)[0]
+    assert parse_header(FILE, plain, len(plain)).version == 2
+    assert header.blobs["flags"].nbytes == 0 and header.blobs["obs/ee_states"].nbytes == 6 * 3 * 8
+    back = decode_keys(
+        header,
+        ["mixed", "flags"],
+        {k: header.blob(column_bytes, k) for k in header.blob_keys(["mixed", "flags"])},
+    )
+    assert back["mixed"].tobytes() == arrays["mixed"].tobytes()
+    assert back["flags"].dtype == np.bool_ and back["flags"].tobytes() == arrays["flags"].tobytes()
+
+
+def _codec(key, i, field, value):
+    return _set(("arrays", key, "codecs", i, "configuration", field), value)
+
+
+def _chain(key, names):
+    def mutate(obj):
+        by_name = {c["name"]: c for c in obj["arrays"][key]["codecs"]}
+        obj["arrays"][key]["codecs"] = [by_name[n] for n in names]
+        return obj
+
+    return mutate
+
+
+def _version(v):
+    def mutate(obj):
+        obj["format_version"] = v
+        return obj
+
+    return mutate
+
+
+S = f"{FILE}: key 'obs/ee_states': corrupt header"
+M = f"{FILE}: key 'mixed': corrupt header"
+F = f"{FILE}: key 'flags': corrupt header"
+COLUMN_CASES = [
+    ("alias-source-missing", _codec("obs/ee_states", 0, "sources", [["obs/nope", 0], ["obs/ee_pos", 1], ["obs/ee_pos", 2]]), f"{S}: alias column 0 repeats key 'obs/nope', which is not in the episode"),  # noqa: E501
+    ("alias-source-column-out-of-range", _codec("obs/ee_states", 0, "sources", [["obs/ee_pos", 0], ["obs/ee_pos", 3], ["obs/ee_pos", 2]]), f"{S}: alias column 1 repeats column 3 of key 'obs/ee_pos', which has 3 column(s) per step"),  # noqa: E501
+    ("alias-column-out-of-range", _codec("obs/ee_states", 0, "columns", [0, 1, 9]), f"{S}: codec 'alias': column 9 is out of range: shape [6, 6] has 6 column(s) per step"),  # noqa: E501
+    ("alias-of-itself", _codec("obs/ee_states", 0, "sources", [["obs/ee_states", 0], ["obs/ee_pos", 1], ["obs/ee_pos", 2]]), f"{S}: alias column 0 repeats column 0 of key 'obs/ee_states', itself an alias; an alias must point at a stored or constant column (no chains, no cycles)"),  # noqa: E501
+    ("alias-of-an-alias", _codec("mixed", 0, "sources", [["obs/ee_states", 2]]), f"{M}: alias column 0 repeats column 2 of key 'obs/ee_states', itself an alias"),  # noqa: E501
+    ("alias-other-dtype", _codec("mixed", 0, "sources", [["flags", 0]]), f"{M}: alias column 0 repeats key 'flags', of dtype bool; an alias needs the same dtype (float64)"),  # noqa: E501
+    ("alias-columns-unsorted", _codec("obs/ee_states", 0, "columns", [2, 1, 0]), f"{S}: codec 'alias': columns must be strictly increasing, got [2, 1, 0]"),  # noqa: E501
+    ("alias-columns-not-ints", _codec("obs/ee_states", 0, "columns", [0, 1, "2"]), f"{S}: codec 'alias': columns must be a list of non-negative integers, got [0, 1, '2']"),  # noqa: E501
+    ("alias-sources-not-pairs", _codec("obs/ee_states", 0, "sources", ["obs/ee_pos"] * 3), f"{S}: codec 'alias': sources must be a list of [key, column] pairs"),  # noqa: E501
+    ("alias-sources-too-few", _codec("obs/ee_states", 0, "sources", [["obs/ee_pos", 0]]), f"{S}: codec 'alias': 3 column(s) but 1 source(s)"),  # noqa: E501
+    ("alias-unknown-field", _codec("obs/ee_states", 0, "depth", 2), f"{S}: codec 'alias': invalid configuration"),  # noqa: E501
+    ("constant-values-wrong-size", _codec("mixed", 1, "values", "00"), f"{M}: codec 'constant': values hold 1 byte(s), expected 8 for 1 column(s) of float64"),  # noqa: E501
+    ("constant-values-not-hex", _codec("mixed", 1, "values", "zz" * 8), f"{M}: codec 'constant': values must be lowercase hex digits, got 'zzzzzzzzzzzzzzzz'"),  # noqa: E501
+    ("constant-column-out-of-range", _codec("flags", 0, "columns", [0, 5]), f"{F}: codec 'constant': column 5 is out of range: shape [6, 2] has 2 column(s) per step"),  # noqa: E501
+    ("constant-column-past-the-alias", _codec("mixed", 1, "columns", [3]), f"{M}: codec 'constant': column 3 is out of range: shape [6, 3] has 3 column(s) per step"),  # noqa: E501
+    ("constant-bool-not-0-or-1", _codec("flags", 0, "values", "0102"), f"{F}: codec 'constant': a bool value is a byte other than 0 and 1"),  # noqa: E501
+    ("alias-after-constant", _chain("mixed", ["constant", "alias", "bytes"]), f"{M}: codec 'alias' at position 1 of the chain ['constant', 'alias', 'bytes']; 'alias' and 'constant' may only lead a chain, 'alias' first"),  # noqa: E501
+    ("alias-after-bytes", _chain("obs/ee_states", ["bytes", "alias"]), f"{S}: codec 'alias' at position 1 of the chain ['bytes', 'alias']"),  # noqa: E501
+    ("alias-only", _chain("obs/ee_states", ["alias"]), f"{S}: the chain ['alias'] has no codec for the stored columns after ['alias']"),  # noqa: E501
+    ("version-1-file", _version(1), f"{S}: the chain ['alias', 'bytes'] uses ['alias'], which need episode format version 2; the file says version 1"),  # noqa: E501
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"), [c[1:] for c in COLUMN_CASES], ids=[c[0] for c in COLUMN_CASES]
+)
+def test_column_codec_header_sanity(column_bytes, mutate, message):
+    obj, body = split_file(column_bytes)
+    data = build_file(mutate(obj), body)
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        verify_episode_bytes(FILE, data, deep=True)
+
+
+def test_column_stage_that_does_not_fit_the_blob(column_bytes):
+    # consistent on its own, but the stored columns are not what the blob holds
+    obj, body = split_file(column_bytes)
+    obj["arrays"]["obs/ee_states"]["codecs"][0]["configuration"].update(
+        columns=[0, 1], sources=[["obs/ee_pos", 0], ["obs/ee_pos", 1]]
+    )
+    with pytest.raises(
+        CorruptEpisodeError,
+        match=re.escape(
+            f"{FILE}: key 'obs/ee_states': cannot decode: codec 'bytes': got 144 bytes, "
+            "expected 192 for ArraySpec(dtype='float64', shape=(6, 4))"
+        ),
+    ):
+        verify_episode_bytes(FILE, build_file(obj, body), deep=True)
+
+
+def test_column_fields_are_covered_by_the_header_crc_and_checksum(column_bytes, tmp_path):
+    # one digit of an alias source changed in place: the CRC-32 catches it (plain JSON,
+    # version 2), as it catches one flipped bit of a compressed header (version 3) ...
+    plain = _column_episode()[1].to_bytes(compress_header=False)[0]
+    text = header_text(plain)
+    assert text.count('["obs/ee_pos", 1]') >= 1
+    raw = text.replace('["obs/ee_pos", 1]', '["obs/ee_pos", 0]', 1).encode()
+    flipped = bytearray(column_bytes)
+    flipped[PREAMBLE_SIZE + 20] ^= 1
+    for data in (plain[:PREAMBLE_SIZE] + raw + plain[PREAMBLE_SIZE + len(raw) :], bytes(flipped)):
+        with pytest.raises(
+            CorruptEpisodeError, match=re.escape(f"{FILE}: corrupt header: CRC-32")
+        ):
+            parse_header(FILE, data, len(data))
+    # ... and one rewritten with a valid CRC no longer matches the manifest's checksum
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        w.add_encoded(_column_episode()[1])
+    ds = Dataset(path)
+    assert ds.read_episode(0, ["obs/ee_states"])["obs/ee_states"].shape == (6, 6)
+    file = ds.file(0)
+    obj, body = split_file(open(file, "rb").read())
+    obj["arrays"]["obs/ee_states"]["codecs"][0]["configuration"]["sources"][1][1] = 0
+    with open(file, "wb") as f:
+        f.write(build_file(obj, body, compress=True))
+    with pytest.raises(CorruptEpisodeError, match="does not match the manifest's"):
+        Dataset(path).read_episode(0, ["obs/ee_states"])
+
+
+@settings(
+    max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(data=st.data())
+def test_fuzz_column_codec_values(column_bytes, data):
+    obj, body = split_file(column_bytes)
+    paths = [p for p in _paths(obj) if "codecs" in p]
+    for _ in range(data.draw(st.integers(1, 3))):
+        *head, last = data.draw(st.sampled_from(paths))
+        target = obj
+        try:
+            for part in head:
+                target = target[part]
+            target[last] = data.draw(_near(target[last]))
+        except (KeyError, IndexError, TypeError):
+            continue
+    _check_only_knonik_errors(build_file(json.dumps(obj).encode(), body, version=2))

@@ -9,9 +9,12 @@ from typing import Any
 import numpy as np
 
 from knonik_torchrl.errors import InvalidEpisodeError, KnonikError
-from knonik_torchrl.format.episode import EncodedArray, EncodedEpisode, dumps_json
-from knonik_torchrl.format.presets import Preset, get_preset
-from knonik_torchrl.format.spec import ArraySpec, validate_arrays
+from knonik_torchrl.format.codecs import CodecChain
+from knonik_torchrl.format.codecs.lowdim import encode_episode_columns
+from knonik_torchrl.format.codecs.rank import shortlist
+from knonik_torchrl.format.episode import EncodedArray, EncodedEpisode, _align, dumps_json
+from knonik_torchrl.format.presets import Preset, StreamPolicy, get_preset
+from knonik_torchrl.format.spec import ArraySpec, stream_kind, validate_arrays
 
 __all__ = [
     "MAX_KEY_BYTES",
@@ -173,6 +176,14 @@ def check_metadata(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
     return out
 
 
+def _encode_exact(policy: StreamPolicy, key: str, array: np.ndarray) -> tuple[CodecChain, bytes]:
+    """An exact low-dim key: the policy's candidates ranked by a quick proxy
+    (:func:`~knonik_torchrl.format.codecs.rank.shortlist`), only the best encoded fully."""
+    if policy.searches:
+        policy = StreamPolicy(shortlist(policy.candidates, array), select=policy.select)
+    return policy.encode(key, array)
+
+
 def encode_episode(
     arrays: Mapping[str, np.ndarray],
     *,
@@ -183,6 +194,10 @@ def encode_episode(
 
     Pure and picklable in and out, so it can run in worker processes (multiprocessing,
     Ray) while a single :class:`~knonik_torchrl.format.DatasetWriter` commits the results.
+    Columns of exactly stored low-dim arrays that repeat, bit for bit, a column of an
+    earlier such key (or of the same key), or never change, are stored once where that
+    is smaller (the ``alias`` / ``constant`` codecs, :mod:`~knonik_torchrl.format.codecs.
+    lowdim`; such an episode is written as format version 2).
 
     Args:
         arrays: key (``"obs/agentview_rgb"``) -> array; all share the leading time dimension.
@@ -209,10 +224,25 @@ def encode_episode(
     check_key_layout(checked)
     meta = check_metadata(metadata)
     chosen = get_preset(preset)
+    policies = {key: chosen.policy_for(key, ArraySpec.of(a)) for key, a in checked.items()}
+    # low-dim: columns repeating another (exact) key's column or constant are stored once
+    exact_arrays = {
+        key: a
+        for key, a in checked.items()
+        if stream_kind(ArraySpec.of(a)) == "array" and policies[key].lossless
+    }
+    columns = encode_episode_columns(
+        exact_arrays, lambda key, a: _encode_exact(policies[key], key, a), blob_cost=_align
+    )
     encoded: dict[str, EncodedArray] = {}
     for key, array in checked.items():
         spec = ArraySpec.of(array)
-        chain, data = chosen.policy_for(key, spec).encode(key, array)
+        if key in columns:
+            chain, data = columns[key]
+        elif key in exact_arrays:
+            chain, data = _encode_exact(policies[key], key, array)
+        else:
+            chain, data = policies[key].encode(key, array)
         encoded[key] = EncodedArray(spec=spec, chain=chain, data=data)
     length = next(iter(checked.values())).shape[0]
     return EncodedEpisode(length=int(length), arrays=encoded, preset=chosen.name, metadata=meta)

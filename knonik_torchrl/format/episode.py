@@ -3,12 +3,13 @@
 Layout (all integers little-endian)::
 
     offset 0   8 bytes   magic b"\\x89KNK\\r\\n\\x1a\\n"
-           8   uint32    format version (FORMAT_VERSION)
-          12   uint32    header length in bytes
-          16   uint32    CRC-32 of the header bytes
+           8   uint32    format version (1, 2 or 3, see below)
+          12   uint32    header length in bytes (as stored: compressed in version 3)
+          16   uint32    CRC-32 of the header bytes (as stored)
           20   uint32    reserved, 0
           24   uint64    total file size in bytes
-          32   header    UTF-8 JSON, zero-padded to a multiple of 64
+          32   header    UTF-8 JSON (version 3: a zstd frame of it), zero-padded to a
+                         multiple of 64
      data_start          blobs, each starting on a 64-byte boundary (zero padding between)
 
 The JSON header holds ``format_version``, ``length`` (steps), ``preset``, ``metadata``
@@ -17,12 +18,33 @@ and, per key, ``dtype``, ``shape``, ``codecs`` (the chain), ``offset`` (from
 Every byte of the file is covered by a check: the preamble by its fields, the header by
 its CRC, each blob by its checksum and the padding by being zero.
 
+Format versions: a writer writes the lowest version that can express the file, and a
+reader reads all three. Version 1 is the original layout; version 2 adds the column codecs
+``alias`` and ``constant`` (:mod:`~knonik_torchrl.format.codecs.lowdim`), which may lead
+a key's chain: a column that repeats a column of another key (or of the same key), or
+that never changes, is not stored in the key's blob, and its ``codecs`` entry says where
+it comes from (so the header's CRC and checksum cover it). Such a key is decoded with
+:func:`decode_keys`, which also decodes its source keys' blobs
+(:meth:`EpisodeHeader.blob_keys` names them), however the keys are chosen. Version 3
+stores the JSON header as one zstd frame that records its size (a converted LIBERO
+episode's 4.4 kB header takes 0.97 kB), or as plain JSON where that is not larger (the
+writer then writes version 1 or 2; ``to_bytes(compress_header=False)`` asks for that
+for older readers); a reader tells
+them apart by the zstd magic (JSON starts with ``{``). The preamble's header length,
+the CRC-32 and the manifest's header checksum are those of the stored bytes, so a
+reader still fetches ``32 + header length`` bytes to parse the header; the frame must
+declare at most :data:`MAX_HEADER_NBYTES` and decompress to exactly that
+(:func:`header_json`).
+
 A file may come from anyone, so :func:`parse_header` checks every header field before a
 reader allocates anything from it: the header is at most :data:`MAX_HEADER_NBYTES`;
 dtypes come from :data:`~knonik_torchrl.format.spec.SUPPORTED_DTYPES`; each shape is a
 list of non-negative integers, its first entry the episode length, its size at most
 :data:`~knonik_torchrl.format.spec.MAX_ARRAY_NBYTES` and equal to ``raw_nbytes``; blobs
-are aligned, inside the file and do not overlap. Any problem is a
+are aligned, inside the file and do not overlap; column codecs lead their chain, their
+columns are in range, a constant's values have the dtype's size, and an alias points at
+a column of the same dtype of a key in the file that is not itself an alias (no chains,
+no cycles). Any problem is a
 :class:`~knonik_torchrl.errors.CorruptEpisodeError` naming the file, key, field and value.
 The codecs then decode at most the sizes the header declares.
 """
@@ -36,11 +58,12 @@ import math
 import re
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import zstandard
 
 from knonik_torchrl.errors import (
     CodecError,
@@ -49,11 +72,13 @@ from knonik_torchrl.errors import (
     UnsupportedFormatVersionError,
 )
 from knonik_torchrl.format.codecs import CodecChain, chain_from_json, chain_to_json, decode_chain
+from knonik_torchrl.format.codecs.lowdim import COLUMN_CODECS, ColumnStage, check_stages
 from knonik_torchrl.format.spec import ArraySpec, _is_int, _short, check_key
 
 __all__ = [
     "MAGIC",
     "FORMAT_VERSION",
+    "SUPPORTED_FORMAT_VERSIONS",
     "ALIGNMENT",
     "MAX_HEADER_NBYTES",
     "EncodedArray",
@@ -63,12 +88,22 @@ __all__ = [
     "blob_checksum",
     "parse_preamble",
     "parse_header",
+    "header_json",
     "decode_blob",
+    "decode_keys",
     "check_padding",
 ]
 
 MAGIC = b"\x89KNK\r\n\x1a\n"
-FORMAT_VERSION = 1
+#: newest episode format version: 3 (a zstd-compressed header). A file whose header
+#: would not shrink is written as version 2 (the column codecs ``alias`` / ``constant``)
+#: or 1 (neither), which older readers also read.
+FORMAT_VERSION = 3
+#: versions this library reads.
+SUPPORTED_FORMAT_VERSIONS = (1, 2, 3)
+#: zstd level of a version-3 header (a few KiB: a millisecond).
+HEADER_ZSTD_LEVEL = 19
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 ALIGNMENT = 64
 #: largest JSON header a reader parses (and a writer writes): 16 MiB. Real headers take a
 #: few KiB; JSON can take ~25x its size as Python objects, so this also bounds parsing.
@@ -189,7 +224,17 @@ class EncodedEpisode:
     def raw_nbytes(self) -> int:
         return sum(a.spec.nbytes for a in self.arrays.values())
 
-    def header(self, metadata: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    @property
+    def format_version(self) -> int:
+        """The lowest format version that expresses the episode (2 with column codecs)."""
+        columns = any(c.name in COLUMN_CODECS for a in self.arrays.values() for c in a.chain)
+        return 2 if columns else 1
+
+    def header(
+        self, metadata: Mapping[str, Any] | None = None, *, version: int | None = None
+    ) -> dict[str, Any]:
+        """The header as a JSON object (``format_version``: ``version``, else the lowest
+        that expresses the arrays, :attr:`format_version`)."""
         offset = 0
         arrays: dict[str, Any] = {}
         for key, enc in self.arrays.items():
@@ -205,7 +250,7 @@ class EncodedEpisode:
             arrays[key] = entry.to_json()
             offset = _align(entry.offset + entry.nbytes)
         return {
-            "format_version": FORMAT_VERSION,
+            "format_version": self.format_version if version is None else version,
             "length": self.length,
             "preset": self.preset,
             "checksum_algorithm": "blake2b-128",
@@ -213,14 +258,28 @@ class EncodedEpisode:
             "arrays": arrays,
         }
 
-    def to_bytes(self, metadata: Mapping[str, Any] | None = None) -> tuple[bytes, str]:
-        """Serialise to a ``.knk`` file; returns ``(file bytes, episode checksum)``."""
+    def to_bytes(
+        self, metadata: Mapping[str, Any] | None = None, *, compress_header: bool = True
+    ) -> tuple[bytes, str]:
+        """Serialise to a ``.knk`` file; returns ``(file bytes, episode checksum)``.
+
+        The header is stored as a zstd frame (format version 3) where that is smaller
+        and ``compress_header`` is true, else as JSON in the lowest version that
+        expresses the file (which older readers also read). The checksum is that of the
+        stored header bytes.
+        """
+        version = self.format_version
         header = dumps_json(self.header(metadata)).encode("utf-8")
         if len(header) > MAX_HEADER_NBYTES:
             raise InvalidEpisodeError(
                 f"episode header is {len(header)} bytes, more than the {MAX_HEADER_NBYTES} "
                 "a reader accepts; store less metadata (or large values as arrays)"
             )
+        if compress_header:
+            text = dumps_json(self.header(metadata, version=3)).encode("utf-8")
+            packed = zstandard.ZstdCompressor(level=HEADER_ZSTD_LEVEL).compress(text)
+            if len(packed) < len(header):
+                header, version = packed, 3
         data_start = _align(PREAMBLE_SIZE + len(header))
         parts: list[bytes] = [b"", header, b"\0" * (data_start - PREAMBLE_SIZE - len(header))]
         size = data_start
@@ -229,7 +288,7 @@ class EncodedEpisode:
             pad = _align(len(enc.data)) - len(enc.data)
             parts.append(b"\0" * pad)
             size += len(enc.data) + pad
-        parts[0] = _PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header), zlib.crc32(header), 0, size)
+        parts[0] = _PREAMBLE.pack(MAGIC, version, len(header), zlib.crc32(header), 0, size)
         return b"".join(parts), blob_checksum(header)
 
 
@@ -290,7 +349,11 @@ class BlobEntry:
 
 @dataclass(frozen=True)
 class EpisodeHeader:
-    """A parsed and checked episode header; ``blobs`` in file-header order."""
+    """A parsed and checked episode header; ``blobs`` in file-header order.
+
+    ``stages`` holds, per key whose chain starts with column codecs, the checked
+    ``alias`` / ``constant`` stage; ``version`` is the file's format version.
+    """
 
     file: str
     length: int
@@ -301,11 +364,30 @@ class EpisodeHeader:
     blobs: Mapping[str, BlobEntry]
     metadata: Mapping[str, Any]
     preset: str
+    stages: Mapping[str, ColumnStage] = field(default_factory=dict)
+    version: int = 1
 
     def blob(self, data: bytes | memoryview, key: str) -> memoryview:
         """Key ``key``'s blob inside ``data``, the whole file's bytes (no copy)."""
         entry = self.blobs[key]
         return memoryview(data)[entry.start(self.data_start) : entry.end(self.data_start)]
+
+    def blob_keys(self, keys: Iterable[str]) -> list[str]:
+        """The keys whose blobs decoding ``keys`` reads, in file order: ``keys`` and the
+        keys their aliases repeat (one level: an alias never points at an alias).
+
+        Raises:
+            KeyError: a key not in the episode.
+        """
+        wanted = set()
+        for key in keys:
+            if key not in self.blobs:
+                raise KeyError(f"{self.file}: no key {key!r}; the episode has {sorted(self.blobs)}")
+            wanted.add(key)
+            stage = self.stages.get(key)
+            if stage is not None and stage.alias is not None:
+                wanted.update(stage.alias.source_keys)
+        return [key for key in self.blobs if key in wanted]
 
 
 def parse_preamble(file: str, data: bytes | memoryview, actual_size: int) -> tuple[int, int, int]:
@@ -320,10 +402,11 @@ def parse_preamble(file: str, data: bytes | memoryview, actual_size: int) -> tup
         raise CorruptEpisodeError(
             f"{file}: not a Knonik episode file: magic {bytes(magic)!r}, expected {MAGIC!r}"
         )
-    if version != FORMAT_VERSION:
+    if version not in SUPPORTED_FORMAT_VERSIONS:
         raise UnsupportedFormatVersionError(
             f"{file}: episode format version {version} is not supported; this library reads "
-            f"version {FORMAT_VERSION}. Upgrade knonik-torchrl or re-convert the dataset."
+            f"versions {', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))}. Upgrade knonik-torchrl "
+            "or re-convert the dataset."
         )
     if reserved != 0:
         raise CorruptEpisodeError(
@@ -420,6 +503,62 @@ def _check_entry(file: str, key: object, entry: object, length: int) -> BlobEntr
     )
 
 
+def header_json(file: str, stored: bytes | memoryview, version: int) -> bytes:
+    """The JSON bytes of a header as stored after the preamble (``header length`` bytes).
+
+    Version 3 may store a zstd frame of the JSON (:class:`EncodedEpisode.to_bytes`),
+    told apart by its magic; it must record its decompressed size, at most
+    :data:`MAX_HEADER_NBYTES` (checked before anything is allocated), and decompress
+    to exactly that with nothing after it. Other versions, and plain JSON in version 3,
+    are returned as they are.
+
+    Raises:
+        CorruptEpisodeError: a frame that declares no size or too large a one, or does
+            not decompress (truncated, corrupt, trailing bytes); names the file and size.
+
+    Examples:
+        >>> import zstandard
+        >>> header_json("ep.knk", zstandard.compress(b'{"length": 3}'), 3)
+        b'{"length": 3}'
+        >>> header_json("ep.knk", zstandard.compress(b"{}")[:-1], 3)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.CorruptEpisodeError: ep.knk: corrupt compressed header: cannot decompress its 10-byte zstd frame (declaring 2 bytes): ...
+    """  # noqa: E501
+    data = bytes(stored)
+    if version < 3 or not data.startswith(_ZSTD_MAGIC):
+        return data
+    where = f"{file}: corrupt compressed header"
+    try:
+        declared = zstandard.frame_content_size(data)
+    except zstandard.ZstdError as exc:
+        raise CorruptEpisodeError(f"{where}: {len(data)}-byte zstd frame: {exc}") from None
+    if declared < 0:
+        raise CorruptEpisodeError(
+            f"{where}: its {len(data)}-byte zstd frame records no decompressed size; a "
+            f"header frame must record one of at most {MAX_HEADER_NBYTES} bytes"
+        )
+    if declared > MAX_HEADER_NBYTES:
+        raise CorruptEpisodeError(
+            f"{where}: its {len(data)}-byte zstd frame declares {declared} decompressed "
+            f"bytes, more than the limit of {MAX_HEADER_NBYTES} bytes"
+        )
+    try:
+        out = zstandard.ZstdDecompressor().decompress(
+            data, max_output_size=max(declared, 1), allow_extra_data=False
+        )
+    except zstandard.ZstdError as exc:
+        raise CorruptEpisodeError(
+            f"{where}: cannot decompress its {len(data)}-byte zstd frame (declaring "
+            f"{declared} bytes): {exc}"
+        ) from None
+    if len(out) != declared:
+        raise CorruptEpisodeError(
+            f"{where}: its zstd frame decompressed to {len(out)} bytes, but declares {declared}"
+        )
+    return out
+
+
 def parse_header(
     file: str, preamble_and_header: bytes | memoryview, actual_size: int
 ) -> EpisodeHeader:
@@ -441,18 +580,20 @@ def parse_header(
         raise CorruptEpisodeError(
             f"{file}: corrupt header: CRC-32 {zlib.crc32(raw):08x}, expected {header_crc:08x}"
         )
+    text = header_json(file, raw, int(_PREAMBLE.unpack_from(preamble_and_header)[1]))
     try:
-        obj = json.loads(raw.decode("utf-8"))
+        obj = json.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # JSONDecodeError, huge ints
         raise CorruptEpisodeError(f"{file}: corrupt header JSON: {exc}") from None
     if not isinstance(obj, dict):
         raise CorruptEpisodeError(
             f"{file}: corrupt header: expected a JSON object, got {_short(obj)}"
         )
-    if obj.get("format_version") != FORMAT_VERSION:
+    version = int(_PREAMBLE.unpack_from(preamble_and_header)[1])  # checked by parse_preamble
+    if obj.get("format_version") != version:
         raise UnsupportedFormatVersionError(
             f"{file}: header format version {_short(obj.get('format_version'))} is not "
-            f"supported; expected {FORMAT_VERSION}"
+            f"supported; expected {version}, the version of the file's preamble"
         )
     where = f"{file}: corrupt header"
     length = _int_field(obj, "length", where, minimum=1)  # writers refuse empty episodes
@@ -485,6 +626,12 @@ def parse_header(
                 f"{file}: key {key!r}: corrupt header: blob at offset {start} overlaps the blob "
                 f"of key {prev_key!r}, which ends at offset {prev_end}"
             )
+    stages = check_stages(
+        file,
+        {k: b.spec for k, b in blobs.items()},
+        {k: b.codecs for k, b in blobs.items()},
+        version=version,
+    )
     return EpisodeHeader(
         file=file,
         length=length,
@@ -495,6 +642,8 @@ def parse_header(
         blobs=blobs,
         metadata=metadata,
         preset=preset,
+        stages=stages,
+        version=version,
     )
 
 
@@ -503,10 +652,62 @@ def decode_blob(
 ) -> np.ndarray:
     """Check a blob against its checksum and decode it.
 
+    A key whose columns repeat other columns (an ``alias`` stage) needs its source keys'
+    blobs as well: decode it with :func:`decode_keys`.
+
     Raises:
         CorruptEpisodeError: the blob is short, fails its checksum or does not decode.
         UnknownCodecError: the chain names a codec that is not registered.
+        CodecError: ``key`` has an ``alias`` stage.
     """
+    stage = header.stages.get(key)
+    if stage is not None and stage.alias is not None:
+        raise CodecError(
+            f"{header.file}: key {key!r} repeats columns of {list(stage.alias.source_keys)}; "
+            "decode it with decode_keys(header, keys, blobs), which reads those blobs too"
+        )
+    partial = _decode_stored(header, key, blob, verify=verify)
+    return partial if stage is None else stage.resolve(partial, {})
+
+
+def decode_keys(
+    header: EpisodeHeader,
+    keys: Iterable[str],
+    blobs: Mapping[str, bytes | memoryview],
+    *,
+    verify: bool = True,
+) -> dict[str, np.ndarray]:
+    """Decode ``keys`` from their blobs, resolving ``alias`` columns: ``{key: array}``.
+
+    ``blobs`` holds (at least) the blobs of :meth:`EpisodeHeader.blob_keys` ``(keys)``:
+    each is checked against its checksum (``verify``) and decoded once, then every
+    alias column is copied from its source. The arrays do not share memory.
+
+    Raises:
+        KeyError: a key not in the episode, or a needed blob missing from ``blobs``.
+        CorruptEpisodeError: a blob is short, fails its checksum or does not decode.
+        UnknownCodecError: a chain names a codec that is not registered.
+    """
+    keys = list(keys)
+    needed = header.blob_keys(keys)
+    missing = [k for k in needed if k not in blobs]
+    if missing:
+        raise KeyError(
+            f"{header.file}: decoding {keys} needs the blobs of {needed}; missing {missing}"
+        )
+    partials = {k: _decode_stored(header, k, blobs[k], verify=verify) for k in needed}
+    out: dict[str, np.ndarray] = {}
+    for key in keys:
+        stage = header.stages.get(key)
+        out[key] = partials[key] if stage is None else stage.resolve(partials[key], partials)
+    return out
+
+
+def _decode_stored(
+    header: EpisodeHeader, key: str, blob: bytes | memoryview, *, verify: bool
+) -> np.ndarray:
+    """Key ``key``'s array, or for a key with a column stage its ``(T, C)`` partial array
+    (the alias columns zero)."""
     entry = header.blobs[key]
     if len(blob) != entry.nbytes:
         raise CorruptEpisodeError(
@@ -519,8 +720,12 @@ def decode_blob(
                 f"{header.file}: key {key!r}: checksum mismatch: blob hashes to {actual}, header "
                 f"expects {entry.checksum}; the file is corrupt, restore or re-convert it"
             )
+    stage = header.stages.get(key)
     try:
-        return decode_chain(entry.chain(), bytes(blob), entry.spec)
+        if stage is None:
+            return decode_chain(entry.chain(), bytes(blob), entry.spec)
+        stored = decode_chain(entry.chain()[stage.lead :], bytes(blob), stage.stored)
+        return stage.partial(stored)
     except CodecError as exc:
         raise CorruptEpisodeError(f"{header.file}: key {key!r}: cannot decode: {exc}") from None
 

@@ -15,6 +15,7 @@ from knonik_torchrl.format.codecs.base import (
     register_codec,
     registered_codecs,
 )
+from knonik_torchrl.format.codecs.lowdim import Alias, Constant
 from knonik_torchrl.format.codecs.video import FFV1, SVTAV1, X264, X264RGB, X265, YCOCGX264
 
 __all__ = [
@@ -34,6 +35,8 @@ __all__ = [
     "Shuffle",
     "Delta",
     "Zstd",
+    "Alias",
+    "Constant",
     "YCOCGX264",
     "X264RGB",
     "FFV1",

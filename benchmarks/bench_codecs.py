@@ -14,10 +14,19 @@ shared machine do not distort it; wall-clock rates are recorded too. (libx265 an
 SVT-AV1 encode in their own worker thread even when limited to one, so their *encode*
 CPU rates overstate; use the wall-clock rates in the JSON for those.)
 
+At equal quality (``--psnr-target``, default 39 dB), each lossy encoder family of
+:data:`PSNR_FAMILIES` (x264 / x265 4:4:4 ``tune=psnr``, SVT-AV1) is bisected over its CRF
+per camera until the mean PSNR brackets the target, and its bytes are interpolated (log
+bytes linear in PSNR) at exactly the target: the ratio each family reaches at that PSNR,
+with its decode and encode rates. The lossless table adds bench-only codecs that no
+preset uses (YCoCg-R + x265 lossless, VP9 lossless), for comparison.
+
 Usage::
 
     python benchmarks/bench_codecs.py --data data/libero_object --episodes 10
     python benchmarks/bench_codecs.py --data data/libero_object --quick   # 3 episodes
+    python benchmarks/bench_codecs.py --data data/libero_object --episodes 5 --presets lossless,lossy \
+        --candidate-episodes 3 --equal-psnr   # + the equal-PSNR comparison
 
 Reads LIBERO HDF5 files (``*_demo.hdf5`` with ``data/demo_i/...``); prints tables and
 writes JSON (with a machine description) to ``benchmarks/results/bench_codecs.json``.
@@ -28,12 +37,14 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import math
 import os
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
-from typing import Any
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -48,18 +59,65 @@ from knonik_torchrl.format import (
     stream_kind,
 )
 from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, X264RGB, X265, YCOCGX264, Bytes, Zstd
+from knonik_torchrl.format.codecs.video import _av, _set_plane
 from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+
+
+# -- bench-only lossless codecs (no preset uses them; not registered, never written) ------
+@dataclass(frozen=True)
+class BenchYCoCgX265(YCOCGX264):
+    """YCoCg-R planes (10-bit 4:4:4) coded by x265 in lossless mode."""
+
+    name: ClassVar[str] = "bench_ycocg_x265"
+    encoder: ClassVar[str] = "libx265"
+    decoder: ClassVar[str] = "hevc"
+    preset: str = "slow"
+
+    def options(self) -> dict[str, str]:
+        return {"preset": self.preset,
+                "x265-params": "log-level=error:pools=1:frame-threads=1:lossless=1"}
+
+
+@dataclass(frozen=True)
+class BenchVP9Lossless(X264RGB):
+    """libvpx-vp9 lossless on G, B, R planes."""
+
+    name: ClassVar[str] = "bench_vp9_lossless"
+    encoder: ClassVar[str] = "libvpx-vp9"
+    decoder: ClassVar[str] = "vp9"
+    cpu_used: int = 1
+
+    def pix_fmt(self, spec: ArraySpec) -> str:
+        return "gbrp"
+
+    def options(self) -> dict[str, str]:
+        return {"lossless": "1", "cpu-used": str(self.cpu_used), "deadline": "good", "row-mt": "0"}
+
+    def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
+        av = _av()
+        frames = []
+        for image in array:
+            frame = av.VideoFrame(image.shape[1], image.shape[0], "gbrp")
+            for plane, rgb in ((0, 1), (1, 2), (2, 0)):
+                _set_plane(frame, plane, np.ascontiguousarray(image[..., rgb]))
+            frames.append(frame)
+        return frames
+
 
 CAMERA_CANDIDATES = [
     ("zstd-19", (Bytes(), Zstd(19))),
     ("ycocg-r+x264 qp0 [lossless]", (YCOCGX264(preset="veryslow"),)),
     ("x264rgb qp0 veryslow", (X264RGB(preset="veryslow"),)),
     ("ffv1 bgr0", (FFV1(),)),
+    ("ycocg-r+x265 lossless slow [bench only]", (BenchYCoCgX265(preset="slow"),)),
+    ("vp9 lossless gbrp cpu-used 1 [bench only]", (BenchVP9Lossless(),)),
     ("x264 444 crf18", (X264(crf=18, pix_fmt_name="yuv444p", preset="veryslow"),)),
     ("x264 444 crf20", (X264(crf=20, pix_fmt_name="yuv444p", preset="veryslow"),)),
     ("x264 420 crf18", (X264(crf=18, pix_fmt_name="yuv420p", preset="veryslow"),)),
     ("x264 420 crf26", (X264(crf=26, pix_fmt_name="yuv420p", preset="veryslow"),)),
-    ("x264 444 crf23 psnr [lossy]", (X264(crf=23, pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),)),
+    ("x264 444 crf23 psnr [lossy before]", (X264(crf=23, pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),)),
+    ("x264 444 10-bit crf23 psnr", (X264(crf=23, pix_fmt_name="yuv444p10le", preset="veryslow", tune="psnr"),)),
+    ("x264 444 10-bit crf23.5 psnr qcomp0.5 cqp-2 [lossy]", (X264(crf=23.5, pix_fmt_name="yuv444p10le", preset="veryslow", tune="psnr", params="qcomp=0.5:chroma-qp-offset=-2"),)),
     ("x264 420 crf28 psnr", (X264(crf=28, pix_fmt_name="yuv420p", preset="veryslow", tune="psnr"),)),
     ("x265 444 crf20", (X265(crf=20, pix_fmt_name="yuv444p", preset="slow"),)),
     ("x265 444 crf22 psnr", (X265(crf=22, pix_fmt_name="yuv444p", preset="slow", tune="psnr"),)),
@@ -67,6 +125,15 @@ CAMERA_CANDIDATES = [
     ("svtav1 crf40 p4", (SVTAV1(crf=40, preset=4),)),
     ("svtav1 crf45 p2 [ultra]", (SVTAV1(crf=45, preset=2),)),
 ]
+
+#: Lossy encoder families compared at equal PSNR: ``label -> (chain for a CRF, CRF range)``.
+PSNR_FAMILIES: dict[str, tuple[Callable[[int], tuple[Any, ...]], tuple[int, int]]] = {
+    "x264 444 veryslow tune=psnr": (lambda crf: (X264(crf=float(crf), pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),), (12, 36)),
+    "x264 444 10-bit qcomp0.5 cqp-2 [lossy]": (lambda crf: (X264(crf=float(crf), pix_fmt_name="yuv444p10le", preset="veryslow", tune="psnr", params="qcomp=0.5:chroma-qp-offset=-2"),), (12, 36)),
+    "x264 420 veryslow tune=psnr": (lambda crf: (X264(crf=float(crf), pix_fmt_name="yuv420p", preset="veryslow", tune="psnr"),), (8, 32)),
+    "x265 444 slow tune=psnr": (lambda crf: (X265(crf=float(crf), pix_fmt_name="yuv444p", preset="slow", tune="psnr"),), (12, 36)),
+    "svtav1 420 preset 4": (lambda crf: (SVTAV1(crf=crf, preset=4),), (10, 58)),
+}
 
 
 # -- data ------------------------------------------------------------------------------------
@@ -208,7 +275,7 @@ def bench_preset(
             k: {
                 "raw": raw_key[k],
                 "disk": key_disk[k],
-                "ratio": raw_key[k] / key_disk[k],
+                "ratio": raw_key[k] / key_disk[k] if key_disk[k] else float("inf"),  # alias/constant: 0 bytes
                 "codecs": codecs.get(k),
             }
             for k in ds.schema
@@ -264,6 +331,68 @@ def bench_candidates(
             )
             print(f"  {label:30s} {cam:24s} {rows[-1]['ratio']:7.2f}x  dec {rows[-1]['decode_fps_cpu']:7.0f} f/s"
                   f"  {rows[-1]['psnr_db']:6.2f} dB", file=sys.stderr)  # fmt: skip
+    return rows
+
+
+def _measure(chain: tuple[Any, ...], arrays: Sequence[np.ndarray]) -> dict[str, float]:
+    """Bytes, mean PSNR and per-core rates of ``chain`` over ``arrays`` (camera streams)."""
+    disk = frames = 0
+    enc_wall = dec_cpu = 0.0
+    psnrs = []
+    for a in arrays:
+        data, ew, _ = _timed(encode_chain, chain, a)
+        back, _, dc = _timed(decode_chain, chain, data, ArraySpec.of(a))
+        disk, frames = disk + len(data), frames + len(a)
+        enc_wall, dec_cpu = enc_wall + ew, dec_cpu + dc
+        psnrs.append(psnr(a, back))
+    return {"bytes": disk, "psnr": float(np.mean(psnrs)), "encode_fps_wall": frames / enc_wall,
+            "decode_fps_cpu": frames / dec_cpu}
+
+
+def _bracket(
+    make: Callable[[int], tuple[Any, ...]], arrays: Sequence[np.ndarray], lo: int, hi: int,
+    target: float,
+) -> tuple[int, int, dict[int, dict[str, float]]]:
+    """CRFs ``a < b = a + 1`` with PSNR(a) >= target > PSNR(b) by bisection (PSNR falls
+    with the CRF), and every measurement made."""
+    seen: dict[int, dict[str, float]] = {}
+
+    def at(crf: int) -> dict[str, float]:
+        if crf not in seen:
+            seen[crf] = _measure(make(crf), arrays)
+        return seen[crf]
+
+    a, b = lo, hi
+    while b - a > 1:
+        m = (a + b) // 2
+        a, b = (m, b) if at(m)["psnr"] >= target else (a, m)
+    at(a), at(b)
+    return a, b, seen
+
+
+def bench_equal_psnr(
+    episodes: Sequence[dict[str, np.ndarray]], cams: list[str], target: float
+) -> list[dict[str, Any]]:
+    """Per family of :data:`PSNR_FAMILIES` and camera: the ratio at exactly ``target`` dB.
+
+    Bisects the CRF for the largest one whose mean PSNR is at least ``target``, then
+    interpolates log(bytes) linearly in PSNR between it and the next CRF.
+    """
+    rows = []
+    for family, (make, (lo, hi)) in PSNR_FAMILIES.items():
+        for cam in cams:
+            arrays = [ep[cam] for ep in episodes]
+            raw = sum(a.nbytes for a in arrays)
+            a, b, seen = _bracket(make, arrays, lo, hi, target)
+            pa, pb = seen[a], seen[b]
+            inside = pa["psnr"] >= target > pb["psnr"]
+            frac = (pa["psnr"] - target) / (pa["psnr"] - pb["psnr"]) if pa["psnr"] != pb["psnr"] else 0.0
+            nbytes = math.exp(math.log(pa["bytes"]) + frac * (math.log(pb["bytes"]) - math.log(pa["bytes"])))
+            rows.append({"family": family, "stream": cam, "target_psnr_db": target, "bracketed": inside,
+                         "crf": [a, b], "psnr_db": [pa["psnr"], pb["psnr"]], "bytes_at_target": nbytes,
+                         "ratio_at_target": raw / nbytes, "decode_fps_cpu": pa["decode_fps_cpu"],
+                         "encode_fps_wall": pa["encode_fps_wall"], "evaluated_crfs": sorted(seen)})
+            print(f"  {family:30s} {cam:24s} {raw / nbytes:7.2f}x at {target} dB (crf {a}-{b})", file=sys.stderr)
     return rows
 
 
@@ -328,6 +457,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--no-candidates", action="store_true", help="skip the per-codec comparison"
     )
     parser.add_argument("--quick", action="store_true", help="3 episodes, 2 for the per-codec runs")
+    parser.add_argument("--candidates", default=None,
+                        help="only the per-codec rows whose label contains one of these "
+                        "comma-separated strings (e.g. 'lossless,lossy,x265')")
+    parser.add_argument("--equal-psnr", action="store_true",
+                        help="also compare the lossy families of PSNR_FAMILIES at --psnr-target")
+    parser.add_argument("--psnr-target", type=float, default=39.0,
+                        help="PSNR (dB) of the equal-quality comparison (default 39)")
+    parser.add_argument("--families", default=None,
+                        help="comma-separated subset of PSNR_FAMILIES labels (default all)")
     parser.add_argument(
         "--out", default="benchmarks/results/bench_codecs.json", help="JSON output path"
     )
@@ -380,6 +518,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ]
             )
         print(_table(krows))
+    if args.candidates:
+        wanted = [w.strip() for w in args.candidates.split(",") if w.strip()]
+        CAMERA_CANDIDATES[:] = [c for c in CAMERA_CANDIDATES if any(w in c[0] for w in wanted)]
     if not args.no_candidates:
         sub = episodes[: args.candidate_episodes]
         print(f"candidates on {len(sub)} episodes ...", file=sys.stderr)
@@ -394,6 +535,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             ])  # fmt: skip
         print(f"\nCamera codecs alone ({len(sub)} episodes; frames/s per core)")
         print(_table(crow))
+    if args.equal_psnr:
+        if args.families:
+            wanted = [f.strip() for f in args.families.split(",")]
+            for name in list(PSNR_FAMILIES):
+                if name not in wanted:
+                    del PSNR_FAMILIES[name]
+        sub = episodes[: args.candidate_episodes]
+        print(f"equal PSNR ({args.psnr_target} dB) on {len(sub)} episodes ...", file=sys.stderr)
+        result["equal_psnr"] = bench_equal_psnr(sub, cams, args.psnr_target)
+        erow = [["family", "stream", "ratio at target", "crf bracket", "PSNR bracket", "dec f/s", "enc f/s wall"]]
+        for r in result["equal_psnr"]:
+            erow.append([r["family"], r["stream"], f"{r['ratio_at_target']:.2f}x" + ("" if r["bracketed"] else " (extrapolated)"),
+                         f"{r['crf'][0]}-{r['crf'][1]}", f"{r['psnr_db'][0]:.2f}-{r['psnr_db'][1]:.2f}",
+                         f"{r['decode_fps_cpu']:.0f}", f"{r['encode_fps_wall']:.0f}"])  # fmt: skip
+        print(f"\nLossy families at equal PSNR ({args.psnr_target} dB per stream; {len(sub)} episodes; decode per core)")
+        print(_table(erow))
     result["machine"]["load_average_end"] = os.getloadavg()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:

@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pytest
+from fake_codecs import NotLossless
 
 from knonik_torchrl.errors import CodecError
 from knonik_torchrl.format import (
@@ -19,8 +20,7 @@ from knonik_torchrl.format import (
     register_preset,
     registered_presets,
 )
-from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, Bytes, Codec, Delta, Shuffle, Zstd
-from knonik_torchrl.format.codecs.base import register_codec
+from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, Bytes, Delta, Shuffle, Zstd
 
 
 def _psnr(a, b):
@@ -75,31 +75,8 @@ def test_lossless_picks_smallest_verified_candidate(episode_factory):
     assert len(chosen.data) == min(sizes)
 
 
-@register_codec
-class _Broken(Codec):
-    """A 'lossless' codec that is not: the verification step must catch it."""
-
-    name = "test_broken"
-    kind = "array_to_bytes"
-
-    def __eq__(self, other):
-        return isinstance(other, _Broken)
-
-    def __hash__(self):
-        return 0
-
-    def to_json(self):
-        return {"name": self.name, "configuration": {}}
-
-    def encode(self, data):
-        return np.zeros_like(data).tobytes()
-
-    def decode(self, data, spec):
-        return np.frombuffer(data, dtype=spec.np_dtype).reshape(spec.shape)
-
-
 def test_unverified_candidate_is_skipped():
-    policy = StreamPolicy(((_Broken(),), (Bytes(), Zstd(3))))
+    policy = StreamPolicy(((NotLossless(),), (Bytes(), Zstd(3))))
     x = np.arange(10.0)
     chain, _ = policy.encode("x", x)
     assert chain == (Bytes(), Zstd(3))
@@ -110,7 +87,7 @@ def test_unverified_candidate_is_skipped():
             "test_broken(): decoded array differs from the input"
         ),
     ):
-        StreamPolicy(((_Broken(),),)).encode("x", x)
+        StreamPolicy(((NotLossless(),),)).encode("x", x)
 
 
 def test_fallback_when_codec_cannot_take_stream():
@@ -166,3 +143,39 @@ def test_policy_for_kinds():
     assert p.policy_for("cam", ArraySpec("uint8", (3, 64, 64, 3))) is p.rgb
     assert p.policy_for("d", ArraySpec("uint16", (3, 64, 64))) is p.depth
     assert p.policy_for("x", ArraySpec("uint8", (3, 8, 8, 3))) is p.array
+
+
+def test_lossy_is_10bit_x264_and_earlier_8bit_lossy_chains_still_decode(episode_factory):
+    from knonik_torchrl.format.codecs import (
+        chain_from_json,
+        chain_to_json,
+        decode_chain,
+        encode_chain,
+    )
+
+    (chain,) = get_preset("lossy").rgb.candidates
+    config = chain_to_json(chain)[0]["configuration"]
+    assert (
+        config["pix_fmt_name"] == "yuv444p10le"
+        and config["params"] == "qcomp=0.5:chroma-qp-offset=-2"
+    )
+    frames = episode_factory(length=6, size=35)["obs/agentview_rgb"][:, :, :34]  # odd height
+    back = decode_chain(chain, encode_chain(chain, frames), ArraySpec.of(frames))
+    assert back.shape == frames.shape and _psnr(frames, back) > 30
+    # a chain recorded by the 8-bit lossy preset (no "params" field) is read as it was
+    before = [
+        {
+            "name": "x264",
+            "configuration": {
+                "crf": 23.0,
+                "pix_fmt_name": "yuv444p",
+                "preset": "veryslow",
+                "full_range": True,
+                "tune": "psnr",
+            },
+        }
+    ]
+    old = chain_from_json(before)
+    assert chain_to_json(old) == before
+    back = decode_chain(old, encode_chain(old, frames), ArraySpec.of(frames))
+    assert _psnr(frames, back) > 30

@@ -39,13 +39,16 @@ from typing import Any
 import numpy as np
 
 from knonik_torchrl.envs import hdf5
-from knonik_torchrl.envs.engines import check_engine, run_in_order
+from knonik_torchrl.envs.codec_plan import plan_conversion
+from knonik_torchrl.envs.engines import check_engine
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
     InvalidEpisodeError,
 )
+from knonik_torchrl.format.io import is_url
+from knonik_torchrl.format.presets import CodecPlan
 
 __all__ = ["ConvertReport", "convert", "export_hdf5", "attrs_to_json", "attrs_from_json"]
 
@@ -242,7 +245,7 @@ def _read_arrays(source: _Source) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _encode_job(args: tuple[_Source, dict[str, Any], bool, str]) -> tuple[Any, float]:
+def _encode_job(args: tuple[_Source, dict[str, Any], bool, Any]) -> tuple[Any, float]:
     from knonik_torchrl.format import encode_episode
 
     source, meta, with_attrs, preset = args
@@ -266,6 +269,7 @@ class ConvertReport:
     encoded_bytes: int = 0  # bytes of the written episode files
     seconds: float = 0.0
     engine: str = "local"  # where the episodes were encoded: "local" or "ray"
+    codec_plan: dict[str, Any] | None = None  # CodecPlan.to_json() of the plan used, if any
 
     @property
     def episodes_per_second(self) -> float:
@@ -285,7 +289,14 @@ class ConvertReport:
             f"bytes: source on disk {self.source_bytes / 1e6:.1f} MB, raw arrays "
             f"{self.raw_bytes / 1e6:.1f} MB -> encoded {self.encoded_bytes / 1e6:.1f} MB "
             f"({ratio:.1f}x smaller than raw)"
-        )
+        ) + _plan_summary(self.codec_plan)
+
+
+def _plan_summary(plan: dict[str, Any] | None) -> str:
+    if plan is None:
+        return ""
+    lines = CodecPlan.from_json(plan).describe().replace("\n", "\n  ")
+    return f"\ncodec plan ({plan['source']}):\n  {lines}"
 
 
 def _disk_bytes(src: Path) -> int:
@@ -305,6 +316,9 @@ def convert(
     progress: bool = True,
     engine: str = "local",
     ray_address: str | None = None,
+    codec_plan: str | Mapping[str, Any] | CodecPlan = "auto",
+    plan_episodes: int = 3,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> ConvertReport:
     """Convert LIBERO/robomimic HDF5 (a file or a directory) or a Knonik dataset.
 
@@ -322,33 +336,47 @@ def convert(
             same, bit for bit.
         ray_address: the Ray cluster to run on (``"auto"``, ``"ray://head:10001"``...);
             ``None`` starts a local instance. Its nodes read ``src`` at the same path.
+        codec_plan: how camera codecs are chosen (:mod:`~knonik_torchrl.envs.codec_plan`):
+            ``"auto"`` (the plan ``dst`` records, else the chains its episodes use, else
+            a full search on ``plan_episodes`` sample episodes, then one encode per
+            stream; a new dataset records its plan), ``"search"`` (every candidate on
+            every episode, as before), or ``{key: chain}`` / a ``CodecPlan``.
+        plan_episodes: sample episodes an ``"auto"`` plan is chosen on.
+        storage_options: options of ``dst``'s filesystem when it is a URL (``s3://``...;
+            see :class:`~knonik_torchrl.format.Dataset`). ``src`` is read locally.
 
     Returns:
-        A :class:`ConvertReport` (episodes, bytes before/after, throughput).
+        A :class:`ConvertReport` (episodes, bytes before/after, throughput, codec plan).
 
     Raises:
         EpisodeNotFoundError: ``src`` does not exist or holds nothing to convert.
         ValueError: ``dst`` already holds a dataset written with another preset; an
-            unknown ``engine``; ``ray_address`` without ``engine="ray"``.
+            unknown ``engine``; ``ray_address`` without ``engine="ray"``; an unknown
+            ``codec_plan``.
+        CodecError: ``codec_plan`` gives a lossy chain to a lossless preset.
         DependencyUnavailableError: ``engine="ray"`` and Ray is not installed.
     """
     from tqdm import tqdm
 
-    from knonik_torchrl.format import Dataset, DatasetWriter, is_dataset
+    from knonik_torchrl.format import Dataset, DatasetWriter, get_preset, is_dataset
+
+    started = time.perf_counter()
 
     check_engine(engine, ray_address)  # before anything is written
-    srcp, dstp = Path(src), Path(dst)
+    srcp, dstp = Path(src), (os.fspath(dst) if is_url(dst) else Path(dst))
+    remote: dict[str, Any] = {"storage_options": storage_options}
     if not srcp.exists():
         raise EpisodeNotFoundError(
             f"{str(srcp)!r} does not exist; expected an HDF5 file, a directory of them or "
             "a Knonik dataset"
         )
-    if srcp.resolve() == dstp.resolve():
+    if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
         raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
     sources = list(_knonik_sources(srcp) if is_dataset(srcp) else _hdf5_sources(srcp))
     done: set[tuple[str, int]] = set()
-    if is_dataset(dstp):
-        existing = Dataset(dstp)
+    existing, writer = None, None
+    if is_dataset(dstp, **remote):
+        existing = Dataset(dstp, **remote)
         if existing.preset != preset:
             raise ValueError(
                 f"{str(dstp)!r} holds a dataset written with preset {existing.preset!r}, "
@@ -359,9 +387,7 @@ def convert(
             m = existing.episode(i).metadata
             if "source_file" in m and "demo_id" in m:
                 done.add((str(m["source_file"]), int(m["demo_id"])))
-        writer = DatasetWriter(dstp, preset=preset, append=True)
-    else:
-        writer = DatasetWriter(dstp, preset=preset)
+        writer = DatasetWriter(dstp, preset=None, append=True, **remote)  # its recorded plan
     report = ConvertReport(source_bytes=_disk_bytes(srcp), engine=engine)
     # Workers (a Ray node's included) open the sources by absolute path.
     jobs = [(dataclasses.replace(s, path=os.path.abspath(s.path)), m, w, preset)
@@ -369,9 +395,23 @@ def convert(
     report.skipped = len(sources) - len(jobs)
     bar = tqdm(total=len(jobs), desc=f"convert ({preset}, {engine})", unit="ep",
                disable=not progress)
-    results = run_in_order(_encode_job, jobs, engine=engine, workers=workers,
-                           ray_address=ray_address)
-    return commit_in_order(results, writer, report, bar)
+    try:
+        run = plan_conversion(
+            _encode_job, jobs, get_preset(preset), codec_plan, existing=existing,
+            recorded=None if writer is None else writer.preset, plan_episodes=plan_episodes,
+            label=lambda job: f"{job[0].source_file}:{job[0].item}", engine=engine,
+            workers=workers, ray_address=ray_address)
+    except BaseException:
+        bar.close()
+        raise
+    report.codec_plan = None if run.plan is None else run.plan.to_json()
+    if writer is None:  # a new dataset records the plan in its manifest (preset_config)
+        writer = DatasetWriter(dstp, preset=run.preset, **remote)
+    results = run.results(_encode_job, jobs, engine=engine, workers=workers,
+                          ray_address=ray_address)
+    commit_in_order(results, writer, report, bar)
+    report.seconds = time.perf_counter() - started  # the sample's search included
+    return report
 
 
 def commit_in_order(
@@ -397,7 +437,7 @@ def commit_in_order(
         bar.close()
     report.seconds = time.perf_counter() - t0
     if added:
-        out = Dataset(writer.path)
+        out = Dataset(writer.path, storage_options=getattr(writer, "storage_options", None))
         report.encoded_bytes = sum(out.episode(i).nbytes for i in added)
     return report
 
@@ -565,6 +605,7 @@ def export_hdf5(
     *,
     overwrite: bool = False,
     progress: bool = True,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> list[Path]:
     """Write a Knonik dataset back to LIBERO's HDF5 layout, one file per source file.
 
@@ -587,6 +628,7 @@ def export_hdf5(
         overwrite: replace output files that already exist. Without it nothing is
             written when any output file (or a link at its name) exists.
         progress: show a tqdm bar.
+        storage_options: options of ``src``'s filesystem when it is a URL (``s3://``...).
 
     Returns:
         The written files.
@@ -599,13 +641,13 @@ def export_hdf5(
 
     from knonik_torchrl.format import MANIFEST, Dataset, is_dataset
 
-    srcp, dstp = Path(src), Path(dst)
-    if not is_dataset(srcp):
+    srcp, dstp = (os.fspath(src) if is_url(src) else Path(src)), Path(dst)
+    if not is_dataset(srcp, storage_options=storage_options):
         raise EpisodeNotFoundError(
             f"{str(srcp)!r} is not a Knonik dataset (no {MANIFEST}); expected the "
             "output of `knonik convert`"
         )
-    ds = Dataset(srcp)
+    ds = Dataset(srcp, storage_options=storage_options)
     metas = [ds.episode(i).metadata for i in range(len(ds))]
     files = _plan_export(metas)
     for out in files:

@@ -11,6 +11,13 @@ exact on some input (an encoder bug, an odd frame size) falls through to the nex
 Non-image arrays are bit-exact in every preset: a preset whose ``array``, ``gray`` or
 ``depth`` policy holds a lossy chain is rejected.
 
+A :class:`CodecPlan` fixes the chain of each image key for a whole dataset, so that a
+``select="smallest"`` search runs on a few sample episodes (:func:`choose_plan`) instead
+of on every one: :meth:`Preset.with_plan` encodes each planned key with its chain first
+and falls back to the key's own candidates, in order, only when the planned chain cannot
+take the stream or (lossless) does not decode bit for bit. The plan is part of the
+preset's JSON, so a dataset's manifest records it.
+
 Examples:
     >>> from knonik_torchrl.format.codecs import Shuffle, Zstd
     >>> p = Preset("tiny", array=StreamPolicy(((Shuffle(), Zstd(level=3)),)))
@@ -24,6 +31,8 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,18 +59,28 @@ from knonik_torchrl.format.codecs import (
     decode_chain,
     encode_chain,
 )
+from knonik_torchrl.format.codecs.array import Lzma, ZigZag
 from knonik_torchrl.format.spec import ArraySpec, stream_kind
 
 __all__ = [
     "StreamPolicy",
+    "CodecPlan",
+    "PLANNED_KINDS",
+    "choose_plan",
     "Preset",
     "register_preset",
     "get_preset",
     "registered_presets",
     "ARRAY_CANDIDATES",
+    "LOWDIM_CANDIDATES",
 ]
 
 _KINDS = ("rgb", "gray", "depth", "array")
+
+#: Stream kinds a :class:`CodecPlan` covers: image streams, whose candidates are video
+#: codecs that cost seconds per episode each. Low-dimensional arrays keep their
+#: per-episode choice (cheap, and data-dependent).
+PLANNED_KINDS = ("rgb", "gray", "depth")
 
 
 @dataclass(frozen=True)
@@ -94,6 +113,28 @@ class StreamPolicy:
         return cls(
             tuple(chain_from_json(c) for c in obj["candidates"]), obj.get("select", "smallest")
         )
+
+    @property
+    def searches(self) -> bool:
+        """Whether :meth:`encode` tries several candidates (what a codec plan saves)."""
+        return self.select == "smallest" and len(self.candidates) > 1
+
+    def planned(self, key: str, chain: Sequence[Codec]) -> StreamPolicy:
+        """``chain`` first, then this policy's other candidates in order (``select="first"``).
+
+        Raises:
+            CodecError: ``chain`` is lossy and this policy is lossless (a plan cannot
+                make a bit-exact stream lossy).
+        """
+        chain = tuple(chain)
+        if self.lossless and not chain_is_lossless(chain):
+            raise CodecError(
+                f"key {key!r}: the codec plan's chain {_name(chain)} is lossy, but the preset "
+                "stores this key bit-exact; plan a lossless chain for it (e.g. "
+                f"{_name(self.candidates[0])}) or use a lossy preset"
+            )
+        rest = tuple(c for c in self.candidates if c != chain)
+        return StreamPolicy((chain, *rest), select="first")
 
     def encode(self, key: str, array: np.ndarray) -> tuple[CodecChain, bytes]:
         """Encode ``array`` with the chosen candidate; returns ``(chain, data)``.
@@ -133,6 +174,151 @@ def _name(chain: Sequence[Codec]) -> str:
     return "+".join(str(c) for c in chain)
 
 
+_PLAN_SOURCES = ("user", "sample", "dataset")
+
+
+@dataclass(frozen=True)
+class CodecPlan:
+    """The codec chain of each planned key, chosen once for a dataset.
+
+    Attributes:
+        chains: key -> the chain its episodes are encoded with.
+        source: ``"sample"`` (:func:`choose_plan` on sample episodes), ``"dataset"``
+            (the chains a dataset's episodes already use) or ``"user"`` (given).
+        sample: what the plan was chosen on (episode names), for the record.
+        votes: key -> chain (``str`` of it) -> sample episodes whose search it won.
+
+    Examples:
+        >>> plan = CodecPlan.from_chains({"obs/rgb": ["ffv1"]})
+        >>> plan.chains["obs/rgb"]
+        (FFV1(level=3),)
+        >>> CodecPlan.from_json(plan.to_json()) == plan
+        True
+    """
+
+    chains: Mapping[str, CodecChain]
+    source: str = "user"
+    sample: tuple[str, ...] = ()
+    votes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.source not in _PLAN_SOURCES:
+            raise CodecError(
+                f"CodecPlan.source must be one of {list(_PLAN_SOURCES)}, got {self.source!r}"
+            )
+        object.__setattr__(self, "chains", {str(k): tuple(c) for k, c in self.chains.items()})
+        object.__setattr__(self, "sample", tuple(str(s) for s in self.sample))
+        for chain in self.chains.values():
+            check_chain(chain)
+
+    @classmethod
+    def from_chains(cls, chains: Mapping[str, Any], *, source: str = "user") -> CodecPlan:
+        """A plan from ``{key: chain}``, each chain a list of codec names or
+        ``{"name", "configuration"}`` objects (what ``--codec-plan JSON`` takes).
+
+        Raises:
+            CodecError: not a mapping of keys to codec chains, or a chain is invalid.
+            UnknownCodecError: a codec name is not registered.
+        """
+        if not isinstance(chains, Mapping):
+            raise CodecError(
+                f"codec plan: expected an object mapping keys to codec chains, e.g. "
+                f'{{"obs/agentview_rgb": ["ycocg_x264"]}}, got {type(chains).__name__}'
+            )
+        parsed: dict[str, CodecChain] = {}
+        for key, chain in chains.items():
+            if isinstance(chain, (str, Mapping)):
+                chain = [chain]
+            if not isinstance(chain, Sequence) or not chain:
+                raise CodecError(
+                    f"codec plan: key {key!r}: expected a list of codecs (names or "
+                    f'{{"name", "configuration"}} objects), got {chain!r}'
+                )
+            parsed[str(key)] = chain_from_json(chain)
+        return cls(parsed, source=source)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "chains": {k: chain_to_json(c) for k, c in self.chains.items()},
+            "source": self.source,
+            "sample": list(self.sample),
+            "votes": {k: dict(v) for k, v in self.votes.items()},
+        }
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, Any]) -> CodecPlan:
+        plan = cls.from_chains(obj["chains"], source=obj.get("source", "user"))
+        votes = {
+            str(k): {str(c): int(n) for c, n in v.items()} for k, v in obj.get("votes", {}).items()
+        }
+        return dataclasses.replace(plan, sample=tuple(obj.get("sample", ())), votes=votes)
+
+    def describe(self) -> str:
+        """One line per key: its chain and, for a chosen plan, the votes it had.
+
+        Examples:
+            >>> print(CodecPlan.from_chains({"obs/rgb": ["ffv1"]}).describe())
+            obs/rgb: ffv1(level=3)
+        """
+        lines = []
+        for key, chain in self.chains.items():
+            votes = self.votes.get(key, {})
+            won = votes.get(_name(chain))
+            note = f" (won {won} of {sum(votes.values())} sample episodes)" if votes else ""
+            lines.append(f"{key}: {_name(chain)}{note}")
+        return "\n".join(lines)
+
+
+def choose_plan(
+    preset: Preset,
+    episodes: Sequence[Mapping[str, tuple[ArraySpec, CodecChain]]],
+    *,
+    source: str = "sample",
+    sample: Sequence[str] = (),
+) -> CodecPlan:
+    """The plan a full search would pick most often: per image key whose policy searches
+    (:attr:`StreamPolicy.searches`), the chain that won the most of ``episodes``; a tie
+    goes to the candidate listed first.
+
+    Args:
+        preset: the preset whose policies were searched.
+        episodes: per episode, ``{key: (spec of the array, chain the search kept)}``
+            (e.g. from :func:`~knonik_torchrl.format.encode_episode` with ``preset``).
+
+    Keyword Args:
+        source: recorded in the plan (``"sample"`` or ``"dataset"``).
+        sample: names of the episodes, recorded in the plan.
+
+    Examples:
+        >>> spec = ArraySpec("uint8", (8, 16, 16, 3))
+        >>> won = [{"cam": (spec, (FFV1(),))}, {"cam": (spec, (Bytes(), Zstd(19)))},
+        ...        {"cam": (spec, (FFV1(),))}]
+        >>> choose_plan(get_preset("lossless"), won).chains["cam"]
+        (FFV1(level=3),)
+    """
+    votes: dict[str, Counter[CodecChain]] = {}
+    order: dict[str, list[CodecChain]] = {}
+    for episode in episodes:
+        for key, (spec, chain) in episode.items():
+            if stream_kind(spec) not in PLANNED_KINDS:
+                continue
+            policy = preset.base_policy(key, spec)
+            if not policy.searches:
+                continue
+            votes.setdefault(key, Counter())[tuple(chain)] += 1
+            order[key] = list(policy.candidates)
+    chains: dict[str, CodecChain] = {}
+    for key, counts in votes.items():
+        rank = {c: i for i, c in enumerate(order[key])}
+        chains[key] = min(counts, key=lambda c: (-counts[c], rank.get(c, len(rank))))
+    return CodecPlan(
+        chains,
+        source=source,
+        sample=tuple(sample),
+        votes={k: {_name(c): n for c, n in v.items()} for k, v in votes.items()},
+    )
+
+
 # Exactly invertible chains for low-dimensional arrays; trying all is cheap.
 ARRAY_CANDIDATES: tuple[CodecChain, ...] = (
     (Bytes(), Zstd(19)),
@@ -144,6 +330,25 @@ ARRAY_CANDIDATES: tuple[CodecChain, ...] = (
     (Delta(), Bytes(order="F"), Zstd(19)),
 )
 
+# The ``array`` kind (low-dim keys): those, plus delta of delta, zigzag and planes from
+# the most significant byte, with zstd 19 and with LZMA (0.7% smaller on LIBERO
+# ``states``, ~50x slower to decode). encode_episode ranks them at zstd 3 and encodes
+# only the best (format/codecs/rank.py); LIBERO-Object low-dim 2.01x (bench_lowdim.py).
+_MSB = Shuffle(order="F", msb_first=True)
+LOWDIM_CANDIDATES: tuple[CodecChain, ...] = (
+    *ARRAY_CANDIDATES,
+    (_MSB, Zstd(19)),
+    (_MSB, Lzma()),
+    (Bytes(), Lzma()),
+    (Bytes(order="F"), Lzma()),
+    (Delta(), ZigZag(), _MSB, Zstd(19)),
+    (Delta(), ZigZag(), _MSB, Lzma()),
+    (Delta(), Delta(), ZigZag(), Shuffle(order="F"), Zstd(19)),
+    (Delta(), Delta(), ZigZag(), Shuffle(order="F"), Lzma()),
+    (Delta(), Delta(), ZigZag(), _MSB, Zstd(19)),
+    (Delta(), Delta(), ZigZag(), _MSB, Lzma()),
+)
+
 
 @dataclass(frozen=True)
 class Preset:
@@ -153,9 +358,10 @@ class Preset:
     rgb: StreamPolicy = field(default_factory=lambda: StreamPolicy(ARRAY_CANDIDATES))
     gray: StreamPolicy = field(default_factory=lambda: StreamPolicy(ARRAY_CANDIDATES))
     depth: StreamPolicy = field(default_factory=lambda: StreamPolicy(ARRAY_CANDIDATES))
-    array: StreamPolicy = field(default_factory=lambda: StreamPolicy(ARRAY_CANDIDATES))
+    array: StreamPolicy = field(default_factory=lambda: StreamPolicy(LOWDIM_CANDIDATES))
     keys: Mapping[str, StreamPolicy] = field(default_factory=dict)
     description: str = ""
+    plan: CodecPlan | None = None
 
     def __post_init__(self) -> None:
         for kind in ("gray", "depth", "array"):
@@ -164,13 +370,38 @@ class Preset:
                     f"preset {self.name!r}: the {kind!r} policy holds a lossy codec chain; "
                     "non-image arrays must stay bit-exact, use lossy codecs for 'rgb' only"
                 )
+        chains = {} if self.plan is None or not self.lossless else self.plan.chains
+        lossy = [(k, c) for k, c in chains.items() if not chain_is_lossless(c)]
+        if lossy:
+            raise CodecError(
+                f"preset {self.name!r}: the codec plan gives key {lossy[0][0]!r} the lossy "
+                f"chain {_name(lossy[0][1])}, but the preset is lossless; plan a lossless "
+                "chain for it or use a lossy preset"
+            )
 
-    def policy_for(self, key: str, spec: ArraySpec) -> StreamPolicy:
-        """The policy for ``key`` (a per-key override, else by :func:`stream_kind`)."""
+    def base_policy(self, key: str, spec: ArraySpec) -> StreamPolicy:
+        """The policy for ``key`` without the plan (a per-key override, else by kind)."""
         if key in self.keys:
             return self.keys[key]
         policy: StreamPolicy = getattr(self, stream_kind(spec))
         return policy
+
+    def policy_for(self, key: str, spec: ArraySpec) -> StreamPolicy:
+        """The policy for ``key``: :meth:`base_policy`, led by the plan's chain if planned."""
+        policy = self.base_policy(key, spec)
+        if self.plan is not None and key in self.plan.chains:
+            return policy.planned(key, self.plan.chains[key])
+        return policy
+
+    def with_plan(self, plan: CodecPlan | None) -> Preset:
+        """This preset with ``plan`` (``None``: without one); same name."""
+        return dataclasses.replace(self, plan=plan)
+
+    @property
+    def searches(self) -> bool:
+        """Whether some image policy tries several candidates, so a plan would save work."""
+        kinds = [getattr(self, k) for k in PLANNED_KINDS]
+        return any(p.searches for p in [*kinds, *self.keys.values()])
 
     @property
     def lossless(self) -> bool:
@@ -179,19 +410,23 @@ class Preset:
         )
 
     def to_json(self) -> dict[str, Any]:
+        plan = {} if self.plan is None else {"codec_plan": self.plan.to_json()}
         return {
             "name": self.name,
             "description": self.description,
             **{kind: getattr(self, kind).to_json() for kind in _KINDS},
             "keys": {k: p.to_json() for k, p in self.keys.items()},
+            **plan,
         }
 
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> Preset:
+        plan = obj.get("codec_plan")
         return cls(
             name=obj["name"],
             description=obj.get("description", ""),
             keys={k: StreamPolicy.from_json(v) for k, v in obj.get("keys", {}).items()},
+            plan=None if plan is None else CodecPlan.from_json(plan),
             **{kind: StreamPolicy.from_json(obj[kind]) for kind in _KINDS if kind in obj},
         )
 
@@ -244,17 +479,26 @@ register_preset(
     )
 )
 # Lossy settings measured on LIBERO-Object 128x128 frames (benchmarks/bench_codecs.py):
-# 4:4:4 beats 4:2:0 at equal size for this content, and tune=psnr gains ~0.7 dB.
+# 4:4:4 beats 4:2:0 at equal size for this content, and tune=psnr gains ~0.7 dB. At equal
+# PSNR per camera, 10-bit coding saves 3-6% and a stronger macroblock tree (qcomp 0.5:
+# the static background coded once, well) plus finer chroma (offset -2) another 2-5%;
+# x265 4:4:4 (slow, tune=psnr) needs 3-10% more bytes, SVT-AV1 (4:2:0) 11-15% more.
+# crf 23.5 keeps the mean camera PSNR of the earlier 8-bit crf 23 (+0.1 dB) with ~8%
+# fewer camera bytes. Datasets written before keep their recorded 8-bit chains.
+_LOSSY_X264 = X264(
+    crf=23.5,
+    pix_fmt_name="yuv444p10le",
+    preset="veryslow",
+    tune="psnr",
+    params="qcomp=0.5:chroma-qp-offset=-2",
+)
 register_preset(
     Preset(
         "lossy",
-        rgb=StreamPolicy(
-            ((X264(crf=23.0, pix_fmt_name="yuv444p", preset="veryslow", tune="psnr"),),),
-            select="first",
-        ),
+        rgb=StreamPolicy(((_LOSSY_X264,),), select="first"),
         gray=StreamPolicy(_LOSSLESS_PLANE),
         depth=StreamPolicy(_LOSSLESS_PLANE),
-        description="4:4:4 H.264, about 39 dB PSNR, for cameras; other arrays bit-exact",
+        description="4:4:4 10-bit H.264, about 39 dB PSNR, for cameras; other arrays bit-exact",
     )
 )
 register_preset(

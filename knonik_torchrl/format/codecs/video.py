@@ -631,10 +631,20 @@ class _LossyVideo(_Video):
 @register_codec
 @dataclass(frozen=True)
 class X264(_LossyVideo):
-    """Lossy H.264 (libx264) with ``crf`` and ``pix_fmt`` ``yuv444p`` or ``yuv420p``.
+    """Lossy H.264 (libx264) with ``crf`` and ``pix_fmt`` ``yuv444p``, ``yuv420p`` or their
+    10-bit forms (``yuv444p10le``, ``yuv420p10le``).
 
     ``tune="psnr"`` turns off psycho-visual tuning: about 0.7 dB more PSNR at equal size
-    on LIBERO frames (at a higher ``crf`` for the same size).
+    on LIBERO frames (at a higher ``crf`` for the same size). 10-bit coding of the 8-bit
+    frames (a finer RGB->YUV conversion, more precise prediction) saves 3-6% at equal
+    PSNR there. ``params`` passes ``x264-params`` (``"qcomp=0.5:chroma-qp-offset=-2"``);
+    it is left out of the JSON when empty, so chains without it serialise as before.
+
+    Examples:
+        >>> X264(params="qcomp=0.5").options()["x264-params"]
+        'qcomp=0.5'
+        >>> "params" in X264().to_json()["configuration"]
+        False
     """
 
     name: ClassVar[str] = "x264"
@@ -645,13 +655,22 @@ class X264(_LossyVideo):
     preset: str = "slow"
     full_range: bool = True
     tune: str = ""
+    params: str = ""
 
     def pix_fmt(self, spec: ArraySpec) -> str:
         return self.pix_fmt_name
 
     def options(self) -> dict[str, str]:
         opts = {"crf": str(self.crf), "preset": self.preset}
-        return {**opts, "tune": self.tune} if self.tune else opts
+        if self.tune:
+            opts["tune"] = self.tune
+        return {**opts, "x264-params": self.params} if self.params else opts
+
+    def to_json(self) -> dict[str, Any]:
+        out = super().to_json()
+        if not self.params:
+            del out["configuration"]["params"]
+        return out
 
 
 @register_codec

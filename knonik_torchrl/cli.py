@@ -35,6 +35,21 @@ def _parse_range(text: str) -> list[int]:
     return sorted(out)
 
 
+def _byte_size(option: str) -> Callable[[str], int]:
+    """An argparse type for a byte size such as ``20GB`` or ``512MiB`` (``option`` names it)."""
+
+    def parse(text: str) -> int:
+        from knonik_torchrl.storages.sizes import parse_size  # imports torch: only when given
+
+        try:
+            return int(parse_size(text, name=option) or 0)  # a str is never None
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = "byte size"
+    return parse
+
+
 #: The one rule for boolean VALUEs of KEY=VALUE options (case-insensitive).
 _TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
 _BOOLEAN = "a boolean: use true/false, yes/no or 1/0"
@@ -120,6 +135,63 @@ def _parse_key_values(option: str, items: Sequence[str] | None, target: type) ->
     return out
 
 
+def _parse_storage_options(text: str | None) -> dict[str, Any] | None:
+    """``--storage-options``: a JSON object (or ``@FILE`` holding one) of fsspec options.
+
+    Raises:
+        StorageURLError: not JSON, not an object, or an unreadable ``@FILE`` (names the
+            flag).
+
+    Examples:
+        >>> _parse_storage_options('{"anon": true}'), _parse_storage_options(None)
+        ({'anon': True}, None)
+        >>> _parse_storage_options("anon=true")
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.StorageURLError: --storage-options 'anon=true': not valid JSON (Expecting value: line 1 column 1 (char 0)); give a JSON object, e.g. '{"endpoint_url": "http://127.0.0.1:9000", "key": "...", "secret": "..."}', or @FILE holding one
+    """  # noqa: E501
+    import json
+
+    from knonik_torchrl.errors import StorageURLError
+
+    if text is None:
+        return None
+    example = (
+        'give a JSON object, e.g. \'{"endpoint_url": "http://127.0.0.1:9000", "key": "...", '
+        '"secret": "..."}\', or @FILE holding one'
+    )
+    raw = text
+    if text.startswith("@"):
+        try:
+            raw = Path(text[1:]).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise StorageURLError(
+                f"--storage-options {text!r}: cannot read {text[1:]!r} ({exc.strerror}); {example}"
+            ) from None
+    try:
+        value = json.loads(raw)
+    except ValueError as exc:
+        raise StorageURLError(
+            f"--storage-options {text!r}: not valid JSON ({exc}); {example}"
+        ) from None
+    if not isinstance(value, dict):
+        raise StorageURLError(
+            f"--storage-options {text!r}: expected a JSON object, got {type(value).__name__}; "
+            f"{example}"
+        )
+    return value
+
+
+def _add_storage_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--storage-options", default=None, metavar="JSON",
+        help="options of the filesystem of a dataset URL (s3://, gs://, az://, memory://...), "
+        "as a JSON object passed to fsspec.filesystem(protocol, **options), e.g. "
+        '\'{"endpoint_url": "http://127.0.0.1:9000", "key": "...", "secret": "..."}\'; '
+        "@FILE reads it from a file (keeps secrets off the command line)",
+    )
+
+
 # --- format: info, verify (issue: format) -----------------------------------------
 def _register_format(sub: argparse._SubParsersAction) -> None:
     info = sub.add_parser(
@@ -130,6 +202,7 @@ def _register_format(sub: argparse._SubParsersAction) -> None:
     )
     info.add_argument("path", metavar="PATH", help="dataset directory or one .knk episode file")
     info.add_argument("--json", action="store_true", help="print the summary as JSON instead")
+    _add_storage_options(info)
     info.set_defaults(func=_cmd_info)
 
     verify = sub.add_parser(
@@ -141,6 +214,7 @@ def _register_format(sub: argparse._SubParsersAction) -> None:
     )
     verify.add_argument("path", metavar="PATH", help="dataset directory or one .knk episode file")
     verify.add_argument("--deep", action="store_true", help="also decode every array (slower)")
+    _add_storage_options(verify)
     verify.set_defaults(func=_cmd_verify)
     upgrade = sub.add_parser(
         "upgrade",
@@ -151,6 +225,7 @@ def _register_format(sub: argparse._SubParsersAction) -> None:
         "write. A current dataset is left as it is.",
     )
     upgrade.add_argument("path", metavar="DS", help="dataset directory")
+    _add_storage_options(upgrade)
     upgrade.set_defaults(func=_cmd_upgrade)
 
 
@@ -159,7 +234,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     from knonik_torchrl.format.inspect import dataset_info, format_info
 
-    info = dataset_info(args.path)
+    info = dataset_info(args.path, storage_options=_parse_storage_options(args.storage_options))
     print(json.dumps(info, indent=1) if args.json else format_info(info))
     return 0
 
@@ -167,7 +242,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_upgrade(args: argparse.Namespace) -> int:
     from knonik_torchrl.format.dataset import upgrade_dataset
 
-    changed = upgrade_dataset(args.path)
+    changed = upgrade_dataset(
+        args.path, storage_options=_parse_storage_options(args.storage_options)
+    )
     print(f"{args.path}: " + ("upgraded the manifest" if changed else "already current"))
     return 0
 
@@ -176,7 +253,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     from knonik_torchrl.format.inspect import verify_path
 
     # verify_path reports every episode's problem (a bad one does not stop the others)
-    report = verify_path(args.path, deep=args.deep)
+    report = verify_path(
+        args.path, deep=args.deep, storage_options=_parse_storage_options(args.storage_options)
+    )
     for index, message in report.problems:
         where = "dataset" if index is None else f"episode {index}"
         print(f"CORRUPT {where}: {message}")
@@ -214,7 +293,9 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         print(report.summary())
         return 0
     report = convert(args.src, args.dst, preset=args.preset, workers=args.workers,
-                     engine=args.engine, ray_address=args.ray_address)
+                     engine=args.engine, ray_address=args.ray_address,
+                     codec_plan=args.codec_plan, plan_episodes=args.plan_episodes,
+                     storage_options=_parse_storage_options(args.storage_options))
     print(report.summary())
     return 0
 
@@ -222,7 +303,9 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 def _cmd_export_hdf5(args: argparse.Namespace) -> int:
     from knonik_torchrl.envs.convert import export_hdf5
 
-    for path in export_hdf5(args.src, args.dst, overwrite=args.overwrite):
+    options = _parse_storage_options(args.storage_options)
+    for path in export_hdf5(args.src, args.dst, overwrite=args.overwrite,
+                            storage_options=options):
         print(path)
     return 0
 
@@ -234,6 +317,16 @@ def _cmd_export_lerobot(args: argparse.Namespace) -> int:
     print(export_lerobot(args.src, args.dst, fps=args.fps, vcodec=args.vcodec, crf=crf,
                          keys=args.keys, overwrite=args.overwrite))
     return 0
+
+
+def _codec_plan_arg(text: str) -> str | dict[str, Any]:
+    """``--codec-plan``: auto, search, a JSON object or a JSON file (a usage error if not)."""
+    from knonik_torchrl.envs.codec_plan import parse_codec_plan
+
+    try:
+        return parse_codec_plan(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _register_libero(sub: argparse._SubParsersAction) -> None:
@@ -265,6 +358,17 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    help="Ray cluster to run on with --engine ray ('auto', 'ray://HEAD:10001', "
                    "'HEAD:6379'); its nodes must read SRC at the same path. Default: start a "
                    "local Ray instance")
+    c.add_argument("--codec-plan", default="auto", metavar="PLAN", type=_codec_plan_arg,
+                   help="how each camera's codec is chosen. 'auto' (default): once per "
+                   "dataset, the winner of a full search on --plan-episodes sample episodes "
+                   "(recorded in DST's manifest and reused when resuming or appending), then "
+                   "one encode per stream; 'search': every candidate codec on every episode "
+                   "(the smallest per episode, several times slower); or a JSON object or "
+                   "file mapping keys to codec chains, e.g. "
+                   "'{\"obs/eye_in_hand_rgb\": [\"ffv1\"]}'")
+    c.add_argument("--plan-episodes", type=int, default=3, metavar="N",
+                   help="sample episodes --codec-plan auto searches (default 3)")
+    _add_storage_options(c)
     c.set_defaults(func=_cmd_convert)
     e = sub.add_parser(
         "export-hdf5",
@@ -280,6 +384,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--overwrite", action="store_true",
                    help="replace output files that already exist in DST (default: refuse, "
                    "naming the file, and write nothing)")
+    _add_storage_options(e)
     e.set_defaults(func=_cmd_export_hdf5)
     x = sub.add_parser(
         "export-lerobot",
@@ -340,6 +445,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         loader_kwargs["cache"] = args.cache
     if args.max_active_episodes is not None:
         loader_kwargs["max_active_episodes"] = args.max_active_episodes
+    for name in ("cache_limit", "tier_limit"):
+        if getattr(args, name) is not None:
+            loader_kwargs[name] = getattr(args, name)
+    storage_options = _parse_storage_options(args.storage_options)
+    if storage_options is not None:
+        loader_kwargs["storage_options"] = storage_options
     config = TrainConfig(
         policy_overrides=_policy_overrides(args.policy_set),
         data=args.data,
@@ -454,6 +565,15 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
                    help="Knonik decoded-episode cache (loader default when omitted)")
     p.add_argument("--max-active-episodes", type=int, default=None,
                    help="cap on decoded episodes resident at once (Knonik loader)")
+    p.add_argument("--cache-limit", type=_byte_size("--cache-limit"), default=None,
+                   metavar="BYTES", help="disk budget of the mmap cache directory, e.g. 20GB "
+                   "or 512MiB: least recently used decoded episodes are evicted, across "
+                   "every process sharing it (Knonik loader, --cache mmap)")
+    p.add_argument("--tier-limit", type=_byte_size("--tier-limit"), default=None,
+                   metavar="BYTES", help="RAM for decoded episodes kept zstd-compressed "
+                   "beside a capped ram cache, e.g. 2GB: an evicted episode comes back "
+                   "without a video decode (Knonik loader, --cache ram)")
+    _add_storage_options(p)
     p.add_argument("--epochs", type=int, default=50, help="epochs (LIBERO: 50)")
     p.add_argument("--batch-size", type=int, default=32, help="windows per batch (LIBERO: 32)")
     p.add_argument("--seq-len", type=int, default=10, help="window length (LIBERO: 10)")
@@ -574,6 +694,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
                        "every flag), e.g. task_failed,nan_values,exact_duplicate")
     score.add_argument("--episodes", type=_parse_range, metavar="RANGE",
                        help="score only these episodes, e.g. '0-9' or '0,3,5'")
+    _add_storage_options(score)
     score.set_defaults(func=_cmd_score)
 
     ann = sub.add_parser(
@@ -602,6 +723,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
     ann.add_argument("--json", metavar="PATH", help="also write every annotation as JSON")
     ann.add_argument("--episodes", type=_parse_range, metavar="RANGE",
                      help="annotate only these episodes, e.g. '0-9'")
+    _add_storage_options(ann)
     ann.set_defaults(func=_cmd_annotate)
 
 
@@ -632,7 +754,8 @@ def _cmd_score(args: argparse.Namespace) -> int:
     th = defaults.replace(**changes)
     scores = score_dataset(args.dataset, thresholds=th, write=args.write,
                            workers=args.workers, episodes=args.episodes,
-                           progress=_progress("score"))
+                           progress=_progress("score"),
+                           storage_options=_parse_storage_options(args.storage_options))
     print(format_table(scores, show_all=args.all))
     print("stored in the dataset" if args.write else "dry run: nothing stored (use --write)")
     if args.json:
@@ -657,7 +780,8 @@ def _cmd_annotate(args: argparse.Namespace) -> int:
             bddl = f.read()
     anns = annotate_dataset(args.dataset, describer=describer, bddl=bddl,
                             write=not args.dry_run, episodes=args.episodes,
-                            progress=_progress("annotate"))
+                            progress=_progress("annotate"),
+                            storage_options=_parse_storage_options(args.storage_options))
     matched = sum(a.get("phase_log_agreement", {}).get("matched", 0) for a in anns)
     total = sum(a.get("phase_log_agreement", {}).get("total", 0) for a in anns)
     tags: dict[str, int] = {}

@@ -22,6 +22,8 @@ __all__ = [
     "VisionLanguageUnavailableError",
     "DiskFullError",
     "DependencyUnavailableError",
+    "StorageURLError",
+    "CommitConflictError",
 ]
 
 
@@ -86,3 +88,11 @@ class DiskFullError(KnonikError, OSError):
     Raised as ``DiskFullError(errno, message)``, so ``exc.errno`` and ``except OSError``
     work as for the original error.
     """
+
+
+class StorageURLError(KnonikError, ValueError):
+    """A dataset URL names a protocol fsspec does not know, or its storage options are bad."""
+
+
+class CommitConflictError(KnonikError, RuntimeError):
+    """Writers on an object store raced for one manifest commit and this one gave up."""

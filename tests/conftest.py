@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+from s3_fixtures import s3_bucket, s3_server  # noqa: F401  (S3 API fixtures, tests/s3_fixtures.py)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])

@@ -38,7 +38,7 @@ from knonik_torchrl.format import (
 )
 from knonik_torchrl.format.codecs import Bytes, Zstd
 from knonik_torchrl.format.dataset import read_episode_file
-from knonik_torchrl.format.episode import ALIGNMENT, MAGIC, PREAMBLE_SIZE
+from knonik_torchrl.format.episode import ALIGNMENT, MAGIC, PREAMBLE_SIZE, header_json
 
 FAST = Preset(
     "test-fast", rgb=StreamPolicy(((Bytes(), Zstd(3)),)), array=StreamPolicy(((Bytes(), Zstd(3)),))
@@ -112,7 +112,7 @@ def test_decode_workspace_from_the_manifest(tmp_path, episode_factory):
 def test_is_dataset_is_the_one_probe(small_dataset, tmp_path):
     path, _ = small_dataset
     assert is_dataset(path) and is_dataset(str(path)) and is_dataset(f"file://{path}")
-    assert not is_dataset(f"s3://bucket/{path.name}")  # not supported yet: not a dataset
+    assert not is_dataset(f"memory://knonik-probe/{path.name}")  # an fsspec URL, no dataset
     (tmp_path / "empty").mkdir()
     (tmp_path / "dir_manifest" / MANIFEST).mkdir(parents=True)
     (tmp_path / "task0.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")
@@ -269,7 +269,7 @@ def test_unknown_preset_and_codec(tmp_path, small_dataset):
     file = ds.file(0)
     data = open(file, "rb").read()
     header = data[PREAMBLE_SIZE : PREAMBLE_SIZE + int.from_bytes(data[12:16], "little")]
-    obj = json.loads(header)
+    obj = json.loads(header_json(file, header, int.from_bytes(data[8:12], "little")))
     key = next(iter(obj["arrays"]))
     obj["arrays"][key]["codecs"][0]["name"] = "mystery"
     _rewrite_header(file, data, obj)

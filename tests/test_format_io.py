@@ -133,6 +133,8 @@ RENAME_EXCEPTIONS = {
     ("study/runner.py", "_stage_demos"): "h5py copies demo groups into a path",
     ("storages/entries.py", "write_entry"): "decoded-cache entries: no fsync on purpose "
     "(a lost entry is decoded again), mode set by the cache",
+    ("storages/disk_budget.py", "_evict"): "moves a whole decoded-episode directory out of "
+    "readers' sight before removing it; nothing is written",
     ("envs/collect.py", "_run_job"): "not migrated yet (collector's failure marker)",
     ("trainers/offline.py", "_write_json"): "not migrated yet (rewritten in parallel)",
 }

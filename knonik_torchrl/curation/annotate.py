@@ -103,6 +103,7 @@ def annotate_dataset(
     write: bool = True,
     episodes: Iterable[int] | None = None,
     progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Annotate the episodes of a Knonik dataset, reading only the keys it needs.
 
@@ -114,13 +115,14 @@ def annotate_dataset(
         write: store each annotation under ``metadata["annotation"]``.
         episodes: only these indices.
         progress: wraps the episode iterator, e.g. ``lambda it, n: tqdm(it, total=n)``.
+        storage_options: options of the filesystem of a dataset URL (``s3://``...).
 
     Returns:
         One annotation per annotated episode, in index order (each with ``episode``).
     """
     from knonik_torchrl.format import Dataset
 
-    ds = Dataset(os.fspath(path))
+    ds = Dataset(os.fspath(path), storage_options=storage_options)
     desc = describer or TemplateDescriber()
     keys = [k for k in (*NEEDED_KEYS, PHASE_LOG_KEY) if k in ds.schema]
     if not isinstance(desc, TemplateDescriber) and DESCRIBE_CAMERA in ds.schema:

@@ -81,11 +81,15 @@ def score_episodes(
     return _combine([analyze_episode(e, m, th) for e, m in zip(eps, metas, strict=True)], th)
 
 
-def _analyze_stored(args: tuple[str, int, ScoreThresholds]) -> tuple[list[SubScore], Fingerprint]:
+def _analyze_stored(
+    args: tuple[str, int, ScoreThresholds, Mapping[str, Any] | None],
+) -> tuple[list[SubScore], Fingerprint]:
+    from functools import partial
+
     from knonik_torchrl.format import Dataset
 
-    path, i, th = args
-    ds = _open(path, Dataset)
+    path, i, th, storage_options = args
+    ds = _open(path, partial(Dataset, storage_options=storage_options))
     return analyze_episode(ds.read_episode(i), ds.episode(i).metadata, th)
 
 
@@ -108,6 +112,7 @@ def score_dataset(
     workers: int = 1,
     episodes: Sequence[int] | None = None,
     progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> list[EpisodeScore]:
     """Score every episode of a Knonik dataset.
 
@@ -121,6 +126,7 @@ def score_dataset(
         workers: processes decoding and checking episodes in parallel (1 = in process).
         episodes: score only these indices (duplicates are then searched among them only).
         progress: wraps the per-episode iterator, e.g. ``lambda it, n: tqdm(it, total=n)``.
+        storage_options: options of the filesystem of a dataset URL (``s3://``...).
 
     Returns:
         One :class:`EpisodeScore` per scored episode, in index order.
@@ -133,9 +139,9 @@ def score_dataset(
 
     th = thresholds or ScoreThresholds()
     root = os.fspath(path)
-    ds = Dataset(root)
+    ds = Dataset(root, storage_options=storage_options)
     idx = list(range(len(ds))) if episodes is None else sorted(set(int(i) for i in episodes))
-    jobs = [(root, i, th) for i in idx]
+    jobs = [(root, i, th, storage_options) for i in idx]
     wrap = progress or (lambda it, n: it)
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:

@@ -15,23 +15,40 @@ of serving data of another dtype, shape or length.
 Lock convention: every write of a dataset file (episode or manifest) happens while
 ``.manifest.lock`` is held (``fcntl.flock``, local disks only); the public methods take
 it, the ``_``-prefixed helpers that write assume it is held.
+
+On an object store (any fsspec URL but ``file://``: :mod:`knonik_torchrl.format.remote`)
+there is no lock. A commit there claims its manifest generation with a conditional
+create of its segment (``If-None-Match: *`` on S3); a writer that loses the race
+re-reads the index and claims the next generation, so concurrent appenders never lose
+an episode (:func:`_commit_unlocked`). Episode objects get a name unique to their
+writer (``episodes/episode_000042-<writer>.knk``, the number being the index first
+tried), so no writer ever overwrites another's, and each is one PUT, before its segment
+and the index. If the index stays at the claimed generation for
+:data:`COMMIT_WAIT_SECONDS` the writer gives up with
+:class:`~knonik_torchrl.errors.CommitConflictError` (or, if the claim is older than
+:data:`STALE_TEMP_SECONDS`, a crashed writer's, removes it and goes on).
 """
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import fcntl
 import json
 import os
+import random
 import re
+import secrets
 import threading
+import time
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 
 from knonik_torchrl.errors import (
+    CommitConflictError,
     CorruptEpisodeError,
     DatasetExistsError,
     DiskFullError,
@@ -45,11 +62,12 @@ from knonik_torchrl.format.episode import (
     EpisodeHeader,
     blob_checksum,
     check_padding,
-    decode_blob,
+    decode_keys,
     dumps_json,
     parse_header,
     parse_preamble,
 )
+from knonik_torchrl.format.fetch import Blobs, Prefetcher, coalesce, plan_read
 from knonik_torchrl.format.io import (
     DISK_FULL_ERRNOS,
     FileSystem,
@@ -68,6 +86,8 @@ from knonik_torchrl.format.manifest import (
 )
 from knonik_torchrl.format.manifest_log import (
     SEGMENT_NAME,
+    CommitConflict,
+    claim_is_stale,
     commit,
     load_document,
     read_index,
@@ -86,6 +106,7 @@ __all__ = [
     "DatasetWriter",
     "EpisodeInfo",
     "MANIFEST",
+    "COMMIT_WAIT_SECONDS",
     "is_dataset",
     "upgrade_dataset",
     "read_episode_file",
@@ -99,6 +120,17 @@ _HEADER_CACHE = 4096
 #: gone, or once it is older than this (pid reused, or written on another host).
 STALE_TEMP_SECONDS = 15 * 60.0
 _EPISODE_NAME = re.compile(r"episode_[0-9]{6,}\.knk")
+#: an object-store writer that finds the index stuck at a generation another writer
+#: claimed gives up after this many seconds (the claimant is between its segment and
+#: its index: normally milliseconds).
+COMMIT_WAIT_SECONDS = 30.0
+#: default bound of the compressed bytes a remote :class:`Dataset` fetches ahead.
+PREFETCH_BYTES = 256 << 20
+_REMOTE_HEAD = 64 << 10  # first read of an episode header on an object store
+_REMOTE_GAP = 64 << 10  # blobs closer than this are fetched in one ranged request
+_LOCAL_GAP = 64  # adjacent blobs only (the alignment padding)
+_WHOLE_FRACTION = 0.5  # a key subset this large of a file: read it whole (one request)
+_T = TypeVar("_T")
 
 
 # -- paths inside the dataset directory ---------------------------------------------------
@@ -168,6 +200,54 @@ def _write_manifest(fs: FileSystem, path: str, manifest: Mapping[str, Any]) -> N
     fs.write_atomic(join(path, MANIFEST), dumps_json(manifest, indent=1).encode("utf-8"))
 
 
+def _unlocked(fs: FileSystem, path: str) -> bool:
+    """Whether ``path`` is on a store without file locks (object stores: claims instead)."""
+    return fs.local_path(path) is None
+
+
+def _commit_unlocked(
+    fs: FileSystem, path: str, attempt: Callable[[dict[str, Any]], _T], what: str
+) -> _T:
+    """Run ``attempt(index)`` (a commit with ``exclusive=True``) until it claims a generation.
+
+    A lost claim (:class:`~knonik_torchrl.format.manifest_log.CommitConflict`) re-reads
+    the index: if it moved, the next generation is tried at once; if not, the winner
+    is between its claim and its index, and the attempt is retried after a short,
+    growing, jittered pause, for at most :data:`COMMIT_WAIT_SECONDS`. A claim older
+    than :data:`STALE_TEMP_SECONDS` is a crashed writer's and is removed.
+
+    Raises:
+        CommitConflictError: the index stayed at a claimed generation too long.
+    """
+    seen: int | None = None
+    deadline = delay = 0.0
+    while True:
+        index = writable_index(fs, path, exclusive=True)
+        try:
+            return attempt(index)
+        except CommitConflict as lost:
+            generation = int(index.get("generation", 0))
+            now = time.monotonic()
+            if generation != seen:
+                seen, deadline, delay = generation, now + COMMIT_WAIT_SECONDS, 0.01
+            elif now > deadline:
+                claim = join(path, lost.file)
+                if claim_is_stale(fs, claim, STALE_TEMP_SECONDS):
+                    fs.remove(claim)
+                    continue
+                raise CommitConflictError(
+                    f"{path}: {what}: another writer created the manifest "
+                    f"segment {claim} claiming generation {lost.generation}, but for "
+                    f"{COMMIT_WAIT_SECONDS:.0f} s the index {join(path, MANIFEST)} has stayed "
+                    f"at generation {generation}; that writer is stalled or crashed after "
+                    f"its claim. Retry later; if no other writer runs, delete {claim} "
+                    f"(writers remove such claims themselves once they are "
+                    f"{STALE_TEMP_SECONDS / 60:.0f} minutes old)"
+                ) from None
+            time.sleep(delay * (0.5 + random.random()))
+            delay = min(delay * 2, 0.5)
+
+
 def _owned_temp(target: str) -> bool:
     return (
         target == MANIFEST
@@ -198,11 +278,11 @@ def verify_episode_bytes(file: str, data: bytes, *, deep: bool = False) -> Episo
     """
     header = parse_header(file, data, len(data))
     check_padding(header, data)
+    if deep:
+        decode_keys(header, header.blobs, {k: header.blob(data, k) for k in header.blobs})
     for key, entry in header.blobs.items():
         blob = header.blob(data, key)
-        if deep:
-            decode_blob(header, key, blob, verify=True)
-        elif blob_checksum(blob) != entry.checksum:
+        if not deep and blob_checksum(blob) != entry.checksum:
             raise CorruptEpisodeError(
                 f"{file}: key {key!r}: checksum mismatch: blob hashes to {blob_checksum(blob)}, "
                 f"header expects {entry.checksum}"
@@ -211,21 +291,25 @@ def verify_episode_bytes(file: str, data: bytes, *, deep: bool = False) -> Episo
 
 
 def read_episode_file(
-    path: str | os.PathLike[str], keys: Sequence[str] | None = None
+    path: str | os.PathLike[str],
+    keys: Sequence[str] | None = None,
+    *,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> tuple[EpisodeHeader, dict[str, np.ndarray]]:
     """Read one ``.knk`` file without its dataset: ``(header, {key: array})``.
 
     Every byte is checked (there is no manifest to compare the header against).
+    ``storage_options`` configure the filesystem of a URL (see :class:`Dataset`).
     """
-    fs, file = get_filesystem(path)
+    fs, file = get_filesystem(path, storage_options)
     data = fs.read_bytes(file)
     header = parse_header(file, data, len(data))
     check_padding(header, data)
-    out = {}
-    for key in header.blobs if keys is None else keys:
+    chosen = list(header.blobs if keys is None else keys)
+    for key in chosen:
         _require_key(header, key)
-        out[key] = decode_blob(header, key, header.blob(data, key))
-    return header, out
+    blobs = {k: header.blob(data, k) for k in header.blob_keys(chosen)}
+    return header, decode_keys(header, chosen, blobs)
 
 
 def _require_key(header: EpisodeHeader, key: str) -> None:
@@ -233,14 +317,17 @@ def _require_key(header: EpisodeHeader, key: str) -> None:
         raise KeyError(f"{header.file}: no key {key!r}; the episode has {sorted(header.blobs)}")
 
 
-def is_dataset(path: str | os.PathLike[str]) -> bool:
+def is_dataset(
+    path: str | os.PathLike[str], *, storage_options: Mapping[str, Any] | None = None
+) -> bool:
     """Whether ``path`` is a Knonik dataset directory: one holding a :data:`MANIFEST` file.
 
     The one probe for "a Knonik dataset, or something else (LIBERO HDF5)". Only the
     file's presence is checked, so a damaged manifest still counts: opening the dataset
     (:class:`Dataset`) reports what is wrong with it. A missing path, a plain file or a
-    directory without a manifest is not a dataset; ``file://`` URLs are read as
-    :class:`Dataset` reads them, other URL schemes (not supported yet) are not datasets.
+    directory without a manifest is not a dataset. URLs are probed as :class:`Dataset`
+    reads them (``storage_options`` configure their filesystem); an unknown protocol
+    or a missing client package raises rather than answering ``False``.
 
     Examples:
         >>> import tempfile
@@ -253,16 +340,15 @@ def is_dataset(path: str | os.PathLike[str]) -> bool:
         >>> is_dataset(d), is_dataset(os.path.join(d, MANIFEST))
         (True, False)
     """
-    try:
-        fs, root = get_filesystem(path)
-    except NotImplementedError:
-        return False
+    fs, root = get_filesystem(path, storage_options)
     manifest = join(root, MANIFEST)
     local = fs.local_path(manifest)
     return os.path.isfile(local) if local is not None else fs.exists(manifest)
 
 
-def upgrade_dataset(path: str | os.PathLike[str]) -> bool:
+def upgrade_dataset(
+    path: str | os.PathLike[str], *, storage_options: Mapping[str, Any] | None = None
+) -> bool:
     """Rewrite a format-version-1 dataset's manifest in the current layout, in place.
 
     The episodes and their files are kept; the entries move into one manifest segment
@@ -281,27 +367,63 @@ def upgrade_dataset(path: str | os.PathLike[str]) -> bool:
         >>> upgrade_dataset(d)
         False
     """
-    fs, root = get_filesystem(path)
+    fs, root = get_filesystem(path, storage_options)
     with _manifest_lock(fs, root):
         index = read_index(fs, root)
         if index["format_version"] != LEGACY_FORMAT_VERSION:
             return False
         with _naming_dataset(root, "cannot upgrade the manifest (it is unchanged)"):
-            upgrade(fs, root, index)
+            try:
+                upgrade(fs, root, index, exclusive=_unlocked(fs, root))
+            except CommitConflict:
+                return False  # another writer upgraded it meanwhile (object stores)
     return True
+
+
+def _schema_for(index: Mapping[str, Any], encoded: EncodedEpisode) -> dict[str, Any]:
+    """The dataset's schema, or (first episode) the one ``encoded`` sets."""
+    return dict(index["schema"]) or {
+        k: ArraySpec(a.spec.dtype, a.spec.shape[1:]).to_json() for k, a in encoded.arrays.items()
+    }
+
+
+def _episode_record(
+    n: int, rel: str, encoded: EncodedEpisode, data: bytes, checksum: str, meta: dict[str, Any]
+) -> dict[str, Any]:
+    """The manifest segment record of episode ``n`` stored as ``rel``."""
+    entry = EpisodeInfo(
+        index=n,
+        file=rel,
+        length=encoded.length,
+        checksum=checksum,
+        nbytes=len(data),
+        raw_nbytes=encoded.raw_nbytes,
+        key_nbytes={k: len(a.data) for k, a in encoded.arrays.items()},
+        codecs={k: [c.name for c in a.chain] for k, a in encoded.arrays.items()},
+        metadata=meta,
+    ).to_json()
+    return {"episode": n, **entry}
 
 
 class Dataset:
     """Read a Knonik dataset directory.
 
     Args:
-        path: the dataset directory (local path or ``file://`` URL).
+        path: the dataset directory: a local path, a ``file://`` URL or any fsspec URL
+            (``s3://bucket/ds``, ``gs://``, ``az://``, ``memory://``).
 
     Keyword Args:
         verify: check each blob's checksum when reading (cheap; on by default).
+        storage_options: options of a URL's filesystem, passed to
+            ``fsspec.filesystem(protocol, **storage_options)`` (S3: ``{"endpoint_url":
+            ..., "key": ..., "secret": ...}``); refused for local paths.
+        prefetch_bytes: most compressed bytes :meth:`prefetch` holds fetched ahead
+            (object stores only; local files are read when decoded).
 
     Raises:
         EpisodeNotFoundError: no manifest at ``path``.
+        StorageURLError: an unknown URL protocol or bad storage options.
+        DependencyUnavailableError: the URL's client package (s3fs...) is missing.
         CorruptEpisodeError: the manifest is not valid (a field of the wrong type or out
             of range, a missing field, an episode file outside the dataset directory).
         UnsupportedFormatVersionError: written by another format version.
@@ -319,13 +441,29 @@ class Dataset:
         ((3, 7), 'demo')
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, verify: bool = True) -> None:
-        self._fs, self.path = get_filesystem(path)
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        verify: bool = True,
+        storage_options: Mapping[str, Any] | None = None,
+        prefetch_bytes: int = PREFETCH_BYTES,
+    ) -> None:
+        self._fs, self.path = get_filesystem(path, storage_options)
         self.verify = verify
+        self.prefetch_bytes = int(prefetch_bytes)
+        self._setup()
+        self.refresh()
+
+    def _setup(self) -> None:
+        #: the URL's storage options (``{}`` for local paths)
+        self.storage_options = dict(getattr(self._fs, "storage_options", {}))
+        #: on an object store (no local file, no lock): ranged reads, prefetch, claims
+        self.remote = _unlocked(self._fs, self.path)
         self._lock = threading.Lock()
         self._headers: OrderedDict[int, EpisodeHeader] = OrderedDict()
         self._segments: dict[str, Any] = {}  # parsed manifest segments (immutable files)
-        self.refresh()
+        self._prefetcher: Prefetcher | None = None
 
     # -- pickling: reopen in workers ------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -333,15 +471,22 @@ class Dataset:
             "path": self.path,
             "fs": self._fs,
             "verify": self.verify,
+            "prefetch_bytes": self.prefetch_bytes,
             "manifest": self._manifest,
         }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self._fs, self.path, self.verify = state["fs"], state["path"], state["verify"]
-        self._lock = threading.Lock()
-        self._headers = OrderedDict()
-        self._segments = {}
+        self.prefetch_bytes = int(state.get("prefetch_bytes", PREFETCH_BYTES))
+        self._setup()
         self._set_manifest(state["manifest"])
+
+    def close(self) -> None:
+        """Stop the background fetches of :meth:`prefetch` and drop what they hold."""
+        with self._lock:
+            prefetcher, self._prefetcher = self._prefetcher, None
+        if prefetcher is not None:
+            prefetcher.close()
 
     def refresh(self) -> None:
         """Re-read the manifest (to see episodes appended since opening).
@@ -498,6 +643,14 @@ class Dataset:
 
     def _commit(self, records: list[dict[str, Any]], what: str) -> None:
         """Commit records that add no episode under the lock, then refresh the view."""
+        if self.remote:
+            fs, path = self._fs, self.path
+            _commit_unlocked(
+                fs, path, lambda index: commit(fs, path, index, records, count=0, exclusive=True),
+                what,
+            )
+            self.refresh()
+            return
         with _manifest_lock(self._fs, self.path):
             index = writable_index(self._fs, self.path)
             with _naming_dataset(self.path, what):
@@ -560,13 +713,25 @@ class Dataset:
             if header is not None:
                 self._headers.move_to_end(j)
                 return header
+        return self._read_head(j)[0]
+
+    def _read_head(self, j: int) -> tuple[EpisodeHeader, bytes]:
+        """Read, check and cache episode ``j``'s header; also returns the bytes read (from
+        offset 0: on an object store the first read is larger, and may hold blobs)."""
         file = self.file(j)
-        size = self._fs.size(file)
-        head = self._fs.read_bytes(file, 0, 4096)
+        if self.remote:  # the manifest knows the size: no HEAD request (checked below)
+            size = int(self._episodes[j].nbytes)
+            head = self._fs.read_bytes(file, 0, min(size, _REMOTE_HEAD))
+        else:
+            size = self._fs.size(file)
+            head = self._fs.read_bytes(file, 0, 4096)
         header_len, _, _ = parse_preamble(file, head, size)
         if PREAMBLE_SIZE + header_len > len(head):
             head = self._fs.read_bytes(file, 0, PREAMBLE_SIZE + header_len)
-        header = self._check_header(j, parse_header(file, head, size))
+        header = self._remember(j, self._check_header(j, parse_header(file, head, size)))
+        return header, head
+
+    def _remember(self, j: int, header: EpisodeHeader) -> EpisodeHeader:
         with self._lock:
             self._headers[j] = header
             while len(self._headers) > _HEADER_CACHE:
@@ -577,8 +742,11 @@ class Dataset:
         """Decode episode ``i``: key -> array of shape ``(length, *step_shape)``.
 
         With ``keys=None`` the whole file is read in one request and every byte of it is
-        checked; with a subset only those blobs are read. Either way the header must
-        agree with the manifest (length, checksum, bytes, every key's dtype and shape).
+        checked; with a subset only those blobs are read: the header (cached), then the
+        blobs in as few ranged requests as their layout allows (:mod:`~knonik_torchrl.
+        format.fetch`), or bytes a :meth:`prefetch` fetched already. Either way the
+        header must agree with the manifest (length, checksum, bytes, every key's dtype
+        and shape).
 
         Raises:
             IndexError: ``i`` out of range.
@@ -593,18 +761,84 @@ class Dataset:
             data = self._fs.read_bytes(file)
             header = self._check_header(j, parse_header(file, data, len(data)))
             check_padding(header, data)
-            return {
-                key: decode_blob(header, key, header.blob(data, key), verify=self.verify)
-                for key in header.blobs
-            }
+            views = {key: header.blob(data, key) for key in header.blobs}
+            return decode_keys(header, header.blobs, views, verify=self.verify)
+        chosen = tuple(keys)
+        prefetcher = self._prefetcher
+        blobs = None if prefetcher is None else prefetcher.take(j, chosen)
+        if blobs is None:
+            blobs = self._fetch_blobs(j, chosen)
         header = self.read_header(j)
-        result: dict[str, np.ndarray] = {}
-        for key in keys:
+        # decode_keys resolves alias columns from the source keys' blobs, which
+        # _fetch_blobs fetched too (header.blob_keys)
+        return decode_keys(header, chosen, blobs, verify=self.verify)
+
+    def _fetch_blobs(self, j: int, keys: tuple[str, ...]) -> Blobs:
+        """The blobs of ``keys`` of episode ``j``, undecoded, in few requests (header cached)."""
+        info, file = self._episodes[j], self.file(j)
+        wanted = sum(int(info.key_nbytes.get(k, 0)) for k in keys)
+        with self._lock:
+            known = j in self._headers
+        if self.remote and plan_read(
+            wanted, int(info.nbytes), header_known=known, whole_fraction=_WHOLE_FRACTION
+        ) == "whole":
+            data = self._fs.read_bytes(file)
+            header = self._remember(j, self._check_header(j, parse_header(file, data, len(data))))
+            for key in keys:
+                _require_key(header, key)
+            return {key: header.blob(data, key) for key in header.blob_keys(keys)}
+        with self._lock:
+            cached = self._headers.get(j)
+        head = b""
+        if cached is None:
+            header, head = self._read_head(j)
+        else:
+            header = cached
+        out: Blobs = {}
+        spans = {}
+        for key in header.blob_keys(keys):  # keys and the keys their aliases repeat
             _require_key(header, key)
             entry = header.blobs[key]
-            blob = self._fs.read_bytes(file, entry.start(header.data_start), entry.nbytes)
-            result[key] = decode_blob(header, key, blob, verify=self.verify)
-        return result
+            lo, hi = entry.start(header.data_start), entry.end(header.data_start)
+            if hi <= len(head):  # came with the header's read
+                out[key] = memoryview(head)[lo:hi]
+            else:
+                spans[key] = (lo, hi)
+        ranges = coalesce(spans.values(), _REMOTE_GAP if self.remote else _LOCAL_GAP)
+        chunks = self._fs.read_ranges([(file, lo, hi - lo) for lo, hi in ranges])
+        starts = [lo for lo, _ in ranges]
+        for key, (lo, hi) in spans.items():
+            r = bisect.bisect_right(starts, lo) - 1
+            out[key] = memoryview(chunks[r])[lo - starts[r] : hi - starts[r]]
+        return out
+
+    def prefetch(self, episodes: Iterable[int], keys: Sequence[str] | None = None) -> None:
+        """Hint: fetch these episodes' compressed ``keys`` (default all) in the background.
+
+        For datasets on object stores: the bytes of each episode (header and wanted
+        blobs, as :meth:`read_episode` with the same ``keys`` reads them) are fetched
+        in I/O threads, most wanted first, while at most :attr:`prefetch_bytes` are
+        held; a later ``read_episode(i, keys)`` decodes them without a request. Each
+        call replaces the standing hint (episodes not in it may be dropped to make
+        room). Local datasets ignore it: the page cache does this job there.
+        """
+        if not self.remote or self.prefetch_bytes <= 0:
+            return
+        chosen = tuple(self._schema) if keys is None else tuple(keys)
+        ids = [self._index(e) for e in episodes]
+        with self._lock:
+            if self._prefetcher is None:
+                self._prefetcher = Prefetcher(
+                    self._fetch_blobs, self._fetch_size, max_bytes=self.prefetch_bytes
+                )
+            prefetcher = self._prefetcher
+        prefetcher.hint(ids, chosen)
+
+    def _fetch_size(self, j: int, keys: tuple[str, ...]) -> int:
+        """Bytes :meth:`_fetch_blobs` holds for ``keys`` of episode ``j`` (from the manifest)."""
+        info = self._episodes[j]
+        wanted = sum(int(info.key_nbytes.get(k, 0)) for k in keys)
+        return int(info.nbytes) if wanted >= _WHOLE_FRACTION * int(info.nbytes) else wanted
 
     def verify_episode(self, i: int, *, deep: bool = False) -> None:
         """Check every byte of episode ``i``'s file; ``deep`` also decodes every blob.
@@ -632,13 +866,18 @@ class DatasetWriter:
     episode is lost. Opening also removes temporary files that crashed writers left
     (:data:`STALE_TEMP_SECONDS`). Files are created with ``0o666`` less the umask.
 
+    On an object store (an fsspec URL) there is no lock: creation is a conditional
+    create of ``manifest.json`` and each commit claims its manifest generation (see the
+    module docstring), so concurrent creators and appenders behave as above too.
+
     Args:
-        path: dataset directory; created if missing.
+        path: dataset directory (local path or fsspec URL); created if missing.
 
     Keyword Args:
         preset: preset name or :class:`~knonik_torchrl.format.Preset` for new episodes
             (when appending, ``None`` keeps the dataset's own preset).
         append: open an existing dataset and add episodes after its last one.
+        storage_options: options of a URL's filesystem (see :class:`Dataset`).
 
     Raises:
         DatasetExistsError: ``path`` already holds a dataset and ``append`` is false.
@@ -664,8 +903,13 @@ class DatasetWriter:
         *,
         preset: str | Preset | None = "lossless",
         append: bool = False,
+        storage_options: Mapping[str, Any] | None = None,
     ) -> None:
-        self._fs, self.path = get_filesystem(path)
+        self._fs, self.path = get_filesystem(path, storage_options)
+        #: the URL's storage options (``{}`` for local paths)
+        self.storage_options = dict(getattr(self._fs, "storage_options", {}))
+        self._unlocked = _unlocked(self._fs, self.path)
+        self._writer_id = secrets.token_hex(4)  # names this writer's objects (object stores)
         chosen = None if preset is None else get_preset(preset)  # unknown names fail first
         exists = (
             f"{self.path}: already holds a Knonik dataset ({MANIFEST} exists); pass "
@@ -676,30 +920,46 @@ class DatasetWriter:
         with _manifest_lock(self._fs, self.path):
             #: names (relative to the dataset) of crashed writers' temporary files removed
             self.removed_temps = _remove_stale_temps(self._fs, self.path)
-            if self._fs.exists(join(self.path, MANIFEST)):  # again, under the lock
+            created = False
+            if not self._fs.exists(join(self.path, MANIFEST)):  # again, under the lock
+                fresh = get_preset("lossless") if chosen is None else chosen
+                created = self._create(empty_manifest(fresh))
+                chosen = fresh if created else chosen
+            if not created:  # the dataset existed (or a concurrent writer just made it)
                 if not append:
                     raise DatasetExistsError(exists)
                 self._manifest = read_index(self._fs, self.path)
-                self.removed_temps += remove_unlisted_segments(self._fs, self.path, self._manifest)
-                if chosen is None:
-                    chosen = self._dataset_preset()
-            else:
-                chosen = get_preset("lossless") if chosen is None else chosen
-                manifest = empty_manifest(chosen)
-                self._episodes_dir()
-                with _naming_dataset(self.path, "cannot create the dataset"):
-                    _write_manifest(self._fs, self.path, manifest)
-                self._manifest = manifest
-        self.preset = chosen
+                stale = STALE_TEMP_SECONDS if self._unlocked else None
+                self.removed_temps += remove_unlisted_segments(
+                    self._fs, self.path, self._manifest, claims_older_than=stale
+                )
+        self.preset = self._dataset_preset() if chosen is None else chosen
         self._closed = False
+
+    def _create(self, manifest: dict[str, Any]) -> bool:
+        """Write a new dataset's manifest; ``False`` if another writer created one first
+        (object stores: a conditional create; locally the lock keeps others out)."""
+        self._episodes_dir()
+        with _naming_dataset(self.path, "cannot create the dataset"):
+            if not self._unlocked:
+                _write_manifest(self._fs, self.path, manifest)
+            else:
+                data = dumps_json(manifest, indent=1).encode("utf-8")
+                try:
+                    self._fs.write_new(join(self.path, MANIFEST), data)
+                except FileExistsError:
+                    return False
+        self._manifest = manifest
+        return True
 
     def _dataset_preset(self) -> Preset:
         name = self._manifest["preset"]
-        try:
-            return get_preset(name)
+        config = self._manifest.get("preset_config")
+        try:  # a recorded codec plan (knonik convert) makes the recorded preset win
+            if not (isinstance(config, dict) and "codec_plan" in config):
+                return get_preset(name)
         except KeyError:
             pass
-        config = self._manifest.get("preset_config")
         try:
             if not isinstance(config, dict):
                 raise TypeError(f"expected an object, got {show_value(config)}")
@@ -764,12 +1024,18 @@ class DatasetWriter:
         """Commit an episode made by :func:`encode_episode`; returns its index.
 
         ``metadata`` is merged over the metadata the episode was encoded with.
+
+        Raises:
+            CommitConflictError: (object stores) other writers kept the manifest from
+                being committed for :data:`COMMIT_WAIT_SECONDS`; nothing was added.
         """
         if self._closed:
             raise ValueError(f"{self.path}: DatasetWriter is closed")
         check_key_layout(encoded.arrays, where=self.path)
         meta = {**encoded.metadata, **check_metadata(metadata)}
         self._check_schema_of({k: a.spec for k, a in encoded.arrays.items()}, where="episode")
+        if self._unlocked:
+            return self._add_unlocked(encoded, meta)
         with _manifest_lock(self._fs, self.path):
             index = writable_index(self._fs, self.path)
             self._manifest = index
@@ -781,35 +1047,53 @@ class DatasetWriter:
             what = f"cannot commit episode {n} (the dataset keeps its {n} episodes)"
             with _naming_dataset(self.path, what):
                 self._fs.write_atomic(join(self.path, rel), data)
-            schema = index["schema"] or {
-                k: ArraySpec(a.spec.dtype, a.spec.shape[1:]).to_json()
-                for k, a in encoded.arrays.items()
-            }
-            entry = EpisodeInfo(
-                index=n,
-                file=rel,
-                length=encoded.length,
-                checksum=checksum,
-                nbytes=len(data),
-                raw_nbytes=encoded.raw_nbytes,
-                key_nbytes={k: len(a.data) for k, a in encoded.arrays.items()},
-                codecs={k: [c.name for c in a.chain] for k, a in encoded.arrays.items()},
-                metadata=meta,
-            ).to_json()
             try:
                 with _naming_dataset(self.path, what):
                     self._manifest = commit(
                         self._fs,
                         self.path,
                         index,
-                        [{"episode": n, **entry}],
+                        [_episode_record(n, rel, encoded, data, checksum, meta)],
                         count=1,
-                        schema=schema,
+                        schema=_schema_for(index, encoded),
                     )
             except BaseException:
                 self._drop_unlisted(rel, n)
                 raise
         return n
+
+    def _add_unlocked(self, encoded: EncodedEpisode, meta: dict[str, Any]) -> int:
+        """:meth:`add_encoded` on an object store: one PUT of the episode under a name only
+        this writer uses, then claims of the next manifest generation until one wins."""
+        data, checksum = encoded.to_bytes(meta)
+        written: list[str] = []
+        committed = False
+
+        def attempt(index: dict[str, Any]) -> int:
+            nonlocal committed
+            self._manifest = index
+            self._check_schema_of({k: a.spec for k, a in encoded.arrays.items()}, where="episode")
+            n = index["num_episodes"]
+            if not written:  # the number is the index first tried; the name stays unique
+                written.append(f"{EPISODES_DIR}/episode_{n:06d}-{self._writer_id}.knk")
+                self._fs.write_atomic(join(self.path, written[0]), data)
+            record = _episode_record(n, written[0], encoded, data, checksum, meta)
+            self._manifest = commit(
+                self._fs, self.path, index, [record], count=1,
+                schema=_schema_for(index, encoded), exclusive=True,
+            )  # fmt: skip
+            committed = True
+            return n
+
+        try:
+            return _commit_unlocked(
+                self._fs, self.path, attempt, "cannot commit an episode (none was added)"
+            )
+        except BaseException:
+            if written and not committed:
+                with contextlib.suppress(OSError):
+                    self._fs.remove(join(self.path, written[0]))
+            raise
 
     def _drop_unlisted(self, rel: str, n: int) -> None:
         """After a failed commit, remove the episode file the manifest would have listed."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,8 +34,12 @@ def _fmt_ratio(ratio: float | None) -> str:
     return "-" if ratio is None else f"{ratio:.2f}x"
 
 
-def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
+def dataset_info(
+    path: str | os.PathLike[str], *, storage_options: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """A JSON-able summary of a dataset directory or a single ``.knk`` file.
+
+    ``storage_options`` configure the filesystem of a URL (see :class:`Dataset`).
 
     Examples:
         >>> import tempfile, numpy as np
@@ -45,9 +50,9 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         0
         >>> info = dataset_info(d)
         >>> info["episodes"], info["steps"], info["keys"]["actions"]["codecs"]
-        (1, 8, {'bytes+zstd': 1})
+        (1, 8, {'shuffle+lzma': 1})
     """
-    fs, p = get_filesystem(path)
+    fs, p = get_filesystem(path, storage_options)
     if _is_episode_file(fs, p):
         data = fs.read_bytes(p)
         header = verify_episode_bytes(p, data)
@@ -77,7 +82,7 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
             "metadata": dict(header.metadata),
             "keys": keys,
         }
-    ds = Dataset(p)
+    ds = Dataset(p, storage_options=storage_options)
     codecs: dict[str, Counter[str]] = {k: Counter() for k in ds.schema}
     for i in range(len(ds)):
         for key, chain in ds.episode(i).codecs.items():
@@ -193,11 +198,17 @@ def _problem(file: str, exc: Exception) -> str:
     return f"{file}: unexpected {type(exc).__name__} while checking: {exc}"
 
 
-def verify_path(path: str | os.PathLike[str], *, deep: bool = False) -> VerifyReport:
+def verify_path(
+    path: str | os.PathLike[str],
+    *,
+    deep: bool = False,
+    storage_options: Mapping[str, Any] | None = None,
+) -> VerifyReport:
     """Check every episode of a dataset (or one ``.knk`` file); never raises on corruption.
 
     ``deep`` decodes every blob as well as checking its checksum. A bad episode does
     not stop the others from being checked; every problem is in the report.
+    ``storage_options`` configure the filesystem of a URL (see :class:`Dataset`).
 
     Raises:
         EpisodeNotFoundError: ``path`` is neither a dataset nor an episode file.
@@ -213,7 +224,7 @@ def verify_path(path: str | os.PathLike[str], *, deep: bool = False) -> VerifyRe
         >>> report.ok, report.checked, report.passed
         (True, 1, 1)
     """
-    fs, p = get_filesystem(path)
+    fs, p = get_filesystem(path, storage_options)
     if _is_episode_file(fs, p):
         try:
             verify_episode_bytes(p, fs.read_bytes(p), deep=deep)
@@ -223,7 +234,7 @@ def verify_path(path: str | os.PathLike[str], *, deep: bool = False) -> VerifyRe
             return VerifyReport(p, 1, [(None, _problem(p, exc))])
         return VerifyReport(p, 1, [])
     try:
-        ds = Dataset(p)
+        ds = Dataset(p, storage_options=storage_options)
     except Exception as exc:  # reported, see _problem
         if isinstance(exc, FileNotFoundError):
             raise

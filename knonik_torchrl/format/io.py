@@ -1,8 +1,11 @@
 """The one interface through which the library touches files.
 
 Everything that reads or writes datasets goes through a :class:`FileSystem`, so that
-datasets on object stores (an fsspec URL such as ``s3://bucket/ds``) need only a new
-implementation here, not a redesign of the format, storage or converter.
+datasets on object stores are one more implementation, not a redesign of the format,
+storage or converter: :func:`get_filesystem` gives local paths (and ``file://`` URLs)
+:class:`LocalFileSystem` and every other fsspec URL (``s3://``, ``gs://``, ``az://``,
+``memory://``...) a :class:`~knonik_torchrl.format.remote.FsspecFileSystem` built from
+``storage_options``.
 
 Local paths use :class:`LocalFileSystem`. Writes are atomic: data goes to a temporary
 file in the same directory, is fsynced, then renamed over the target, so a crash never
@@ -19,23 +22,27 @@ from __future__ import annotations
 import errno
 import os
 import re
+import reprlib
 import secrets
 import stat
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import IO, Protocol, runtime_checkable
+from typing import IO, Any, Protocol, runtime_checkable
 
-from knonik_torchrl.errors import DiskFullError, EpisodeNotFoundError
+from knonik_torchrl.errors import DiskFullError, EpisodeNotFoundError, StorageURLError
 
 __all__ = [
     "DISK_FULL_ERRNOS",
     "TEMP_NAME",
     "FileSystem",
     "LocalFileSystem",
+    "Range",
+    "check_storage_options",
     "create_temp",
     "get_filesystem",
+    "is_url",
     "join",
     "open_atomic",
     "remove_stale_temps",
@@ -53,6 +60,9 @@ TEMP_NAME = re.compile(
 
 _MODE = 0o666  # filtered by the umask (and default ACLs) in the kernel, as open() does
 
+#: One read request: ``(path, offset, length)``; ``length=None`` reads to the end.
+Range = tuple[str, int, int | None]
+
 
 @runtime_checkable
 class FileSystem(Protocol):
@@ -61,8 +71,17 @@ class FileSystem(Protocol):
     def read_bytes(self, path: str, offset: int = 0, length: int | None = None) -> bytes:
         """Read ``length`` bytes from ``offset`` (all of the rest when ``None``)."""
 
+    def read_ranges(self, ranges: Sequence[Range]) -> list[bytes]:
+        """Read several ``(path, offset, length)`` ranges (concurrently where remote)."""
+
     def write_atomic(self, path: str, data: bytes) -> None:
         """Write ``data`` so that ``path`` holds either its old content or all of ``data``."""
+
+    def write_new(self, path: str, data: bytes) -> None:
+        """Create ``path`` holding ``data``, all at once; ``FileExistsError`` if it exists."""
+
+    def modified(self, path: str) -> float | None:
+        """Last modification time (seconds since the epoch), ``None`` if unknown."""
 
     def exists(self, path: str) -> bool: ...
 
@@ -276,8 +295,36 @@ class LocalFileSystem:
         except FileNotFoundError:
             raise EpisodeNotFoundError(f"{path}: no such file") from None
 
+    def read_ranges(self, ranges: Sequence[Range]) -> list[bytes]:
+        return [self.read_bytes(path, offset, length) for path, offset, length in ranges]
+
     def write_atomic(self, path: str, data: bytes) -> None:
         write_atomic(path, data)
+
+    def write_new(self, path: str, data: bytes) -> None:
+        """:func:`write_atomic`, but a hard link instead of a rename: never replaces ``path``."""
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = create_temp(directory, os.path.basename(path))
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.link(tmp, path)  # EEXIST if path exists: the exclusive part
+        except OSError as exc:
+            if exc.errno in DISK_FULL_ERRNOS:
+                raise _disk_full(exc, path, len(data)) from exc
+            raise
+        finally:
+            with suppress(FileNotFoundError):
+                os.unlink(tmp)
+
+    def modified(self, path: str) -> float | None:
+        try:
+            return os.stat(path).st_mtime
+        except FileNotFoundError:
+            raise EpisodeNotFoundError(f"{path}: no such file") from None
 
     def exists(self, path: str) -> bool:
         return os.path.exists(path)
@@ -310,31 +357,86 @@ class LocalFileSystem:
         return (LocalFileSystem, ())
 
 
-def get_filesystem(path: str | os.PathLike[str]) -> tuple[FileSystem, str]:
+def is_url(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a URL with a scheme (``s3://...``, ``file://...``), not a local path.
+
+    Examples:
+        >>> is_url("s3://bucket/ds"), is_url("/data/ds"), is_url("relative/ds")
+        (True, False, False)
+    """
+    text = os.fspath(path)
+    scheme, sep, _ = text.partition("://")
+    return bool(sep) and re.fullmatch(r"[A-Za-z][A-Za-z0-9+.\-]*", scheme) is not None
+
+
+def check_storage_options(options: object, where: str) -> dict[str, Any]:
+    """``options`` as a plain dict of fsspec storage options (``None``: ``{}``).
+
+    Raises:
+        StorageURLError: not a mapping with string keys (names ``where``).
+
+    Examples:
+        >>> check_storage_options({"anon": True}, "s3://b/ds"), check_storage_options(None, "x")
+        ({'anon': True}, {})
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping) or not all(isinstance(k, str) for k in options):
+        shown = reprlib.repr(options)
+        raise StorageURLError(
+            f"{where}: storage options must be a mapping of option names to values, such "
+            f'as {{"endpoint_url": "http://127.0.0.1:9000", "key": ..., "secret": ...}}, '
+            f"got {shown} ({type(options).__name__})"
+        )
+    return dict(options)
+
+
+def get_filesystem(
+    path: str | os.PathLike[str], storage_options: Mapping[str, Any] | None = None
+) -> tuple[FileSystem, str]:
     """Pick the filesystem for ``path`` and return it with the normalised path.
+
+    Local paths and ``file://`` URLs get :class:`LocalFileSystem` (the local code path:
+    file locks, memory maps, atomic renames); any other URL an
+    :class:`~knonik_torchrl.format.remote.FsspecFileSystem` built as
+    ``fsspec.filesystem(protocol, **storage_options)`` (the pandas/zarr convention:
+    ``{"endpoint_url": ..., "key": ..., "secret": ...}`` for S3).
 
     Args:
         path: a local path, or a URL with a scheme (``file://``, ``s3://``, ...).
+        storage_options: options of the URL's fsspec filesystem (``None``: none, or
+            what fsspec's own configuration gives, e.g. ``FSSPEC_S3`` in the environment).
 
     Returns:
-        ``(filesystem, path)``.
+        ``(filesystem, path)``: URLs stay URLs (``s3://bucket/ds``, no trailing ``/``).
 
     Raises:
-        NotImplementedError: for a URL scheme other than ``file://``; remote stores are
-            planned through fsspec and need an implementation of :class:`FileSystem`.
+        StorageURLError: an unknown URL protocol, or storage options given with a
+            local path (they apply to URLs only) or that are not a mapping.
+        DependencyUnavailableError: the protocol's client package (s3fs, gcsfs,
+            adlfs...) is not installed; the message names the extra to install.
 
     Examples:
         >>> fs, p = get_filesystem("/tmp/ds")
         >>> type(fs).__name__, p
         ('LocalFileSystem', '/tmp/ds')
+        >>> fs, p = get_filesystem("memory://bucket/ds/")
+        >>> type(fs).__name__, p
+        ('FsspecFileSystem', 'memory://bucket/ds')
     """
     text = os.fspath(path)
-    if "://" in text:
+    options = check_storage_options(storage_options, text)
+    if is_url(text):
         scheme, rest = text.split("://", 1)
-        if scheme == "file":
-            return LocalFileSystem(), str(Path(rest))
-        raise NotImplementedError(
-            f"{text}: the '{scheme}://' scheme is not supported yet; only local paths and "
-            "file:// URLs are. Copy the dataset to a local directory first."
+        if scheme.lower() != "file":
+            from knonik_torchrl.format.remote import FsspecFileSystem
+
+            return FsspecFileSystem.for_url(text, options)
+        text = rest
+    if options:
+        raise StorageURLError(
+            f"{os.fspath(path)}: storage options {sorted(options)} were given for a "
+            "local path; they configure the fsspec filesystem of a URL (s3://, gs://, ...) "
+            "only: drop them, or give the dataset's URL"
         )
     return LocalFileSystem(), str(Path(text))

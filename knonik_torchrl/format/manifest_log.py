@@ -28,17 +28,29 @@ per level, ``log_FANOUT(N)`` times in all, and the index lists at most
 a rename locally, one PUT on an object store) and deletes of unlisted segments are
 used: no append, no rename of a listed file.
 
+Object stores have no locks. There every commit claims its generation instead: the
+first segment it writes (``segment_<generation>``) is created with a conditional write
+that fails if the object exists (``exclusive=True``: ``FileSystem.write_new``, S3's
+``If-None-Match: *``), and a writer that loses raises :class:`CommitConflict`, re-reads
+the index and tries the next generation (:mod:`knonik_torchrl.format.dataset` drives
+the retries). Only the claim's winner writes the index of that generation, so two
+appenders never lose each other's episodes; the segments a compaction writes after a
+won claim are the winner's alone and are written plainly.
+
 Lock convention: the functions that write expect the dataset's lock held
-(:mod:`knonik_torchrl.format.dataset` takes it).
+(:mod:`knonik_torchrl.format.dataset` takes it), or, on a store without locks,
+``exclusive=True``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import posixpath
 import re
 import stat
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -57,6 +69,7 @@ from knonik_torchrl.format.manifest import (
 __all__ = [
     "FANOUT",
     "SEGMENT_NAME",
+    "CommitConflict",
     "commit",
     "load_document",
     "read_index",
@@ -70,6 +83,15 @@ FANOUT = 16
 #: File names of segments inside :data:`~knonik_torchrl.format.manifest.SEGMENTS_DIR`.
 SEGMENT_NAME = re.compile(r"segment_[0-9]{12,}\.jsonl")
 _RETRIES = 8
+
+
+class CommitConflict(Exception):
+    """Another writer created the segment that claims this commit's generation first."""
+
+    def __init__(self, file: str, generation: int) -> None:
+        super().__init__(file)
+        self.file = file  # relative to the dataset
+        self.generation = generation
 
 
 # -- paths inside the dataset directory ---------------------------------------------------
@@ -113,13 +135,18 @@ def check_file_inside(fs: FileSystem, root: str | None, file: str, what: str) ->
 def read_index(fs: FileSystem, path: str) -> dict[str, Any]:
     """The validated ``manifest.json``: a version-2 index or a version-1 whole document."""
     file = join(path, MANIFEST)
-    if not fs.exists(file):
-        raise EpisodeNotFoundError(
-            f"{path}: no {MANIFEST}; expected a Knonik dataset directory (create one with DatasetWriter)"  # noqa: E501
-        )
+    missing = (
+        f"{path}: no {MANIFEST}; expected a Knonik dataset directory (create one with DatasetWriter)"  # noqa: E501
+    )
+    if fs.local_path(file) is not None and not fs.exists(file):
+        raise EpisodeNotFoundError(missing)
     check_file_inside(fs, real_root(fs, path), file, file)
+    try:  # on an object store: one GET, no existence check first
+        raw = fs.read_bytes(file)
+    except FileNotFoundError:
+        raise EpisodeNotFoundError(missing) from None
     try:
-        obj = json.loads(fs.read_bytes(file).decode("utf-8"))
+        obj = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, integers too long
         raise CorruptEpisodeError(f"{file}: corrupt manifest JSON: {exc}") from None
     except RecursionError:
@@ -139,9 +166,10 @@ def _checked_records(
     seg: Mapping[str, Any],
     cache: dict[str, Any] | None,
     seen: dict[str, int],
+    fetched: Mapping[str, bytes] | None = None,
 ) -> list[Any]:
     """The records of segment ``seg``, validated against the index's schema and range."""
-    records = _segment_records(fs, path, seg, cache)
+    records = _segment_records(fs, path, seg, cache, fetched)
     validate_segment(
         join(path, seg["file"]),
         records,
@@ -153,16 +181,43 @@ def _checked_records(
     return records
 
 
+def _segment_key(seg: Mapping[str, Any]) -> str:
+    return f"{seg['file']}\0{seg['checksum']}"
+
+
+def _prefetch_segments(
+    fs: FileSystem, path: str, index: Mapping[str, Any], cache: dict[str, Any] | None
+) -> dict[str, bytes]:
+    """The bytes of the listed segments not in ``cache``, read at once (object stores:
+    concurrent requests instead of one round trip each); ``{}`` on local disks, or if
+    one vanished meanwhile (the reads one by one then report it)."""
+    todo = [s for s in index["segments"] if cache is None or _segment_key(s) not in cache]
+    if len(todo) < 2 or fs.local_path(path) is not None:
+        return {}
+    try:
+        data = fs.read_ranges([(join(path, s["file"]), 0, s["nbytes"] + 1) for s in todo])
+    except FileNotFoundError:
+        return {}
+    return {_segment_key(s): d for s, d in zip(todo, data, strict=True)}
+
+
 def _segment_records(
-    fs: FileSystem, path: str, seg: Mapping[str, Any], cache: dict[str, Any] | None
+    fs: FileSystem,
+    path: str,
+    seg: Mapping[str, Any],
+    cache: dict[str, Any] | None,
+    fetched: Mapping[str, bytes] | None = None,
 ) -> list[Any]:
     file = join(path, seg["file"])
-    key = f"{seg['file']}\0{seg['checksum']}"
+    key = _segment_key(seg)
     if cache is not None and key in cache:
         return cache[key]
     check_file_inside(fs, real_root(fs, path), file, f"{join(path, MANIFEST)}: segment {file}")
     try:
-        data = fs.read_bytes(file, 0, seg["nbytes"] + 1)
+        if fetched and key in fetched:
+            data = fetched[key]
+        else:
+            data = fs.read_bytes(file, 0, seg["nbytes"] + 1)
     except FileNotFoundError:
         raise _Vanished(file) from None
     if len(data) != seg["nbytes"] or blob_checksum(data) != seg["checksum"]:
@@ -203,8 +258,9 @@ def _assemble(
     episodes: list[dict[str, Any]] = []
     quarantine: list[int] = []
     seen: dict[str, int] = {}
+    fetched = _prefetch_segments(fs, path, index, cache)
     for seg in index["segments"]:
-        records = _checked_records(fs, path, index, seg, cache, seen)
+        records = _checked_records(fs, path, index, seg, cache, seen, fetched)
         for r in records:
             if "episode" in r:
                 episodes.append(dict(r))
@@ -245,7 +301,7 @@ def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None
             index = again
             continue
         if cache is not None:
-            listed = {f"{s['file']}\0{s['checksum']}" for s in index["segments"]}
+            listed = {_segment_key(s) for s in index["segments"]}
             for key in [k for k in cache if k not in listed]:
                 del cache[key]
         return doc
@@ -268,7 +324,10 @@ def _write_segment(
     first: int,
     count: int,
     level: int,
+    exclusive: bool = False,
 ) -> dict[str, Any]:
+    """Write one segment; ``exclusive``: create it only if absent (the commit's claim),
+    raising :class:`CommitConflict` when another writer holds the generation."""
     data = "".join(dumps_json(r) + "\n" for r in records).encode("utf-8")
     rel = segment_file(generation)
     directory = join(path, SEGMENTS_DIR)
@@ -280,7 +339,13 @@ def _write_segment(
             f"{os.path.realpath(local)}, through a symbolic link); manifest segments are "
             "written only inside it: replace the link with a directory"
         )
-    fs.write_atomic(join(path, rel), data)
+    if exclusive:
+        try:
+            fs.write_new(join(path, rel), data)
+        except FileExistsError:
+            raise CommitConflict(rel, generation) from None
+    else:
+        fs.write_atomic(join(path, rel), data)
     return {
         "file": rel,
         "first": first,
@@ -349,18 +414,27 @@ def commit(
     schema: Mapping[str, Any] | None = None,
     level: int = 0,
     fanout: int = FANOUT,
+    exclusive: bool = False,
 ) -> dict[str, Any]:
     """Commit ``records`` (``count`` new episodes first) as one segment; returns the new index.
 
     Writes the segment, folds segments if a level is full, then replaces the index;
-    segments no longer listed are removed afterwards. On any error before the index is
+    segments no longer listed are removed afterwards (a failure to remove one leaves
+    it for the next writer: the commit stands). On any error before the index is
     replaced, the segments written are removed and the dataset is as it was.
+
+    Keyword Args:
+        exclusive: claim the generation with a conditional create of its segment (no
+            lock held, object stores); raises :class:`CommitConflict` if another writer
+            claimed it, having written nothing.
     """
     first = index["num_episodes"]
     generation = index["generation"] + 1
     written: list[str] = []
     try:
-        seg = _write_segment(fs, path, generation, records, first, count, level)
+        seg = _write_segment(
+            fs, path, generation, records, first, count, level, exclusive=exclusive
+        )
         written.append(seg["file"])
         new = {
             **index,
@@ -376,11 +450,14 @@ def commit(
             fs.remove(join(path, rel))
         raise
     for rel in obsolete:
-        fs.remove(join(path, rel))
+        with contextlib.suppress(Exception):  # committed already; the next writer removes it
+            fs.remove(join(path, rel))
     return new
 
 
-def upgrade(fs: FileSystem, path: str, doc: Mapping[str, Any]) -> dict[str, Any]:
+def upgrade(
+    fs: FileSystem, path: str, doc: Mapping[str, Any], *, exclusive: bool = False
+) -> dict[str, Any]:
     """Rewrite a validated version-1 document ``doc`` as an index + one segment.
 
     The index replaces the old document in one atomic write, so readers see either the
@@ -407,19 +484,40 @@ def upgrade(fs: FileSystem, path: str, doc: Mapping[str, Any]) -> dict[str, Any]
     level = 0
     while FANOUT ** (level + 1) <= n:
         level += 1
-    return commit(fs, path, index, records, count=len(doc["episodes"]), level=level)
+    return commit(
+        fs, path, index, records, count=len(doc["episodes"]), level=level, exclusive=exclusive
+    )
 
 
-def writable_index(fs: FileSystem, path: str) -> dict[str, Any]:
-    """The current index for a commit, upgrading a version-1 manifest in place first."""
+def writable_index(fs: FileSystem, path: str, *, exclusive: bool = False) -> dict[str, Any]:
+    """The current index for a commit, upgrading a version-1 manifest in place first.
+
+    ``exclusive`` (no lock, object stores): the upgrade claims its generation like any
+    commit; if another writer upgraded meanwhile, its index is returned.
+    """
     index = read_index(fs, path)
     if index["format_version"] == LEGACY_FORMAT_VERSION:
-        return upgrade(fs, path, index)
+        try:
+            return upgrade(fs, path, index, exclusive=exclusive)
+        except CommitConflict:
+            return read_index(fs, path)  # a concurrent writer's upgrade won
     return index
 
 
-def remove_unlisted_segments(fs: FileSystem, path: str, index: Mapping[str, Any]) -> list[str]:
-    """Remove segment files a crashed writer left unlisted; returns their relative paths."""
+def segment_generation(name: str) -> int:
+    """The generation in a segment's file name (``segment_000000000012.jsonl`` -> 12)."""
+    return int(name.split("_", 1)[1].split(".", 1)[0])
+
+
+def remove_unlisted_segments(
+    fs: FileSystem, path: str, index: Mapping[str, Any], *, claims_older_than: float | None = None
+) -> list[str]:
+    """Remove segment files a crashed writer left unlisted; returns their relative paths.
+
+    ``claims_older_than`` (seconds; object stores, where no lock keeps other writers
+    out): a segment of a generation after the index's may be a live writer's claim,
+    about to be listed, so it is removed only once it is older than that.
+    """
     directory = join(path, SEGMENTS_DIR)
     if index.get("format_version") != DATASET_FORMAT_VERSION or not fs.exists(directory):
         return []
@@ -427,7 +525,21 @@ def remove_unlisted_segments(fs: FileSystem, path: str, index: Mapping[str, Any]
     removed = []
     for name in fs.listdir(directory):
         rel = f"{SEGMENTS_DIR}/{name}"
-        if SEGMENT_NAME.fullmatch(name) and rel not in listed:
-            fs.remove(join(path, rel))
-            removed.append(rel)
+        if not SEGMENT_NAME.fullmatch(name) or rel in listed:
+            continue
+        if claims_older_than is not None and segment_generation(name) > index["generation"]:
+            if not claim_is_stale(fs, join(path, rel), claims_older_than):
+                continue
+        fs.remove(join(path, rel))
+        removed.append(rel)
     return removed
+
+
+def claim_is_stale(fs: FileSystem, file: str, older_than: float) -> bool:
+    """Whether the segment ``file`` was last modified more than ``older_than`` seconds ago
+    (unknown times count as stale; a vanished file too: nothing is left to wait for)."""
+    try:
+        when = fs.modified(file)
+    except FileNotFoundError:
+        return True
+    return when is None or time.time() - when > older_than

@@ -60,8 +60,11 @@ class LoaderOptions:
         seed: sampling seed.
         num_workers: ``knonik``: decode threads; ``robomimic-hdf5``: DataLoader workers.
         cache, max_active_episodes, cache_dir, episodes: ``knonik`` storage options.
+        cache_limit, tier_limit: ``knonik``: the mmap cache's disk budget and the ram
+            cache's compressed tier (bytes or ``"20GB"``).
         scratch_dir: where ``memmap`` writes its files.
         prefetch: ``knonik``/``memmap``/``compressed``: replay-buffer prefetch depth.
+        storage_options: ``knonik``: options of a dataset URL's filesystem (``s3://``...).
     """
 
     batch_size: int = 32
@@ -75,6 +78,9 @@ class LoaderOptions:
     episodes: Sequence[int] | None = None
     scratch_dir: str | os.PathLike[str] | None = None
     prefetch: int | None = None
+    storage_options: Mapping[str, Any] | None = None
+    cache_limit: int | str | None = None
+    tier_limit: int | str | None = None
 
 
 class LoaderBase(ABC):

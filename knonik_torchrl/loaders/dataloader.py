@@ -200,7 +200,10 @@ def make_dataloader(
             the first batches from a growing prefix of episodes while the cache warms;
             ``rank``/``world_size`` default to ``torch.distributed``'s when initialised).
         cache, max_active_episodes, cache_dir, keys, episodes, **storage_kwargs: the
-            :class:`KnonikStorage` (with a cap, batches come from an active pool).
+            :class:`KnonikStorage` (with a cap, batches come from an active pool;
+            ``cache_limit="20GB"``, the mmap cache's disk budget, is shared by the
+            workers; ``tier_limit``, the ram cache's compressed tier, is per worker;
+            ``storage_options`` for a dataset URL such as ``s3://bucket/ds``).
         num_batches: batches per pass (default: windows // batch_size).
         pin_memory, multiprocessing_context: passed to ``DataLoader``.
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from tensordict import TensorDict
@@ -34,6 +34,9 @@ class KnonikLoader(LoaderBase):
             cap, cache folder, visible episodes).
         prefetch: replay-buffer prefetch depth (threads that sample ahead: the saved
             position is then not exact).
+        storage_options: options of a dataset URL's filesystem (``s3://``...).
+        cache_limit, tier_limit: the mmap cache's disk budget, the ram cache's
+            compressed tier (bytes or ``"20GB"``).
 
     Raises:
         TypeError: ``source`` is not one path.
@@ -55,6 +58,9 @@ class KnonikLoader(LoaderBase):
         cache_dir: str | os.PathLike[str] | None = None,
         episodes: Sequence[int] | None = None,
         prefetch: int | None = None,
+        storage_options: Mapping[str, Any] | None = None,
+        cache_limit: int | str | None = None,
+        tier_limit: int | str | None = None,
     ) -> None:
         from torchrl.data import TensorDictReplayBuffer
 
@@ -75,6 +81,9 @@ class KnonikLoader(LoaderBase):
             keys=stored_keys(obs_keys),
             num_workers=num_workers,
             episodes=episodes,
+            storage_options=None if storage_options is None else dict(storage_options),
+            cache_limit=cache_limit,
+            tier_limit=tier_limit,
         )
         self.sampler: KnonikWindowSampler = KnonikWindowSampler(seq_len, seed=seed)
         self.buffer: TensorDictReplayBuffer = TensorDictReplayBuffer(
@@ -96,6 +105,9 @@ class KnonikLoader(LoaderBase):
             cache_dir=options.cache_dir,
             episodes=options.episodes,
             prefetch=options.prefetch,
+            storage_options=options.storage_options,
+            cache_limit=options.cache_limit,
+            tier_limit=options.tier_limit,
         )
 
     @classmethod

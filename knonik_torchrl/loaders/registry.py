@@ -11,7 +11,7 @@ Examples:
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from tensordict import TensorDict
@@ -71,6 +71,9 @@ def make_loader(
     episodes: Sequence[int] | None = None,
     scratch_dir: str | os.PathLike[str] | None = None,
     prefetch: int | None = None,
+    storage_options: Mapping[str, Any] | None = None,
+    cache_limit: int | str | None = None,
+    tier_limit: int | str | None = None,
 ) -> LoaderBase:
     """One of :data:`LOADER_KINDS` as an endless iterable of common-format batches.
 
@@ -91,6 +94,9 @@ def make_loader(
         cache, max_active_episodes, cache_dir, episodes: ``knonik`` storage options.
         scratch_dir: where ``memmap`` writes its files (default: a temporary directory).
         prefetch: ``knonik``/``memmap``/``compressed``: replay-buffer prefetch depth.
+        storage_options: ``knonik``: options of a dataset URL's filesystem (``s3://``...).
+        cache_limit, tier_limit: ``knonik``: the mmap cache's disk budget and the ram
+            cache's compressed tier (bytes or ``"20GB"``; see :class:`KnonikStorage`).
 
     Returns:
         A :class:`~knonik_torchrl.loaders.Loader` (``close()``, ``state_dict()``,
@@ -113,6 +119,9 @@ def make_loader(
         episodes=episodes,
         scratch_dir=scratch_dir,
         prefetch=prefetch,
+        storage_options=storage_options,
+        cache_limit=cache_limit,
+        tier_limit=tier_limit,
     )
     return cls.open(source, options)
 

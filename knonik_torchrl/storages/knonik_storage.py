@@ -21,8 +21,10 @@ from tensordict import TensorDict
 from torchrl.data.replay_buffers.checkpointers import StorageCheckpointerBase
 from torchrl.data.replay_buffers.storages import Storage
 
-from knonik_torchrl.errors import SchemaMismatchError
+from knonik_torchrl.errors import ReadOnlyDatasetError, SchemaMismatchError
 from knonik_torchrl.format.encode import check_key_layout
+from knonik_torchrl.format.io import is_url
+from knonik_torchrl.storages.backends import cache_limits, warn_unbounded_mapping
 from knonik_torchrl.storages.budget import ResidencyBudget
 from knonik_torchrl.storages.cache import EpisodeCache
 from knonik_torchrl.storages.episodes import nested_of, select_keys
@@ -36,6 +38,28 @@ __all__ = ["KnonikStorage", "KnonikStorageCheckpointer"]
 
 _STATE_FILE = "knonik_storage.json"
 _UNBOUNDED = 2**62
+
+
+def _check_remote(path: str, options: dict[str, Any] | None, writable: bool) -> dict[str, Any]:
+    """The storage options of ``path``; a dataset URL (object store) cannot be writable."""
+    if writable and is_url(path) and not path.startswith("file://"):
+        raise ReadOnlyDatasetError(
+            f"KnonikStorage({path!r}, writable=True): a writable storage stages unfinished "
+            "trajectories on the local disk; write to a local dataset and copy it, or "
+            "append episodes with DatasetWriter(url, append=True)"
+        )
+    return dict(options or {})
+
+
+def _prefetch_remote(dataset: Any, cache: EpisodeCache, ids: list[int], keys: list[str]) -> None:
+    """On an object store, also fetch the compressed bytes of the hinted episodes that are
+    neither resident nor decoding (:meth:`~knonik_torchrl.format.Dataset.prefetch`, bounded
+    by its ``prefetch_bytes``), so that remote latency is hidden behind decoding."""
+    if dataset is None or not dataset.remote:
+        return
+    busy = cache.snapshot()
+    skip = {*busy.resident, *busy.in_flight}
+    dataset.prefetch([e for e in ids if e not in skip], keys=keys)
 
 
 class KnonikStorageCheckpointer(StorageCheckpointerBase):
@@ -83,6 +107,12 @@ class KnonikStorage(WritePath, StepStorage):
             episodes leave the RSS.
         cache_dir: mmap cache location (default ``$KNONIK_CACHE_DIR`` or
             ``~/.cache/knonik/decoded``).
+        cache_limit: ``"mmap"``: most bytes of decoded entries under ``cache_dir`` (an int
+            or ``"20GB"``), least recently used episodes evicted across every process
+            sharing it (:mod:`~knonik_torchrl.storages.disk_budget`). ``None``: no limit.
+        tier_limit: ``"ram"``: most bytes of a second tier of decoded episodes kept
+            zstd-compressed (:mod:`~knonik_torchrl.storages.tier`), from which an evicted
+            episode is rebuilt instead of decoded; the cap still counts decoded episodes.
         keys: stored paths (or nested tuples, or prefixes such as ``"obs"``) to load;
             default all.
         num_workers: background decode threads (default: CPU count, at most 8).
@@ -108,6 +138,8 @@ class KnonikStorage(WritePath, StepStorage):
             trajectory id, or the same row, continue them), ``"commit"`` or ``"drop"``.
         float_dtype: floating-point arrays are returned in this dtype (default
             ``torch.float32``; ``None`` keeps the stored dtype).
+        storage_options: options of a dataset URL's filesystem (``s3://``...), as
+            :class:`~knonik_torchrl.format.Dataset` takes them (see :func:`_prefetch_remote`).
 
     Raises:
         EpisodeNotFoundError: ``path`` is not a dataset (and ``writable`` is False).
@@ -123,6 +155,8 @@ class KnonikStorage(WritePath, StepStorage):
         cache: str = "mmap",
         max_active_episodes: int | None = None,
         cache_dir: str | os.PathLike | None = None,
+        cache_limit: int | str | None = None,
+        tier_limit: int | str | None = None,
         keys: Sequence[str | tuple[str, ...]] | None = None,
         num_workers: int | None = None,
         device: torch.device | str = "cpu",
@@ -136,12 +170,15 @@ class KnonikStorage(WritePath, StepStorage):
         encode_workers: int = 1,
         on_close: str = "keep",
         resume_staged: str = "continue",
+        storage_options: dict[str, Any] | None = None,
     ) -> None:
         Storage.__init__(self, _UNBOUNDED, checkpointer=checkpointer)
         self.path = os.fspath(path)
+        self.storage_options = _check_remote(self.path, storage_options, writable)
         self.cache_mode = cache
         self._max_active_episodes = max_active_episodes
         self.cache_dir = None if cache_dir is None else os.fspath(cache_dir)
+        self.cache_limit, self.tier_limit = cache_limits(cache, cache_limit, tier_limit)
         self.keys_requested = (
             None if keys is None else [k if isinstance(k, str) else tuple(k) for k in keys]
         )
@@ -172,12 +209,12 @@ class KnonikStorage(WritePath, StepStorage):
     def _open(self) -> None:
         from knonik_torchrl.format import Dataset, is_dataset
 
-        exists = is_dataset(self.path)
+        exists = is_dataset(self.path, storage_options=self.storage_options)
         if not exists and self.writable:
             self._dataset = None
             self._set_view(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), {})
             return
-        dataset = Dataset(self.path)
+        dataset = Dataset(self.path, storage_options=self.storage_options)
         self._dataset = dataset
         lengths = np.asarray(dataset.episode_lengths, dtype=np.int64)
         if self.episodes_requested is None:
@@ -242,6 +279,8 @@ class KnonikStorage(WritePath, StepStorage):
         if cache is None:
             if self._budget.capped:
                 release_freed_memory_to_os()
+            warn_unbounded_mapping(self.cache_limit, self._budget.capped,
+                                   self._num_steps * self._step_bytes, self.path)
             cast = self.float_dtype
             suffix = "" if cast is None else "." + str(cast).replace("torch.", "")
             cache = EpisodeCache(
@@ -251,6 +290,8 @@ class KnonikStorage(WritePath, StepStorage):
                 mode=self.cache_mode,
                 budget=self._budget,
                 cache_dir=self.cache_dir,
+                cache_limit=self.cache_limit,
+                tier_limit=self.tier_limit,
                 num_workers=self.num_workers,
                 transform=self._cast,
                 suffix=suffix,
@@ -370,7 +411,9 @@ class KnonikStorage(WritePath, StepStorage):
     def prefetch(self, episode_ids: Sequence[int]) -> None:
         """Hint: decode these visible episodes next, in the background (priority order)."""
         if len(self._ids):
-            self.cache.prefetch(int(self._ids[int(e)]) for e in episode_ids)
+            ids = [int(self._ids[int(e)]) for e in episode_ids]
+            self.cache.prefetch(ids)
+            _prefetch_remote(self._dataset, self.cache, ids, self._keys)
 
     @property
     def keys(self) -> list[str]:
@@ -414,7 +457,7 @@ class KnonikStorage(WritePath, StepStorage):
         if self._dataset is not None:
             checksums = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
         return {
-            "path": os.path.abspath(self.path),
+            "path": self.path if is_url(self.path) else os.path.abspath(self.path),
             "episodes": self._ids.tolist(),
             "checksums": checksums,
             "keys": list(self._keys),

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from knonik_torchrl.format import is_dataset
+from knonik_torchrl.format.io import is_url
 from knonik_torchrl.loaders import TRAINING_LOADER_KINDS, make_loader
 from knonik_torchrl.policies import PolicyConfig
 
@@ -171,10 +172,12 @@ def _hdf5_steps(file: Path) -> tuple[int, str | None]:
     return steps, instruction
 
 
-def _knonik_selection(path: Path, task: int | None) -> tuple[list[int] | None, Any]:
+def _knonik_selection(
+    path: Path | str, task: int | None, storage_options: Any = None
+) -> tuple[list[int] | None, Any]:
     from knonik_torchrl.format import Dataset
 
-    ds = Dataset(path)
+    ds = Dataset(path, storage_options=storage_options)
     if task is None:
         return None, ds
     metas = [ds.episode(i).metadata for i in range(len(ds))]
@@ -227,8 +230,9 @@ def open_training_data(
 
     if kind not in LOADER_KINDS:
         raise ValueError(f"unknown loader {kind!r}; expected one of {list(LOADER_KINDS)}")
-    p = Path(path)
-    if not p.exists():
+    remote = loader_kwargs.get("storage_options")  # a dataset URL's (s3://...)
+    p: Any = os.fspath(path) if is_url(path) else Path(path)
+    if isinstance(p, Path) and not p.exists():
         from knonik_torchrl.errors import EpisodeNotFoundError
 
         raise EpisodeNotFoundError(f"training data {str(p)!r} does not exist")
@@ -237,8 +241,8 @@ def open_training_data(
         "obs_keys": tuple(obs_keys), "num_workers": num_workers, **loader_kwargs,
     }
     instruction: str | None = None
-    if is_dataset(p):
-        ids, ds = _knonik_selection(p, task)
+    if is_dataset(p, storage_options=remote):
+        ids, ds = _knonik_selection(p, task, remote)
         sel = list(range(len(ds))) if ids is None else ids
         windows = int(sum(int(ds.episode_lengths[i]) for i in sel))
         nbytes: int | None = int(sum(ds.episode(i).nbytes for i in sel))
@@ -262,6 +266,8 @@ def open_training_data(
                 f"--loader knonik needs a Knonik dataset, but {str(p)!r} is not one (no "
                 "manifest.json); convert it first: knonik convert SRC DST --preset lossless"
             )
+        if not isinstance(p, Path):
+            raise KnonikError(f"{p!r}: only Knonik datasets are read from URLs (no manifest.json)")
         file = _hdf5_task_file(p, task, suite)
         windows, instruction = _hdf5_steps(file)
         nbytes, raw = footprint(file)

@@ -144,9 +144,9 @@ def test_quarantined_episodes_are_never_sampled(tmp_path, clean):
     eps.insert(1, FAULTS["failed_episode"][0](eps[0]))
     path = write_dataset(tmp_path / "ds", eps)
     score_dataset(path, write=True)
-    storage = KnonikStorage(path, cache="memory")
+    storage = KnonikStorage(path, cache="ram")
     assert storage.episode_lengths.tolist() == [len(eps[i]["actions"]) for i in (0, 2, 3)]
-    everything = KnonikStorage(path, cache="memory", exclude_quarantined=False)
+    everything = KnonikStorage(path, cache="ram", exclude_quarantined=False)
     assert len(everything.episode_lengths) == 4
 
 

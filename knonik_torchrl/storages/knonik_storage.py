@@ -55,7 +55,7 @@ def _prefetch_remote(dataset: Any, cache: EpisodeCache, ids: list[int], keys: li
     """On an object store, also fetch the compressed bytes of the hinted episodes that are
     neither resident nor decoding (:meth:`~knonik_torchrl.format.Dataset.prefetch`, bounded
     by its ``prefetch_bytes``), so that remote latency is hidden behind decoding."""
-    if dataset is None or not dataset.remote:
+    if not getattr(dataset, "remote", False):  # local, none, or an HDF5 episode source
         return
     busy = cache.snapshot()
     skip = {*busy.resident, *busy.in_flight}

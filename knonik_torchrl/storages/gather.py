@@ -1,9 +1,14 @@
-"""Index normalisation and the batch path: copy windows into preallocated tensors.
+"""Index normalisation and the batch path: copy steps into preallocated tensors.
 
 TensorDict fancy indexing of ``[B, T]`` uint8 images is several times slower than
-copying each window's contiguous slice, so windows that look like windows (one episode,
-consecutive steps, edge steps repeated) are copied slice by slice; anything else falls
-back to one fancy-index per episode.
+copying contiguous slices, so :func:`gather` cuts the requested steps into *runs*
+(consecutive output rows that read consecutive steps of one episode: a window is one
+run, each padded step a run of one) with a few vectorised operations per batch, and
+fills each key's output with one ``np.concatenate(..., out=...)`` of the runs' slices.
+Nothing else is done per window or per step: the index arithmetic is done once for all
+keys, and a batch of 32 windows of 10 steps costs one C call per key. Indices that are no
+windows (many short runs, e.g. random single steps) fall back to one fancy-index per
+episode and key.
 
 Batch outputs come from a :class:`BatchBuffers` pool: an output array is reused once
 every tensor made from it is gone, so a steady loop writes into memory that is already
@@ -21,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["normalize_index", "gather", "BatchBuffers"]
+__all__ = ["normalize_index", "gather", "runs", "BatchBuffers"]
 
 
 def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -156,15 +161,37 @@ class BatchBuffers:
             self._slots.clear()
 
 
-def _window_rows(steps: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """For ``[B, T]`` in-episode steps: which rows are clamped windows, with their layout."""
-    width = steps.shape[1]
-    lo = steps.min(1)
-    hi = steps.max(1)
-    front = (steps == lo[:, None]).sum(1) - 1
-    expected = np.clip(lo[:, None] - front[:, None] + np.arange(width), lo[:, None], hi[:, None])
-    ok = (expected == steps).all(1) & (episodes == episodes[:, :1]).all(1)
-    return ok, lo, hi, front
+def runs(episodes: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Maximal runs of flat steps that read consecutive steps of one episode.
+
+    Args:
+        episodes: episode of each step (int64, flat, ids below ``2**31``).
+        local: step inside its episode (int64, flat, below ``2**32``).
+
+    Returns:
+        ``(starts, lengths)``: the first flat position of each run and its length.
+
+    Examples:
+        >>> starts, lengths = runs(np.array([0, 0, 0, 0, 1, 1]), np.array([3, 3, 4, 5, 0, 1]))
+        >>> starts.tolist(), lengths.tolist()
+        ([0, 1, 4], [1, 3, 2])
+    """
+    n = episodes.size
+    if not n:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    # one int64 per step, in which consecutive steps of one episode differ by exactly 1
+    code = (episodes.astype(np.int64, copy=False) << 32) + local
+    cuts = np.flatnonzero(code[1:] - code[:-1] != 1) + 1
+    edges = np.concatenate(([0], cuts, [n]))
+    return edges[:-1], edges[1:] - edges[:-1]
+
+
+#: Most runs the slice path takes for ``n`` steps: ``max(_MIN_RUNS, n // _STEPS_PER_RUN)``
+#: (a window batch has about one run per window); beyond it one fancy index per episode
+#: and key is cheaper than a Python view per run.
+_MIN_RUNS = 64
+_STEPS_PER_RUN = 4
 
 
 def gather(
@@ -179,59 +206,57 @@ def gather(
     """Copy the steps at ``(episodes, local)`` into tensors of batch ``shape``.
 
     Args:
-        steps: flat global step indices (only their count is used; windows are
-            recognised from ``episodes`` and ``local``).
+        steps: flat global step indices (only their count is used; runs are found from
+            ``episodes`` and ``local``).
         shape: output batch shape (``()`` for a single step).
         episodes: cache episode id of each step (flat).
         local: step inside its episode (flat).
         arrays: ``arrays(episode) -> {key: array [L, ...]}``.
         specs: ``{key: (per-step shape, dtype)}`` of the output.
         buffers: where output arrays come from (``None``: fresh ones every call).
+
+    Examples:
+        >>> cache = {7: {"x": np.arange(5.0).reshape(5, 1)}}
+        >>> local = np.array([3, 4, 4])  # a window padded at its end
+        >>> out = gather(local, (1, 3), np.full(3, 7), local, cache.__getitem__,
+        ...              {"x": ((1,), np.dtype("float64"))})
+        >>> out["x"].shape, out["x"].flatten().tolist()
+        (torch.Size([1, 3, 1]), [3.0, 4.0, 4.0])
     """
     n = steps.size
-    views: dict[str, np.ndarray] = {}
+    outputs: dict[str, np.ndarray] = {}
     for key, (step_shape, dtype) in specs.items():
         _torch_dtype(dtype)  # refuse dtypes torch cannot hold before any copying
-        full = (n, *step_shape)
-        views[key] = (
+        full = (*shape, *step_shape)
+        outputs[key] = (
             np.empty(full, dtype=dtype) if buffers is None else buffers.take(key, full, dtype)
         )
-    done = np.zeros(n, dtype=bool)
-    if len(shape) == 2 and n:
-        rows, width = shape
-        ep2 = episodes.reshape(rows, width)
-        loc2 = local.reshape(rows, width)
-        ok, lo, hi, front = _window_rows(loc2, ep2)
-        rows_ok = np.flatnonzero(ok)
-        # one pass per key (streaming writes into one output at a time), the windows'
-        # layout worked out once: a window is one contiguous slice of its episode, plus
-        # the edge step repeated where it is padded
-        plan = [
-            (arrays(int(e)), base, base + f, base + f + (b - a), base + width, a, b)
-            for e, base, f, a, b in zip(
-                ep2[rows_ok, 0].tolist(), (rows_ok * width).tolist(), front[rows_ok].tolist(),
-                lo[rows_ok].tolist(), (hi[rows_ok] + 1).tolist(), strict=True,
-            )
-        ]
-        for key, view in views.items():
-            for source, begin, first, last, end, a, b in plan:
-                arr = source[key]
-                view[first:last] = arr[a:b]
-                if first > begin:
-                    view[begin:first] = arr[a]
-                if last < end:
-                    view[last:end] = arr[b - 1]
-        done = np.repeat(ok, width)
-    rest = np.flatnonzero(~done)
-    if rest.size:
-        for episode in np.unique(episodes[rest]):
-            sel = rest[episodes[rest] == episode]
-            source = arrays(int(episode))
-            for key, view in views.items():
-                view[sel] = source[key][local[sel]]
-    return {
-        key: torch.from_numpy(view).reshape(shape + view.shape[1:]) for key, view in views.items()
-    }
+    if n:
+        starts, lengths = runs(episodes, local)
+        if starts.size <= max(_MIN_RUNS, n // _STEPS_PER_RUN):
+            first = local[starts]
+            plan = list(zip(
+                map(arrays, episodes[starts].tolist()), first.tolist(),
+                (first + lengths).tolist(), strict=True,
+            ))  # fmt: skip
+            # Every key's slices first, then the copies, smallest rows first: the camera
+            # copies stream tens of MB through the caches, and Python work after them runs
+            # cold (measured: the same views cost 3.5x as much built between the copies).
+            jobs = [
+                (out.nbytes, out.reshape(n, *out.shape[len(shape):]),  # views: contiguous
+                 [source[key][a:b] for source, a, b in plan])
+                for key, out in outputs.items()
+            ]  # fmt: skip
+            jobs.sort(key=lambda job: job[0])
+            for _, flat, parts in jobs:
+                np.concatenate(parts, axis=0, out=flat)
+        else:
+            for episode in np.unique(episodes):
+                sel = np.flatnonzero(episodes == episode)
+                source = arrays(int(episode))
+                for key, out in outputs.items():
+                    out.reshape(n, *out.shape[len(shape):])[sel] = source[key][local[sel]]
+    return {key: torch.from_numpy(out) for key, out in outputs.items()}
 
 
 _DTYPES = {

@@ -22,17 +22,33 @@ batch (loader
 construction included; B/C also report the time to build their storage), a cold pass
 (the first ``--cold-batches`` batches, decoding included; default one epoch of
 windows), a warm pass (``--warm-batches`` more), batch-fetch mean / p50 / p99 ms,
-windows/s, peak RSS above the process's own baseline, bytes on disk. The baseline is
+windows/s, peak RSS above the process's own baseline, bytes on disk; Knonik configurations
+without a cap also report the numpy copy floor (below). The baseline is
 taken once the loader's modules are imported and multiprocessing's resource tracker
 (a ~13 MiB helper process that every TorchRL storage and every DataLoader worker pool
 starts) runs, before any data is read. Knonik ``mmap``
 configurations also report the time to first batch of a restarted process that finds
 the decoded-episode files of the first one.
 
+The copy floor (as in ``benchmarks/bench_gather.py``): the batch's bytes copied with no
+per-window work, one ``np.take(..., out=preallocated)`` per key from the decoded episodes
+concatenated (in the dtypes the loader returns), for the sampler's own batch indices.
+After the warm pass, ``--warm-batches`` more loader batches and as many floor copies run
+interleaved (floor, batch, floor, batch...), so that both see the same machine;
+``floor.ratio`` is the median over pairs of batch time / floor time (``ratio_means`` the
+ratio of the means, ``cpu_ratio`` the median in process CPU time, steadier on a shared
+machine), and the acceptance check wants ``ratio`` <= 1.35 for the uncapped
+configurations.
+
+The process exits 1 when a configuration failed (its stderr is printed and kept in the
+JSON), so a broken run is not mistaken for a result.
+
 Usage::
 
     python benchmarks/bench_loader.py --hdf5 data/libero_object
     python benchmarks/bench_loader.py --hdf5 data/libero_object --quick   # fewer batches
+    python benchmarks/bench_loader.py --hdf5 DIR_OF_A_FEW_DEMOS --work /tmp/kb --quick \
+        --cold-batches 5 --warm-batches 5                                    # a smoke run
 
 Converted Knonik datasets are kept in ``--work`` (default ``/tmp/knonik-bench``) and
 reused by later runs. Prints a table and writes ``benchmarks/results/bench_loader.json``.
@@ -199,6 +215,50 @@ LOADER_MODULES = {
 }
 
 
+def copy_floor(loader: Any, batches: int) -> dict[str, Any]:
+    """The numpy copy floor of a Knonik loader's batches, interleaved with its own batches.
+
+    The decoded episodes (every one: a cache without a cap holds them all after a pass)
+    are concatenated per key; each floor batch is one ``np.take(..., out=...)`` per key at
+    the global step indices the loader's sampler draws, into preallocated arrays of the
+    dtypes the loader returns. Floor copies and loader batches alternate, after one
+    untimed pair (the floor's outputs are then mapped, like the loader's pooled ones).
+    ``ratio`` is the median over pairs of loader / floor wall time (a pair shares the
+    machine's state, so a descheduled moment does not decide it), ``ratio_means`` the ratio
+    of the means, ``cpu_ratio`` the same median in process CPU time.
+    """
+    storage, sampler = loader.info["storage"], loader.sampler
+    keys = [k for k in KEYS if k in storage.keys]
+    ids = storage.episode_ids
+    loaded = storage.cache.get_many(ids.tolist())
+    concat = {k: np.concatenate([loaded[int(e)][k] for e in ids]) for k in keys}
+    outs = {k: np.empty((BATCH * SEQ, *concat[k].shape[1:]), concat[k].dtype) for k in keys}
+    draws = [sampler.sample(storage, BATCH)[0].numpy().reshape(-1) for _ in range(batches + 1)]
+    it = iter(loader)
+    wall: dict[str, list[float]] = {"floor": [], "fetch": []}
+    cpu: dict[str, list[float]] = {"floor": [], "fetch": []}
+
+    def timed(name: str, fn: Any) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall[name].append(time.perf_counter() - t)
+        cpu[name].append(time.process_time() - c)
+
+    for steps in draws:
+        timed("floor", lambda steps=steps: [np.take(concat[k], steps, axis=0, out=outs[k], mode="clip") for k in keys])
+        timed("fetch", lambda: next(it))
+    for d in (wall, cpu):  # the untimed pair
+        for v in d.values():
+            del v[0]
+    f, b = stats(wall["floor"]), stats(wall["fetch"])
+    ratios = np.asarray(wall["fetch"]) / np.asarray(wall["floor"])
+    cpu_ratios = np.asarray(cpu["fetch"]) / np.maximum(np.asarray(cpu["floor"]), 1e-9)
+    return {"floor": f, "interleaved": b, "ratio": float(np.median(ratios)),
+            "ratio_means": b["mean_ms"] / f["mean_ms"], "cpu_ratio": float(np.median(cpu_ratios)),
+            "cpu_floor_ms": float(1e3 * np.mean(cpu["floor"])), "cpu_fetch_ms": float(1e3 * np.mean(cpu["fetch"])),
+            "keys": keys}
+
+
 def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     import importlib
 
@@ -256,6 +316,11 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         elif kind == "compressed":
             out["disk_bytes"] = None
             out["ram_bytes"] = int(loader.info["storage"].bytes())
+        if kind != "knonik" or cfg["cap"] is not None:
+            loader.close()
+    if kind == "knonik" and cfg["cap"] is None:
+        # after the RSS window: the floor's concatenated copy of the data is not the loader's
+        out["floor"] = copy_floor(loader, cfg["warm_batches"])
         loader.close()
     out.update(cold=stats(cold), warm=stats(warm), peak_rss=monitor.peak, baseline_rss=baseline,
                rss_above_baseline=monitor.peak - baseline)
@@ -301,9 +366,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hdf5", default="data/libero_object", help="directory of LIBERO HDF5 task files")
     parser.add_argument("--work", default="/tmp/knonik-bench", help="converted datasets, caches, scratch")
     parser.add_argument("--cold-batches", type=int, default=None, help="cold pass length (default: one epoch of windows)")
-    parser.add_argument("--warm-batches", type=int, default=100, help="warm pass length")
-    parser.add_argument("--quick", action="store_true", help="cold 40 and warm 40 batches")
-    parser.add_argument("--only", nargs="*", help="run only these configuration names")
+    parser.add_argument("--warm-batches", type=int, default=None, help="warm pass length (default 100; 40 with --quick)")
+    parser.add_argument("--quick", action="store_true", help="cold 40 and warm 40 batches (unless given)")
+    parser.add_argument("--only", nargs="*", help="run only these configuration names (and convert only the presets they read)")
     parser.add_argument("--encode-workers", type=int, default=2, help="processes converting episodes")
     parser.add_argument("--prepare-only", action="store_true", help="only convert the HDF5 files (incrementally)")
     parser.add_argument("--out", default="benchmarks/results/bench_loader.json")
@@ -314,32 +379,32 @@ def main(argv: list[str] | None = None) -> None:
         return
 
     os.makedirs(args.work, exist_ok=True)
-    datasets = {p: convert(args.hdf5, os.path.join(args.work, p), p, args.encode_workers) for p in ("lossless", "lossy")}
+    datasets = {p: os.path.join(args.work, p) for p in ("lossless", "lossy")}
+    scratch = tempfile.mkdtemp(prefix="bench-", dir=args.work)
+    configs = loader_configs(args.hdf5, datasets, scratch, half=None)
+
+    def selected(name: str) -> bool:
+        return not args.only or any(o == name or name.startswith(HALF) and o.startswith(HALF) for o in args.only)
+
+    unknown = [o for o in args.only or [] if not any(o == n or o.startswith(HALF) and n.startswith(HALF) for n, _ in configs)]
+    if unknown:
+        raise SystemExit(f"--only: no configuration named {unknown}; the names are {[n for n, _ in configs]}")
+    needed = [p for p in ("lossless", "lossy")
+              if args.prepare_only or any(selected(n) and c.get("source") == datasets[p] for n, c in configs)]
+    for p in needed:  # the lossless dataset also gives the episode and step counts
+        convert(args.hdf5, datasets[p], p, args.encode_workers)
     if args.prepare_only:
+        shutil.rmtree(scratch, ignore_errors=True)
         return
     from knonik_torchrl.format import Dataset
 
-    n_eps = len(Dataset(datasets["lossless"]))
-    steps = int(Dataset(datasets["lossless"]).num_steps)
-    cold = args.cold_batches or (40 if args.quick else max(1, steps // BATCH))
-    warm = 40 if args.quick else args.warm_batches
-    scratch = tempfile.mkdtemp(prefix="bench-", dir=args.work)
-    configs = [
-        ("A robomimic-hdf5", {"kind": "robomimic-hdf5", "source": args.hdf5}),
-        ("B memmap+SliceSampler", {"kind": "memmap", "source": args.hdf5, "scratch_dir": os.path.join(scratch, "memmap")}),
-        ("C CompressedListStorage", {"kind": "compressed", "source": args.hdf5}),
-    ]
-    for preset in ("lossless", "lossy"):
-        for cache in ("ram", "mmap"):
-            for cap in (None, 8):
-                configs.append((f"K {preset} {cache} cap={cap}", {
-                    "kind": "knonik", "source": datasets[preset], "cache": cache, "cap": cap,
-                    "cache_dir": os.path.join(scratch, f"cache-{preset}-{cache}-{cap}")}))
-    configs.append((f"K lossy ram cap=8 half ({n_eps // 2} eps)", {
-        "kind": "knonik", "source": datasets["lossy"], "cache": "ram", "cap": 8,
-        "cache_dir": os.path.join(scratch, "cache-half"), "episodes": list(range(n_eps // 2))}))
-    if args.only:
-        configs = [c for c in configs if c[0] in args.only]
+    counted = datasets["lossless"] if "lossless" in needed else None
+    n_eps = len(Dataset(counted)) if counted else len(list_demos(args.hdf5))
+    steps = int(Dataset(counted).num_steps) if counted else None
+    cold = args.cold_batches or (40 if args.quick or steps is None else max(1, steps // BATCH))
+    warm = args.warm_batches if args.warm_batches is not None else (40 if args.quick else 100)
+    configs = loader_configs(args.hdf5, datasets, scratch, half=n_eps // 2)
+    configs = [c for c in configs if selected(c[0])]
 
     results: dict[str, Any] = {}
     for name, cfg in configs:
@@ -363,7 +428,8 @@ def main(argv: list[str] | None = None) -> None:
             res["disk_bytes_benchmark_keys"] = hdf5_key_bytes(args.hdf5)
         results[name] = dict(res, config={k: v for k, v in cfg.items() if k != "episodes"})
         restart = f", warm (restart) {res['warm_restart']['mean_ms']:.1f} ms" if "warm_restart" in res else ""
-        print(f"{name}: warm {res['warm']['mean_ms']:.1f} ms{restart}, cold {res['cold']['total_s']:.1f} s, ttfb {res['ttfb_s']:.2f} s", flush=True)
+        floor = f", {res['floor']['ratio']:.2f}x the copy floor ({res['floor']['floor']['mean_ms']:.1f} ms)" if "floor" in res else ""
+        print(f"{name}: warm {res['warm']['mean_ms']:.1f} ms{restart}, cold {res['cold']['total_s']:.1f} s, ttfb {res['ttfb_s']:.2f} s{floor}", flush=True)
     shutil.rmtree(scratch, ignore_errors=True)
 
     episode_bytes = decoded_episode_bytes(datasets["lossless"])
@@ -379,6 +445,42 @@ def main(argv: list[str] | None = None) -> None:
     with open(args.out, "w") as f:
         json.dump(doc, f, indent=1)
     print(f"wrote {args.out}")
+    failed = [name for name, r in results.items() if "error" in r]
+    if failed:
+        raise SystemExit(f"{len(failed)} configuration(s) failed: {failed} (stderr above and in {args.out})")
+
+
+HALF = "K lossy ram cap=8 half"
+
+
+def loader_configs(hdf5: str, datasets: dict[str, str], scratch: str, *, half: int | None) -> list[tuple[str, dict[str, Any]]]:
+    """Every configuration, by name; ``half``: episodes of the half-dataset one (None: a placeholder)."""
+    configs: list[tuple[str, dict[str, Any]]] = [
+        ("A robomimic-hdf5", {"kind": "robomimic-hdf5", "source": hdf5}),
+        ("B memmap+SliceSampler", {"kind": "memmap", "source": hdf5, "scratch_dir": os.path.join(scratch, "memmap")}),
+        ("C CompressedListStorage", {"kind": "compressed", "source": hdf5}),
+    ]
+    for preset in ("lossless", "lossy"):
+        for cache in ("ram", "mmap"):
+            for cap in (None, 8):
+                configs.append((f"K {preset} {cache} cap={cap}", {
+                    "kind": "knonik", "source": datasets[preset], "cache": cache, "cap": cap,
+                    "cache_dir": os.path.join(scratch, f"cache-{preset}-{cache}-{cap}")}))
+    configs.append((HALF if half is None else f"{HALF} ({half} eps)", {
+        "kind": "knonik", "source": datasets["lossy"], "cache": "ram", "cap": 8,
+        "cache_dir": os.path.join(scratch, "cache-half"), "episodes": list(range(half or 0))}))
+    return configs
+
+
+def list_demos(src: str) -> list[tuple[str, str]]:
+    """``(file, demo)`` of every demonstration in the HDF5 files of ``src``."""
+    import h5py
+
+    out = []
+    for file in hdf5_files(src):
+        with h5py.File(file, "r") as f:
+            out += [(file, demo) for demo in f["data"]]
+    return out
 
 
 def _mb(x: Any) -> str:
@@ -387,9 +489,9 @@ def _mb(x: Any) -> str:
 
 def print_table(results: dict[str, Any]) -> None:
     head = (f"{'configuration':<34} {'warm mean':>9} {'p50':>6} {'p99':>6} {'win/s':>7} {'cold pass':>9} "
-            f"{'cold mean':>9} {'TTFB':>6} {'restart':>7} {'rs.warm':>7} {'RSS+':>6} {'disk':>6}")
+            f"{'cold mean':>9} {'TTFB':>6} {'restart':>7} {'rs.warm':>7} {'RSS+':>6} {'disk':>6} {'floor':>6} {'x floor':>7}")
     print(head)
-    print(f"{'':<34} {'ms':>9} {'ms':>6} {'ms':>6} {'':>7} {'s':>9} {'ms':>9} {'s':>6} {'s':>7} {'ms':>7} {'MiB':>6} {'MiB':>6}")
+    print(f"{'':<34} {'ms':>9} {'ms':>6} {'ms':>6} {'':>7} {'s':>9} {'ms':>9} {'s':>6} {'s':>7} {'ms':>7} {'MiB':>6} {'MiB':>6} {'ms':>6} {'':>7}")
     for name, r in results.items():
         if "error" in r:
             print(f"{name:<34} FAILED")
@@ -400,7 +502,12 @@ def print_table(results: dict[str, Any]) -> None:
         disk = r.get("disk_bytes")
         print(f"{name:<34} {w['mean_ms']:>9.1f} {w['p50_ms']:>6.1f} {w['p99_ms']:>6.1f} {w['windows_per_s']:>7.0f} "
               f"{c['total_s']:>9.1f} {c['mean_ms']:>9.1f} {r['ttfb_s']:>6.2f} {restart:>7} {rwarm:>7} "
-              f"{_mb(r['rss_above_baseline']):>6} {_mb(disk):>6}")
+              f"{_mb(r['rss_above_baseline']):>6} {_mb(disk):>6} {_floor(r)}")
+
+
+def _floor(r: dict[str, Any]) -> str:
+    f = r.get("floor")
+    return f"{'-':>6} {'-':>7}" if f is None else f"{f['floor']['mean_ms']:>6.1f} {f['ratio']:>6.2f}x"
 
 
 def acceptance(results: dict[str, Any], episode_bytes: float) -> dict[str, Any]:
@@ -433,6 +540,11 @@ def acceptance(results: dict[str, Any], episode_bytes: float) -> dict[str, Any]:
         for n, r in ks.items():
             ratio = warm_ms(r) / b["warm"]["mean_ms"]
             checks[f"warm <= 1.25x B: {n}"] = {"ratio": ratio, "ok": ratio <= 1.25}
+    for n, r in results.items():
+        if "floor" in r:  # uncapped Knonik: the interleaved pass against the numpy copy floor
+            checks[f"warm <= 1.35x copy floor: {n}"] = {
+                "ratio": r["floor"]["ratio"], "ratio_means": r["floor"]["ratio_means"], "cpu_ratio": r["floor"]["cpu_ratio"],
+                "floor_ms": r["floor"]["floor"]["mean_ms"], "ok": r["floor"]["ratio"] <= 1.35}
     for n, r in results.items():
         if n.startswith("K") and "error" not in r:
             checks[f"TTFB <= 1 s: {n}"] = {"ttfb_s": r["ttfb_s"], "restart_s": r.get("ttfb_restart_s"), "ok": r["ttfb_s"] <= 1.0}

@@ -12,6 +12,8 @@ the library's loaders: a subclass names its ``kind``, converts its raw batches
 from __future__ import annotations
 
 import os
+import queue
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -21,7 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS
 
-__all__ = ["Loader", "LoaderBase", "LoaderOptions"]
+__all__ = ["Loader", "LoaderBase", "LoaderOptions", "stop_dataloader_workers"]
 
 
 @runtime_checkable
@@ -182,3 +184,65 @@ class LoaderBase(ABC):
             f"{type(self).__name__}(batch_size={self.batch_size}, seq_len={self.seq_len}, "
             f"obs_keys={tuple(self.obs_keys)})"
         )
+
+
+#: Longest :func:`stop_dataloader_workers` waits for the batches in flight (seconds).
+DRAIN_TIMEOUT_S = 60.0
+
+
+def stop_dataloader_workers(iterator: Any, *, timeout: float = DRAIN_TIMEOUT_S) -> int:
+    """Stop the workers of a multi-process ``DataLoader`` iterator once their batches are in.
+
+    ``_shutdown_workers()`` alone (what ``DataLoader`` does when its iterator goes) tells
+    the workers to exit while they may still be sending the batches they prefetched. A
+    worker started with ``spawn`` (the start method once ``torchrl`` is imported: it sets
+    it for the whole process) then runs interpreter finalisation while its result
+    queue's feeder thread still pickles and frees that batch's tensors; finalisation
+    ends such a daemon thread with ``pthread_exit`` when it next takes the GIL, and that
+    happens inside torch's tensor deallocation (C++), where the forced unwind calls
+    ``std::terminate``: the worker prints ``terminate called without an active
+    exception``, dies of SIGABRT, and the main process's SIGCHLD handler raises
+    ``DataLoader worker (pid ...) is killed by signal: Aborted`` from the call that
+    stopped it (``fork`` workers leave through ``os._exit`` and never finalise).
+
+    So this receives, and drops, every batch the workers have in flight first (no new
+    index is sent meanwhile), which leaves each feeder thread idle, and only then stops
+    the workers. Errors while receiving them (a worker that died) propagate, after the
+    workers are stopped.
+
+    Args:
+        iterator: what ``iter(dataloader)`` returned; other iterators (a single-process
+            one, one already stopped) are left alone.
+
+    Keyword Args:
+        timeout: longest wait for the batches in flight (seconds); after it, or when a
+            worker has died, the workers are stopped as they are.
+
+    Returns:
+        The batches received and dropped.
+    """
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if shutdown is None or getattr(iterator, "_shutdown", True):
+        return 0
+    drained = 0
+    try:
+        # torch's own bookkeeping (private, pinned torch version): the tasks sent whose
+        # results have not been received yet, and the queue they arrive on
+        outstanding = int(getattr(iterator, "_tasks_outstanding", 0))
+        results = iterator._data_queue
+        workers = list(iterator._workers)
+        deadline = time.monotonic() + timeout
+        while drained < outstanding:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                results.get(timeout=min(left, 1.0))
+            except queue.Empty:
+                if not all(w.is_alive() for w in workers):
+                    break
+                continue
+            drained += 1
+    finally:
+        shutdown()
+    return drained

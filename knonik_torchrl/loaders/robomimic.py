@@ -19,7 +19,7 @@ import torch
 import torch.utils.data
 from tensordict import TensorDict
 
-from knonik_torchrl.loaders.base import LoaderBase, LoaderOptions
+from knonik_torchrl.loaders.base import LoaderBase, LoaderOptions, stop_dataloader_workers
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, IMAGE_KEYS
 from knonik_torchrl.loaders.sources import Source, hdf5_files
 
@@ -206,6 +206,10 @@ class RobomimicLoader(LoaderBase):
     def _release(self) -> None:
         it, self._pass = self._pass, None
         # A persistent-worker DataLoader keeps its iterator (and its workers) alive after
-        # we drop ours; torch offers no public call that stops them.
-        if it is not None and hasattr(it, "_shutdown_workers"):
-            it._shutdown_workers()
+        # we drop ours, also between passes; torch offers no public call that stops them.
+        if it is None:
+            it = getattr(self.dataloader, "_iterator", None)
+        if it is not None:
+            # Receive the batches in flight before the workers exit: stopping them
+            # mid-send aborts spawn-started workers (see stop_dataloader_workers).
+            stop_dataloader_workers(it)

@@ -81,10 +81,15 @@ def test_interrupted_ray_run_resumes(ray_instance, source, local_tree, tmp_path,
         return commit(self, encoded, **kw)
 
     monkeypatch.setattr(DatasetWriter, "add_encoded", killed_after_two)
+    # tasks left in flight are not cancelled: ray.cancel racing a finishing task aborts
+    # the driver (a RAY_CHECK in Ray's task manager, ray-project/ray#54798)
+    cancelled = []
+    monkeypatch.setattr(ray_instance, "cancel", lambda *a, **kw: cancelled.append(a))
     dst = tmp_path / "knk"
     with pytest.raises(KeyboardInterrupt):
         convert(source, dst, engine="ray", workers=2, progress=False)
     monkeypatch.undo()
+    assert cancelled == []
     assert len(Dataset(dst)) == 2
     report = convert(source, dst, engine="ray", workers=2, progress=False)
     assert (report.episodes, report.skipped, report.engine) == (EPISODES - 2, 2, "ray")

@@ -151,8 +151,14 @@ def _ray(
                     finished[pending.pop(ref)] = _get(ray, ref)
             yield finished.pop(index)
     finally:
-        for ref in pending:
-            ray.cancel(ref, force=True)
+        # Abandoned tasks (an error, an interrupt, the caller stopped iterating) are not
+        # cancelled: ``ray.cancel`` of a task that is finishing races with its reply and
+        # aborts the driver on a RAY_CHECK ("Tried to complete task that was not
+        # pending", ray-project/ray#54798; seen with Ray 2.61). An instance started here
+        # goes down with its workers; on one joined or already running, the at most
+        # ``window`` tasks in flight run to their end and their results are dropped
+        # with ``pending`` (the driver commits episodes, so nothing is written twice).
+        pending.clear()
         if started:
             ray.shutdown()
 

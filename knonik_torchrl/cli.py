@@ -627,7 +627,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
         help="the whole pipeline on a small default: collect, convert, train, evaluate",
         description="Collect scripted demos for 2 LIBERO tasks, convert them lossless and lossy, "
         "train cpu-small briefly with each loader, evaluate a few rollouts, and print a "
-        "comparison table (size, throughput, batch fetch, inter-step gap, success).",
+        "comparison table (size, throughput, time to first batch, batch fetch overall/cold/warm, "
+        "inter-step gap, success).",
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--tasks", type=_parse_range, default=[0, 1], help="task ids (default 0,1)")

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import re
+import time
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from tensordict import TensorDict
 
 from knonik_torchrl.errors import EpisodeNotFoundError, KnonikError
 from knonik_torchrl.format import DatasetWriter
+from knonik_torchrl.metrics.stats import distribution
 from knonik_torchrl.trainers import (
     METRIC_FIELDS,
     TrainConfig,
@@ -57,14 +60,42 @@ def config(tmp_path, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
+class ColdFirstPass:
+    """Yields ``batches`` on every pass, each ``delay`` seconds late on the first pass only
+    (as a loader that opens and decodes its episodes once)."""
+
+    def __init__(self, batches: list[TensorDict], delay: float) -> None:
+        self.batches, self.delay, self.passes = batches, delay, 0
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __iter__(self):
+        cold, self.passes = self.passes == 0, self.passes + 1
+        for batch in self.batches:
+            if cold:
+                time.sleep(self.delay)
+            yield batch
+
+
 def test_two_epochs_write_every_metric(tmp_path):
-    metrics = train(config(tmp_path), data=TrainData(loader=synthetic_batches()))
+    loader = ColdFirstPass(synthetic_batches(), delay=0.05)
+    metrics = train(config(tmp_path), data=TrainData(loader=loader))
     run = tmp_path / "run"
     on_disk = json.loads((run / "metrics.json").read_text())
     assert set(METRIC_FIELDS) <= set(on_disk)
     assert on_disk["complete"] is True and metrics["epochs"] == 2 and metrics["steps"] == 6
-    for name in ("batch_fetch_s", "inter_step_gap_s", "step_time_s"):
+    for name in ("batch_fetch_s", "batch_fetch_cold_s", "batch_fetch_warm_s",
+                 "inter_step_gap_s", "step_time_s"):
         assert set(on_disk[name]) >= {"mean", "p50", "p90", "p99", "max", "count"}
+    # batch fetch split at the end of epoch 1: the cold pass (3 steps), then the warm one
+    fetch = np.load(run / "timings.npz")["fetch_s"]
+    cold, warm = on_disk["batch_fetch_cold_s"], on_disk["batch_fetch_warm_s"]
+    assert cold == distribution(fetch[:3]) and warm == distribution(fetch[3:])
+    assert (cold["count"], warm["count"]) == (3, 3) and loader.passes == 2
+    assert all(math.isfinite(d[k]) for d in (cold, warm) for k in ("mean", "p99", "max"))
+    assert cold["min"] >= 0.05  # every first-pass batch slept
+    assert warm["mean"] <= on_disk["batch_fetch_s"]["mean"] <= cold["mean"]
     assert on_disk["inter_step_gap_s"]["count"] == 4  # the gap across the epoch end is excluded
     assert 0.0 < on_disk["compute_utilisation"] <= 1.0
     assert on_disk["compute_device"] == "cpu" and "CPU" in on_disk["utilisation_label"]
@@ -119,6 +150,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                     data=TrainData(loader=batches))
     assert [p["epoch"] for p in resumed["loss_curve"]] == [1, 2, 3]
     assert resumed["steps"] == 9
+    # the fetch split stays at the end of the run's first epoch, across the resume
+    assert resumed["batch_fetch_cold_s"]["count"] == 3
+    assert resumed["batch_fetch_warm_s"]["count"] == 6
     policy, ckpt = load_policy(tmp_path / "run" / "latest.pt")
     assert ckpt["trainer"]["epoch"] == 2 and not policy.training
     # the same three epochs without interruption give the same weights
@@ -351,6 +385,11 @@ def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
                  num_workers=0, loader_kwargs=loader_kwargs)
     metrics = train(cfg)
     assert metrics["steps"] == 2 and metrics["loader"]["kind"] == kind
+    # one epoch: every step is cold, and the warm part covers none
+    assert metrics["batch_fetch_cold_s"] == metrics["batch_fetch_s"]
+    assert metrics["batch_fetch_cold_s"]["count"] == 2
+    assert metrics["batch_fetch_warm_s"]["count"] == 0
+    assert math.isnan(metrics["batch_fetch_warm_s"]["mean"])
     assert metrics["loader"]["windows"] == 12 + 15 + 18  # task 0's steps only
     assert metrics["dataset_bytes"] > 0 and metrics["compression_ratio"] > 0
 

@@ -5,8 +5,10 @@
 3. train ``cpu-small`` briefly on the first task with each loader (robomimic HDF5,
    TorchRL memmap, Knonik lossless, Knonik lossy), same seed and sampler settings;
 4. evaluate a few rollouts of each policy;
-5. print and save a table: size, throughput, batch fetch, inter-step gap, data wait,
-   success.
+5. print and save a table: size, throughput, time to first batch, batch fetch over all
+   steps, over the first epoch (cold: each episode read and decoded for the first time)
+   and over the later epochs (warm: the steady state), inter-step gap, data wait,
+   success; a legend line under it says what each column covers.
 
 Every stage resumes: a rerun skips collected demos, converted episodes and finished
 training runs.
@@ -25,7 +27,7 @@ from typing import Any
 from knonik_torchrl.trainers.data import LOADER_KINDS
 from knonik_torchrl.trainers.summary import format_table
 
-__all__ = ["DemoConfig", "run_demo"]
+__all__ = ["DemoConfig", "demo_legend", "demo_row", "format_demo_table", "run_demo"]
 
 
 @dataclass
@@ -68,6 +70,66 @@ def _mb(n: int | None) -> str:
 
 def _ms(x: float | None) -> str:
     return "-" if x is None or x != x else f"{1000 * x:.1f}"
+
+
+def _fetch(m: dict[str, Any], key: str) -> str:
+    """``mean/p99`` in ms of the distribution ``m[key]`` (``-`` where a run lacks it)."""
+    d = m.get(key) or {}
+    return f"{_ms(d.get('mean'))}/{_ms(d.get('p99'))}"
+
+
+def demo_row(name: str, m: dict[str, Any], ev: dict[str, Any]) -> dict[str, str]:
+    """The table row of one loader: its run's ``metrics.json`` and its ``eval.json``.
+
+    The fetch columns are ``mean/p99`` in ms over every step (``batch_fetch_s``), the
+    first epoch (``batch_fetch_cold_s``) and the later epochs (``batch_fetch_warm_s``);
+    a run trained before the split was recorded shows ``-/-`` in the last two.
+    """
+    lo, hi = ev["wilson95"]
+    return {
+        "loader": name,
+        "dataset": _mb(m["dataset_bytes"]),
+        "ratio": f"{m['compression_ratio']:.1f}x" if m.get("compression_ratio") else "-",
+        "samples/s": f"{m['throughput_samples_per_s']:.1f}",
+        "first batch s": f"{m['time_to_first_batch_s']:.2f}"
+                         if m.get("time_to_first_batch_s") is not None else "-",
+        "fetch ms all": _fetch(m, "batch_fetch_s"),
+        "fetch ms cold": _fetch(m, "batch_fetch_cold_s"),
+        "fetch ms warm": _fetch(m, "batch_fetch_warm_s"),
+        "gap ms": _ms(m["inter_step_gap_s"]["mean"]),
+        "data wait": f"{100 * m['data_wait_fraction']:.2f}%",
+        "loss": f"{m['loss_curve'][0]['loss']:.2f}->{m['final_loss']:.2f}",
+        "success": f"{ev['successes']}/{ev['rollouts']} [{100 * lo:.0f}-{100 * hi:.0f}%]",
+    }
+
+
+def demo_legend(steps_per_epoch: int, epochs: int) -> str:
+    """The line under the table: what each timing column covers.
+
+    Examples:
+        >>> print(demo_legend(12, 2))  # doctest: +NORMALIZE_WHITESPACE
+        fetch ms = batch fetch mean/p99 over all 24 steps, the cold 12 of epoch 1 (each
+        episode read and decoded for the first time, loader start-up) and the warm 12 of
+        epoch 2 (the steady state); first batch s = opening the data to the first batch;
+        samples/s, gap and data wait cover all steps.
+        >>> demo_legend(12, 1).split("; ")[0].split(") and ")[1]
+        'no warm step'
+    """
+    warm = steps_per_epoch * max(epochs - 1, 0)
+    later = "epoch 2" if epochs == 2 else f"epochs 2-{epochs}"
+    steady = f"the warm {warm} of {later} (the steady state)" if warm else "no warm step"
+    return (
+        f"fetch ms = batch fetch mean/p99 over all {steps_per_epoch + warm} steps, the cold "
+        f"{steps_per_epoch} of epoch 1 (each episode read and decoded for the first time, "
+        f"loader start-up) and {steady}; "
+        "first batch s = opening the data to the first batch; samples/s, gap and data wait "
+        "cover all steps."
+    )
+
+
+def format_demo_table(rows: list[dict[str, str]], legend: str) -> str:
+    """The demo's table (the columns of its first row) with ``legend`` on a line under it."""
+    return format_table(rows, list(rows[0]) if rows else []) + "\n" + legend
 
 
 def run_demo(config: DemoConfig) -> list[dict[str, Any]]:
@@ -129,7 +191,7 @@ def run_demo(config: DemoConfig) -> list[dict[str, Any]]:
 
     _say(4, total, f"evaluating {config.rollouts} rollouts per policy (max {config.max_steps} "
          "steps, from LIBERO's fixed init states)")
-    rows: list[dict[str, Any]] = []
+    rows: list[dict[str, str]] = []
     for name, run_dir, m in results:
         ev_path = run_dir / "eval.json"
         if ev_path.is_file():
@@ -140,28 +202,14 @@ def run_demo(config: DemoConfig) -> list[dict[str, Any]]:
                 seed=config.seed, max_steps=config.max_steps, out=ev_path,
                 progress=config.progress,
             ).to_dict()
-        lo, hi = ev["wilson95"]
-        rows.append({
-            "loader": name,
-            "dataset": _mb(m["dataset_bytes"]),
-            "ratio": f"{m['compression_ratio']:.1f}x" if m.get("compression_ratio") else "-",
-            "samples/s": f"{m['throughput_samples_per_s']:.1f}",
-            "fetch ms (mean/p99)": f"{_ms(m['batch_fetch_s']['mean'])}/"
-                                   f"{_ms(m['batch_fetch_s']['p99'])}",
-            "gap ms": _ms(m["inter_step_gap_s"]["mean"]),
-            "data wait": f"{100 * m['data_wait_fraction']:.2f}%",
-            "first batch s": f"{m['time_to_first_batch_s']:.2f}"
-                             if m.get("time_to_first_batch_s") is not None else "-",
-            "loss": f"{m['loss_curve'][0]['loss']:.2f}->{m['final_loss']:.2f}",
-            "success": f"{ev['successes']}/{ev['rollouts']} [{100 * lo:.0f}-{100 * hi:.0f}%]",
-        })
+        rows.append(demo_row(name, m, ev))
 
     _say(5, total, f"done in {time.perf_counter() - t0:.0f} s")
-    columns = list(rows[0]) if rows else []
-    table = format_table(rows, columns)
+    legend = demo_legend(config.steps_per_epoch, config.epochs)
+    table = format_demo_table(rows, legend)
     print(table, flush=True)
     (out / "summary.md").write_text(table + "\n")
     (out / "summary.json").write_text(json.dumps(
         {"config": {**asdict(config), "tasks": tasks, "loaders": list(config.loaders)},
-         "rows": rows, "wall_time_s": time.perf_counter() - t0}, indent=2))
+         "rows": rows, "legend": legend, "wall_time_s": time.perf_counter() - t0}, indent=2))
     return rows

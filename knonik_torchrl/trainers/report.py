@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -9,13 +10,14 @@ import torch
 
 from knonik_torchrl.metrics import HardwareMonitor, StepTimer
 from knonik_torchrl.metrics.stats import (
+    distribution,
     epochs_to_fraction_of_peak,
     estimated_cost,
     success_auc,
 )
 from knonik_torchrl.policies import PolicyConfig
 
-__all__ = ["METRIC_FIELDS", "build_metrics", "machine_description"]
+__all__ = ["METRIC_FIELDS", "batch_fetch_phases", "build_metrics", "machine_description"]
 
 #: Top-level keys every ``metrics.json`` carries (values may be ``None`` when not measured).
 METRIC_FIELDS: tuple[str, ...] = (
@@ -33,6 +35,8 @@ METRIC_FIELDS: tuple[str, ...] = (
     "steps",
     "epochs",
     "batch_fetch_s",
+    "batch_fetch_cold_s",
+    "batch_fetch_warm_s",
     "inter_step_gap_s",
     "step_time_s",
     "stall_count",
@@ -63,6 +67,41 @@ METRIC_FIELDS: tuple[str, ...] = (
     "files",
     "complete",
 )
+
+
+def batch_fetch_phases(
+    fetch_times: Sequence[float], history: Sequence[dict[str, Any]]
+) -> dict[str, dict[str, float]]:
+    """Batch-fetch distributions of the first epoch (cold) and of the steps after it (warm).
+
+    The first epoch is when a loader opens its files, starts its workers and reads (a
+    Knonik cache: decodes) each episode for the first time. Where it visits every episode
+    (a full pass; the demo's 12 batches over 3 episodes) the later steps are the steady
+    state: with an uncapped cache everything they read is resident, with a capped one they
+    include its re-decodes. The split is at ``history[0]["steps"]`` (the first epoch's step
+    count; every step is cold before an epoch has ended). A resumed run keeps its first
+    process's split, so its reopened loader's cold start counts as warm.
+
+    Args:
+        fetch_times: per-step batch fetch seconds (``StepTimer.fetch_times``).
+        history: the per-epoch records (``history.jsonl``), oldest first.
+
+    Returns:
+        ``{"batch_fetch_cold_s": ..., "batch_fetch_warm_s": ...}`` (``metrics.json``
+        keys), each a :func:`~knonik_torchrl.metrics.stats.distribution` (``count`` the
+        steps it covers; NaN figures where it covers none).
+
+    Examples:
+        >>> phases = batch_fetch_phases([0.5, 0.1, 0.2, 0.1], [{"steps": 2}, {"steps": 2}])
+        >>> cold, warm = phases["batch_fetch_cold_s"], phases["batch_fetch_warm_s"]
+        >>> cold["count"], cold["mean"], warm["count"], round(warm["mean"], 3)
+        (2, 0.3, 2, 0.15)
+        >>> batch_fetch_phases([0.5], [])["batch_fetch_warm_s"]["count"]
+        0
+    """
+    first = int(history[0]["steps"]) if history else len(fetch_times)
+    return {"batch_fetch_cold_s": distribution(fetch_times[:first]),
+            "batch_fetch_warm_s": distribution(fetch_times[first:])}
 
 
 def machine_description(device: torch.device) -> dict[str, Any]:
@@ -129,6 +168,7 @@ def build_metrics(
         "steps": n_steps,
         "epochs": epochs_done,
         "batch_fetch_s": t["batch_fetch_s"],
+        **batch_fetch_phases(timer.fetch_times, history),  # cold epoch 1, warm after it
         "inter_step_gap_s": t["inter_step_gap_s"],
         "step_time_s": t["step_time_s"],
         "stall_count": t["stall_count"],

@@ -4,7 +4,20 @@
 For each preset (``lossless``, ``lossy``, ``ultra``) the episodes are encoded with
 :func:`knonik_torchrl.format.encode_episode`, written with ``DatasetWriter`` and read
 back with ``Dataset.read_episode``; ratio = raw bytes of every array / bytes of the
-episode files on disk. For each candidate codec the camera streams are coded alone
+episode files on disk.
+
+A preset with a ``psnr_target`` (``lossy``) is benched with the rate plan that
+``knonik convert PLAN_DATA DST --preset lossy`` (its default ``--codec-plan auto``) records
+for a new DST, built exactly as convert builds it: ``plan_episodes`` (3) sample episodes at
+``sample_indices`` over convert's job order (``PLAN_DATA``'s HDF5 files sorted, each
+file's demos by index), searched with :func:`knonik_torchrl.envs.codec_plan.plan_rates`
+(the function convert's plan runs; tests/test_codec_plan.py checks that both give one
+plan). ``--plan-data`` defaults to ``--data``: for ``data/libero_object`` (3 files x 20
+demos) the sample is ``demo_10`` of each file, none of the ``--episodes 10`` benched here
+(``demo_0``-``demo_3``, round-robin over the files), so the lossy row is measured on
+episodes the plan never saw. ``--no-plan`` benches every preset without a plan (every
+camera at the preset's crf, what ``DatasetWriter`` and online writers give). Other presets
+(``lossless``) keep the per-episode search. For each candidate codec the camera streams are coded alone
 (ratio, encode/decode frames per second, PSNR/SSIM or bit-exactness), and each
 low-dimensional key is coded with every exactly invertible array chain.
 
@@ -24,6 +37,7 @@ preset uses (YCoCg-R + x265 lossless, VP9 lossless), for comparison.
 Usage::
 
     python benchmarks/bench_codecs.py --data data/libero_object --episodes 10
+    python benchmarks/bench_codecs.py --data data/libero_object --episodes 10 --presets lossy --no-candidates
     python benchmarks/bench_codecs.py --data data/libero_object --quick   # 3 episodes
     python benchmarks/bench_codecs.py --data data/libero_object --episodes 5 --presets lossless,lossy \
         --candidate-episodes 3 --equal-psnr   # + the equal-PSNR comparison
@@ -48,6 +62,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from knonik_torchrl.envs import hdf5
+from knonik_torchrl.envs.codec_plan import plan_rates, sample_indices
 from knonik_torchrl.format import (
     ArraySpec,
     Dataset,
@@ -60,7 +76,7 @@ from knonik_torchrl.format import (
 )
 from knonik_torchrl.format.codecs import FFV1, SVTAV1, X264, X264RGB, X265, YCOCGX264, Bytes, Zstd
 from knonik_torchrl.format.codecs.video import _av, _set_plane
-from knonik_torchrl.format.presets import ARRAY_CANDIDATES
+from knonik_torchrl.format.presets import ARRAY_CANDIDATES, CodecPlan
 
 
 # -- bench-only lossless codecs (no preset uses them; not registered, never written) ------
@@ -215,15 +231,31 @@ def _timed(fn: Any, *args: Any) -> tuple[Any, float, float]:
 
 
 # -- benchmarks --------------------------------------------------------------------------
+def convert_plan(
+    name: str, data: str, plan_episodes: int = 3, workers: int = 1
+) -> tuple[CodecPlan | None, float]:
+    """The rate plan ``knonik convert DATA DST --preset NAME`` records for a new DST (None
+    for a preset without a ``psnr_target``) and the wall seconds its search took here."""
+    demos = [(f, d) for f in hdf5.iter_hdf5_files(data) for d in hdf5.list_demos(f)]
+    picks = [demos[i] for i in sample_indices(len(demos), plan_episodes)]
+    sample = [hdf5.read_demo(f, d) for f, d in picks]
+    wall = time.perf_counter()
+    plan = plan_rates(get_preset(name), sample, sample=[f"{f.name}:{d}" for f, d in picks],
+                      workers=workers)  # fmt: skip
+    return plan, time.perf_counter() - wall
+
+
 def bench_preset(
-    name: str, episodes: Sequence[dict[str, np.ndarray]], workdir: str
+    name: str, episodes: Sequence[dict[str, np.ndarray]], workdir: str,
+    plan: CodecPlan | None = None,
 ) -> dict[str, Any]:
     path = os.path.join(workdir, name)
     raw_key: dict[str, int] = {}
     enc_cpu = enc_wall = 0.0
-    with DatasetWriter(path, preset=name) as w:
+    preset = get_preset(name).with_plan(plan)
+    with DatasetWriter(path, preset=preset) as w:
         for ep in episodes:
-            enc, wall, cpu = _timed(lambda e: encode_episode(e, preset=name), ep)
+            enc, wall, cpu = _timed(lambda e: encode_episode(e, preset=preset), ep)
             enc_wall, enc_cpu = enc_wall + wall, enc_cpu + cpu
             w.add_encoded(enc)
             for k, a in ep.items():
@@ -262,6 +294,7 @@ def bench_preset(
     psnrs = [p for k in cams for p in quality[k]["psnr"]]
     return {
         "preset": name,
+        "codec_plan": None if plan is None else plan.to_json(),
         "episodes": len(ds),
         "steps": steps,
         "camera_frames": steps * len(cams),
@@ -466,6 +499,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="PSNR (dB) of the equal-quality comparison (default 39)")
     parser.add_argument("--families", default=None,
                         help="comma-separated subset of PSNR_FAMILIES labels (default all)")
+    parser.add_argument("--plan-data", default=None,
+                        help="source whose `knonik convert` rate plan the presets with a "
+                        "psnr_target (lossy) are benched with (default: --data)")
+    parser.add_argument("--plan-episodes", type=int, default=3,
+                        help="sample episodes of that plan (convert's --plan-episodes)")
+    parser.add_argument("--plan-workers", type=int, default=1,
+                        help="processes for the plan's search (bytes and PSNR do not depend on it)")
+    parser.add_argument("--no-plan", action="store_true",
+                        help="bench every preset without a codec plan (each camera at its crf)")
     parser.add_argument(
         "--out", default="benchmarks/results/bench_codecs.json", help="JSON output path"
     )
@@ -491,10 +533,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "ratio_definition": "raw bytes of every array (uint8 images + float64/uint8 low-dim) / bytes of episode files",
         "presets": [],
     }
+    benched = {n for n, _ in names_eps}
     with tempfile.TemporaryDirectory() as workdir:
         for name in args.presets.split(","):
+            plan, seconds = None, 0.0
+            if not args.no_plan and get_preset(name).psnr_target is not None:
+                source = args.plan_data or args.data
+                print(f"preset {name}: the rate plan of `knonik convert {source} DST --preset "
+                      f"{name}` ...", file=sys.stderr)  # fmt: skip
+                plan, seconds = convert_plan(name, source, args.plan_episodes, args.plan_workers)
+                if plan is not None:
+                    print("  " + plan.describe().replace("\n", "\n  "), file=sys.stderr)
             print(f"preset {name} ...", file=sys.stderr)
-            result["presets"].append(bench_preset(name, episodes, workdir))
+            row = bench_preset(name, episodes, workdir, plan)
+            if plan is not None:
+                row["plan_search_wall_s"] = seconds
+                row["plan_sample_in_benched_episodes"] = sorted(set(plan.sample) & benched)
+            result["presets"].append(row)
     rows = [["preset", "overall", "images", "low-dim", "low-dim % disk", "PSNR dB", "SSIM", "exact",
              "enc steps/s", "dec steps/s", "dec cam-frames/s"]]  # fmt: skip
     for p in result["presets"]:
@@ -507,13 +562,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("\nPresets (speeds per core, CPU time of one thread)")
     print(_table(rows))
     for p in result["presets"]:
+        if p.get("codec_plan"):
+            plan = CodecPlan.from_json(p["codec_plan"])
+            both = ", ".join(p["plan_sample_in_benched_episodes"]) or "none"
+            print(f"\n{p['preset']}: codec plan (sample {', '.join(plan.sample)}; of it benched "
+                  f"here: {both}; search {p['plan_search_wall_s']:.0f} s wall)\n  "
+                  + plan.describe().replace("\n", "\n  "))  # fmt: skip
         print(f"\n{p['preset']}: per key")
-        krows = [["key", "ratio", "codecs"]]
+        krows = [["key", "ratio", "PSNR dB", "codecs"]]
         for k, v in p["per_key"].items():
+            db = p["camera_psnr_db"].get(k)
             krows.append(
                 [
                     k,
                     f"{v['ratio']:.2f}x",
+                    "" if db is None else "inf" if db == float("inf") else f"{db:.2f}",
                     ", ".join(f"{c} x{n}" for c, n in (v["codecs"] or {}).items()),
                 ]
             )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -11,13 +12,26 @@ import pytest
 from fake_codecs import NotLossless
 
 from knonik_torchrl.envs import hdf5
-from knonik_torchrl.envs.codec_plan import parse_codec_plan, plan_from_dataset, sample_indices
+from knonik_torchrl.envs.codec_plan import (
+    parse_codec_plan,
+    plan_conversion,
+    plan_from_dataset,
+    plan_rates,
+    sample_indices,
+)
 from knonik_torchrl.envs.convert import convert
 from knonik_torchrl.errors import CodecError, UnknownCodecError
 from knonik_torchrl.format import ArraySpec, Dataset, DatasetWriter, get_preset, stream_kind
 from knonik_torchrl.format import presets as presets_module
 from knonik_torchrl.format.codecs import FFV1, X264, X264RGB, Bytes, Zstd
-from knonik_torchrl.format.presets import CodecPlan, Preset, StreamPolicy, choose_plan
+from knonik_torchrl.format.presets import (
+    CodecPlan,
+    Preset,
+    StreamPolicy,
+    choose_plan,
+    register_preset,
+)
+from knonik_torchrl.format.rates import stream_psnr, with_crf
 
 CAMS = ("obs/agentview_rgb", "obs/eye_in_hand_rgb")
 RGB = ArraySpec("uint8", (8, 16, 16, 3))
@@ -291,3 +305,147 @@ def test_user_plan_and_cli(sources, tmp_path, capsys):
     assert "argument --codec-plan: --codec-plan 'fast': expected auto or search" in (
         capsys.readouterr().err
     )
+
+
+# -- rate plans (a lossy preset with a psnr_target) -------------------------------------------
+@pytest.fixture(scope="module")
+def rated():
+    """``lossy`` with a target the synthetic frames reach (about 36 dB at crf 23.5)."""
+    lossy = get_preset("lossy")
+    return register_preset(dataclasses.replace(lossy, name="test_rates", psnr_target=36.0))
+
+
+def _camera_psnrs(ds, src_dir, episodes):
+    out = []
+    for i in episodes:
+        m = ds.episode(i).metadata
+        want = hdf5.read_demo(src_dir / m["source_file"], m["hdf5_demo"])
+        got = ds.read_episode(i)
+        out += [stream_psnr(want[k], got[k]) for k in CAMS]
+    return out
+
+
+def test_lossy_auto_plan_allocates_a_crf_per_camera(sources, tmp_path, image_encodes, rated):
+    src = sources / "two"
+    report = convert(src, tmp_path / "auto", preset="test_rates", plan_episodes=2, progress=False)
+    plan = CodecPlan.from_json(report.codec_plan)
+    assert plan.source == "sample" and set(plan.rate_keys) == set(CAMS) and not plan.votes
+    assert plan.sample == ("task_a_demo.hdf5:demo_1", "task_b_demo.hdf5:demo_0")
+    base = rated.rgb.candidates[0]
+    crfs = {k: plan.chains[k][0].crf for k in CAMS}
+    assert plan.chains == {k: with_crf(base, crfs[k]) for k in CAMS}
+    assert plan.rates["target_psnr_db"] == 36.0 and plan.rates["mean_psnr_db"] >= 36.0
+    # the sample was read once with raw cameras, then only the other 3 episodes encoded
+    assert sorted(image_encodes) == ["bytes"] * 4 + ["x264"] * 6
+    ds = Dataset(tmp_path / "auto")
+    for i in range(len(ds)):  # every episode, the sample's too, coded with the plan
+        assert {k: ds.read_header(i).blobs[k].chain() for k in CAMS} == plan.chains, i
+    # the recorded mean PSNR is the sample's, as stored
+    sample_psnr = _camera_psnrs(ds, src, (1, 3))
+    assert np.mean(sample_psnr) == pytest.approx(plan.rates["mean_psnr_db"])
+    assert "mean camera PSNR" in report.summary() and "allocated:" in report.summary()
+    # the sample's stored blobs are what encoding with the plan gives (a user plan here)
+    convert(src, tmp_path / "user", preset="test_rates", codec_plan=report.codec_plan["chains"],
+            progress=False)  # fmt: skip
+    tree = {k: v for k, v in _tree(tmp_path / "auto").items() if k != "manifest.json"}
+    assert tree == {k: v for k, v in _tree(tmp_path / "user").items() if k != "manifest.json"}
+    recorded = DatasetWriter(tmp_path / "auto", preset=None, append=True).preset
+    assert recorded.plan == plan and recorded.psnr_target == 36.0
+    # plan_rates on the same sample episodes in memory is the same plan
+    names = (("task_a", "demo_1"), ("task_b", "demo_0"))
+    sample = [hdf5.read_demo(src / f"{task}_demo.hdf5", demo) for task, demo in names]
+    assert plan_rates(rated, sample).chains == plan.chains
+
+
+def test_interrupted_lossy_conversion_resumes_to_the_same_bytes(
+    tmp_path, monkeypatch, episode_factory, rated
+):
+    _write_task(tmp_path / "src", "task_a", [episode_factory(6, seed=s) for s in (1, 2, 3)])
+    convert(tmp_path / "src", tmp_path / "whole", preset="test_rates", plan_episodes=2,
+            progress=False)  # fmt: skip
+    commit, calls = DatasetWriter.add_encoded, []
+
+    def killed_after_one(self, encoded, **kw):
+        if calls:
+            raise KeyboardInterrupt  # the driver dies after the first (sample) commit
+        calls.append(1)
+        return commit(self, encoded, **kw)
+
+    monkeypatch.setattr(DatasetWriter, "add_encoded", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        convert(tmp_path / "src", tmp_path / "ds", preset="test_rates", plan_episodes=2,
+                progress=False)  # fmt: skip
+    monkeypatch.undo()
+    report = convert(tmp_path / "src", tmp_path / "ds", preset="test_rates", plan_episodes=2,
+                     progress=False)  # fmt: skip
+    assert (report.episodes, report.skipped) == (2, 1)
+    assert _tree(tmp_path / "ds") == _tree(tmp_path / "whole")  # sample episode 2 as planned
+
+
+def test_lossy_without_a_plan_keeps_the_preset_crf(sources, tmp_path, image_encodes, rated):
+    """Writers without a plan (DatasetWriter, online storages, ``search``, appending to a
+    dataset written without one) code every camera with the preset's own chain."""
+    base = rated.rgb.candidates[0]
+    ep = hdf5.read_demo(sources / "one" / "task_a_demo.hdf5", "demo_0")
+    with DatasetWriter(tmp_path / "w", preset="test_rates") as w:
+        w.add_episode(ep)
+    assert {k: Dataset(tmp_path / "w").read_header(0).blobs[k].chain() for k in CAMS} == {
+        k: base for k in CAMS
+    }
+    image_encodes.clear()
+    report = convert(sources / "one", tmp_path / "w", preset="test_rates", progress=False)
+    assert CodecPlan.from_json(report.codec_plan).chains == {}  # its episodes' chains
+    assert sorted(image_encodes) == ["x264"] * 6  # no sample searched
+    searched = convert(sources / "one", tmp_path / "s", preset="test_rates", codec_plan="search",
+                       progress=False)  # fmt: skip
+    ds = Dataset(tmp_path / "s")
+    assert searched.codec_plan is None
+    assert {ds.read_header(i).blobs[k].chain() for i in range(3) for k in CAMS} == {base}
+    assert get_preset("lossy").psnr_target is not None and not get_preset("lossless").allocates
+
+
+def test_mixed_preset_votes_on_searched_keys_and_allocates_the_rest(sources, tmp_path, rated):
+    eye = StreamPolicy(((FFV1(),), (Bytes(), Zstd(19))))
+    mixed = register_preset(
+        dataclasses.replace(rated, name="test_rates_mixed", keys={CAMS[1]: eye})
+    )
+    report = convert(sources / "one", tmp_path / "m", preset=mixed.name, plan_episodes=2,
+                     progress=False)  # fmt: skip
+    plan = CodecPlan.from_json(report.codec_plan)
+    assert plan.rate_keys == (CAMS[0],) and set(plan.votes) == {CAMS[1]}
+    assert plan.chains[CAMS[1]] in eye.candidates
+    ds = Dataset(tmp_path / "m")
+    for i in range(len(ds)):  # the sample (0, 2) searched the eye camera, at the planned crf
+        assert ds.read_header(i).blobs[CAMS[0]].chain() == plan.chains[CAMS[0]], i
+    # resuming: the sample's episodes search the eye camera again, agentview at its crf
+    recorded = DatasetWriter(tmp_path / "m", preset=None, append=True).preset
+    jobs = [(f"task_a_demo.hdf5:demo_{d}",) for d in range(3)]
+    run = plan_conversion(None, jobs, mixed, recorded=recorded, label=lambda job: job[0])
+    assert run.searched == frozenset({0, 2}) and run.preset.plan == plan
+    assert run.base.plan.chains == {CAMS[0]: plan.chains[CAMS[0]]}
+
+
+def test_lossy_without_cameras_reuses_the_sample_read_and_refuses_bad_targets(
+    tmp_path, episode_factory, image_encodes, rated
+):
+    eps = [episode_factory(6, seed=s) for s in (1, 2)]
+    for ep in eps:
+        for key in CAMS:
+            del ep[key]
+    _write_task(tmp_path / "src", "task_a", eps)
+    report = convert(tmp_path / "src", tmp_path / "auto", preset="test_rates", progress=False)
+    convert(tmp_path / "src", tmp_path / "search", preset="test_rates", codec_plan="search",
+            progress=False)  # fmt: skip
+    assert report.codec_plan is None and image_encodes == []
+    tree = {k: v for k, v in _tree(tmp_path / "auto").items() if k != "manifest.json"}
+    assert tree == {k: v for k, v in _tree(tmp_path / "search").items() if k != "manifest.json"}
+    with pytest.raises(
+        CodecError,
+        match=re.escape(
+            "preset 'test_rates': psnr_target must be a positive number of dB (e.g. 39.25) "
+            "or None, got nan"
+        ),
+    ):
+        dataclasses.replace(rated, psnr_target=float("nan"))
+    with pytest.raises(CodecError, match=re.escape("psnr_floor must be a positive number")):
+        dataclasses.replace(rated, psnr_floor="35")

@@ -15,15 +15,27 @@ conversion's time. :func:`plan_conversion` makes that choice once per dataset in
 
 Every other episode is then encoded once per stream with the planned chain (verified bit
 for bit when lossless; a chain that cannot take a stream falls back to the preset's other
-candidates, in order). ``codec_plan="search"`` keeps the per-episode search;
-a mapping ``{key: chain}`` (or a :class:`~knonik_torchrl.format.presets.CodecPlan`) is
-used as given. A new dataset records the plan it was written with in its manifest; a
-resumed conversion searches the sample episodes it has not committed yet, as the first
-run would have, so an interrupted and resumed conversion writes the same bytes.
+candidates, in order).
+
+A lossy preset with a ``psnr_target`` (``lossy``) has one chain per camera, so nothing to
+vote on; its ``"auto"`` plan allocates rates instead (:mod:`~knonik_torchrl.format.rates`):
+the sample episodes are read once (cameras stored raw, every other key encoded as the
+preset does), each camera key is encoded at a few crfs over the sample (the encodes run
+in parallel on ``engine``, a round at a time), and the plan gives each key the crf of the
+fewest total bytes whose mean camera PSNR over the sample reaches the target. The sample
+episodes are committed with the plan's chains (their camera blobs are the measured ones),
+so a resumed conversion re-encodes them to the same bytes.
+
+``codec_plan="search"`` keeps the per-episode search; a mapping ``{key: chain}`` (or a
+:class:`~knonik_torchrl.format.presets.CodecPlan`) is used as given. A new dataset records
+the plan it was written with in its manifest; a resumed conversion searches the sample
+episodes it has not committed yet, as the first run would have, so an interrupted and
+resumed conversion writes the same bytes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Callable, Generator, Mapping, Sequence
@@ -31,9 +43,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from knonik_torchrl.envs.engines import run_in_order
-from knonik_torchrl.format.presets import CodecPlan, Preset, choose_plan
-from knonik_torchrl.format.spec import ArraySpec
+from knonik_torchrl.format.codecs import Bytes, CodecChain, decode_chain
+from knonik_torchrl.format.episode import EncodedArray
+from knonik_torchrl.format.presets import (
+    PLANNED_KINDS,
+    CodecPlan,
+    Preset,
+    StreamPolicy,
+    choose_plan,
+)
+from knonik_torchrl.format.rates import (
+    RatePoint,
+    crf_bounds,
+    crf_of,
+    crf_step,
+    measure_point,
+    search_rates,
+    with_crf,
+)
+from knonik_torchrl.format.spec import ArraySpec, stream_kind
 
 __all__ = [
     "CODEC_PLAN_MODES",
@@ -41,6 +72,7 @@ __all__ = [
     "parse_codec_plan",
     "plan_conversion",
     "plan_from_dataset",
+    "plan_rates",
     "sample_indices",
 ]
 
@@ -117,6 +149,130 @@ def plan_from_dataset(ds: Any, preset: Preset) -> CodecPlan:
     return choose_plan(
         preset, episodes, source="dataset", sample=[f"episodes 0-{len(ds) - 1} of {ds.path}"]
     )
+
+
+def _measure_job(job: tuple[CodecChain, np.ndarray]) -> tuple[bytes, float]:
+    """One camera stream at one crf: ``(encoded bytes, stream PSNR)``."""
+    return measure_point(*job)
+
+
+Blobs = dict[tuple[str, float, int], bytes]  # (key, crf, sample episode) -> encoded stream
+
+
+def _rate_search(
+    preset: Preset,
+    frames: Sequence[Mapping[str, np.ndarray]],
+    sample: Sequence[str],
+    where: Mapping[str, Any],
+) -> tuple[CodecPlan | None, Blobs]:
+    """The rate plan of ``preset`` on the sample episodes' camera ``frames`` and the
+    streams it encoded; ``(None, {})`` when no key of every sample episode is tunable."""
+    chains: dict[str, CodecChain] = {}
+    for key in frames[0] if frames and preset.psnr_target is not None else ():
+        chain = preset.rate_chain(key, ArraySpec.of(frames[0][key]))
+        if chain is not None and all(key in f for f in frames):
+            chains[key] = chain
+    if not chains or preset.psnr_target is None:
+        return None, {}
+    blobs: Blobs = {}
+
+    def measure(todo: Mapping[str, Sequence[float]]) -> dict[str, list[RatePoint]]:
+        jobs = [(k, c, e) for k, crfs in todo.items() for c in crfs for e in range(len(frames))]
+        work = [(with_crf(chains[k], c), frames[e][k]) for k, c, e in jobs]
+        sums: dict[tuple[str, float], tuple[int, float]] = {}
+        for (k, c, e), (data, psnr) in zip(
+            jobs, run_in_order(_measure_job, work, **where), strict=True
+        ):
+            blobs[k, c, e] = data
+            nbytes, total = sums.get((k, c), (0, 0.0))
+            sums[k, c] = (nbytes + len(data), total + psnr)
+        out: dict[str, list[RatePoint]] = {}
+        for (k, c), (nbytes, total) in sums.items():
+            out.setdefault(k, []).append(RatePoint(c, nbytes, total, len(frames)))
+        return out
+
+    search = search_rates(
+        measure,
+        {k: crf_of(c) for k, c in chains.items()},
+        preset.psnr_target,
+        step={k: crf_step(c) for k, c in chains.items()},
+        bounds={k: crf_bounds(c) for k, c in chains.items()},
+        floor=preset.psnr_floor,
+    )
+    planned = {k: with_crf(c, search.chosen[k].crf) for k, c in chains.items()}
+    plan = CodecPlan(planned, source="sample", sample=tuple(sample), rates=search.to_json())
+    return plan, blobs
+
+
+def plan_rates(
+    preset: Preset,
+    episodes: Sequence[Mapping[str, np.ndarray]],
+    *,
+    sample: Sequence[str] = (),
+    engine: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+) -> CodecPlan | None:
+    """The rate plan an ``"auto"`` conversion gives ``preset`` on sample ``episodes``
+    (``{key: array}``; only the camera keys :meth:`Preset.rate_chain` tunes are read), or
+    ``None`` when the preset has no ``psnr_target`` or the episodes no such camera.
+
+    Each key's crf is searched on the streams of all ``episodes`` (the encodes on
+    ``engine``); the plan records the measurements (``plan.rates``).
+    """
+    where: dict[str, Any] = {"engine": engine, "workers": workers, "ray_address": ray_address}
+    return _rate_search(preset, episodes, sample, where)[0]
+
+
+_RAW = StreamPolicy(((Bytes(),),), select="first")
+
+
+def _probe_preset(preset: Preset) -> Preset:
+    """``preset`` with every lossy policy storing its stream raw: a sample episode's
+    frames come back for the rate search, every other key encoded as ``preset`` does."""
+    keys = {k: p if p.lossless else _RAW for k, p in preset.keys.items()}
+    rgb = preset.rgb if preset.rgb.lossless else _RAW
+    return dataclasses.replace(preset, rgb=rgb, keys=keys, plan=None)
+
+
+def _sample_rate_plan(
+    fn: Callable[[Job], Any],
+    jobs: Sequence[Job],
+    picks: Sequence[int],
+    preset: Preset,
+    label: Callable[[Job], str],
+    where: Mapping[str, Any],
+) -> tuple[CodecPlan | None, dict[int, Any], bool]:
+    """The rate plan on the sample jobs ``picks``; per sample job whose every lossy
+    stream the plan covers, its result as encoding it with the plan would give; and
+    whether some image key of the sample searches (so a vote on it is still due)."""
+    probe = _probe_preset(preset)
+    probed = list(run_in_order(fn, [(*jobs[i][:3], probe) for i in picks], **where))
+    votes = any(
+        stream_kind(a.spec) in PLANNED_KINDS and preset.base_policy(k, a.spec).searches
+        for enc, _ in probed
+        for k, a in enc.arrays.items()
+    )
+    raw = [
+        {k for k, a in enc.arrays.items() if not preset.base_policy(k, a.spec).lossless}
+        for enc, _ in probed
+    ]
+    frames = [
+        {k: decode_chain(_RAW.candidates[0], enc.arrays[k].data, enc.arrays[k].spec) for k in r}
+        for (enc, _), r in zip(probed, raw, strict=True)
+    ]
+    plan, blobs = _rate_search(preset, frames, [label(jobs[i]) for i in picks], where)
+    chains = {} if plan is None else plan.chains
+    done: dict[int, Any] = {}
+    for e, (i, (enc, seconds)) in enumerate(zip(picks, probed, strict=True)):
+        if not raw[e] <= set(chains):
+            continue  # another lossy stream: the episode is encoded with the plan later
+        arrays = {
+            k: EncodedArray(a.spec, chains[k], blobs[k, crf_of(chains[k]), e]) if k in chains else a
+            for k, a in enc.arrays.items()
+        }
+        done[i] = (dataclasses.replace(enc, arrays=arrays), seconds)
+    return plan, done, votes
 
 
 @dataclass
@@ -210,26 +366,45 @@ def plan_conversion(
         plan = _given_plan(codec_plan)
         return PlannedRun(preset if plan is None else preset.with_plan(plan), plan)
     if recorded is not None and recorded.plan is not None:
-        names = set(recorded.plan.sample) if recorded.plan.source == "sample" else set()
-        searched = frozenset(i for i, job in enumerate(jobs) if label(job) in names)
-        return PlannedRun(
-            preset.with_plan(recorded.plan), recorded.plan, searched=searched, base=preset
-        )
-    if not preset.searches:
+        return _recorded_run(preset, recorded.plan, jobs, label)
+    if not (preset.searches or preset.allocates):
         return PlannedRun(preset, None)
-    if existing is not None and len(existing):
+    if existing is not None and len(existing):  # no recorded plan: follow its episodes
         plan = plan_from_dataset(existing, preset)
+        if not plan.chains and not preset.searches:
+            return PlannedRun(preset, None)  # e.g. lossy written without a plan: its crf
         return PlannedRun(preset.with_plan(plan) if plan.chains else preset, plan)
     picks = sample_indices(len(jobs), plan_episodes)
     if not picks:
         return PlannedRun(preset, None)
-    sample = [(*jobs[i][:3], preset) for i in picks]
-    results = list(
-        run_in_order(fn, sample, engine=engine, workers=workers, ray_address=ray_address)
-    )
+    where: dict[str, Any] = {"engine": engine, "workers": workers, "ray_address": ray_address}
+    rates: CodecPlan | None = None
+    done: dict[int, Any] = {}
+    votes = preset.searches
+    if preset.allocates:
+        rates, done, votes = _sample_rate_plan(fn, jobs, picks, preset, label, where)
+    if not votes:
+        return PlannedRun(preset if rates is None else preset.with_plan(rates), rates, done)
+    base = preset if rates is None else preset.with_plan(rates)
+    sample = [(*jobs[i][:3], base) for i in picks]
+    results = list(run_in_order(fn, sample, **where))
     won = [{k: (a.spec, a.chain) for k, a in enc.arrays.items()} for enc, _ in results]
     plan = choose_plan(preset, won, source="sample", sample=[label(j) for j in sample])
+    if rates is not None:  # the sample: searched, its allocated keys at their crf
+        plan = dataclasses.replace(plan, chains={**rates.chains, **plan.chains}, rates=rates.rates)
     done = dict(zip(picks, results, strict=True))
     if not plan.chains:  # no image stream to plan: every episode searches its own
         return PlannedRun(preset, None, done)
     return PlannedRun(preset.with_plan(plan), plan, done)
+
+
+def _recorded_run(
+    preset: Preset, plan: CodecPlan, jobs: Sequence[Job], label: Callable[[Job], str]
+) -> PlannedRun:
+    """Resume with the plan the destination records: sample episodes still to encode
+    are searched as the first run searched them (with the allocated crfs of a rate plan,
+    which a rate-only plan's sample was simply encoded with)."""
+    names = set(plan.sample) if plan.source == "sample" and plan.votes else set()
+    searched = frozenset(i for i, job in enumerate(jobs) if label(job) in names)
+    base = preset.with_plan(plan.rate_part()) if plan.rate_keys else preset
+    return PlannedRun(preset.with_plan(plan), plan, searched=searched, base=base)

@@ -18,6 +18,12 @@ and falls back to the key's own candidates, in order, only when the planned chai
 take the stream or (lossless) does not decode bit for bit. The plan is part of the
 preset's JSON, so a dataset's manifest records it.
 
+A lossy preset with a ``psnr_target`` plans rates too: each camera key whose policy is one
+chain with a ``crf`` (:func:`~knonik_torchrl.format.rates.rate_codec`) gets its own crf,
+chosen on sample episodes so that the mean camera PSNR reaches the target with the fewest
+bytes (:mod:`~knonik_torchrl.format.rates`; ``knonik convert``'s ``codec_plan="auto"``).
+Without a plan (``DatasetWriter``, online writers) every camera keeps the preset's crf.
+
 Examples:
     >>> from knonik_torchrl.format.codecs import Shuffle, Zstd
     >>> p = Preset("tiny", array=StreamPolicy(((Shuffle(), Zstd(level=3)),)))
@@ -32,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -60,6 +67,7 @@ from knonik_torchrl.format.codecs import (
     encode_chain,
 )
 from knonik_torchrl.format.codecs.array import Lzma, ZigZag
+from knonik_torchrl.format.rates import rate_codec
 from knonik_torchrl.format.spec import ArraySpec, stream_kind
 
 __all__ = [
@@ -187,6 +195,11 @@ class CodecPlan:
             (the chains a dataset's episodes already use) or ``"user"`` (given).
         sample: what the plan was chosen on (episode names), for the record.
         votes: key -> chain (``str`` of it) -> sample episodes whose search it won.
+        rates: for keys whose crf was allocated on the sample (a rate plan), the
+            search's record (:meth:`~knonik_torchrl.format.rates.RateSearch.to_json`:
+            the target, per key the chosen crf and every ``[crf, bytes, mean PSNR]``
+            measured); ``{}`` otherwise. The sample episodes of a rate plan are
+            written with the plan (not searched).
 
     Examples:
         >>> plan = CodecPlan.from_chains({"obs/rgb": ["ffv1"]})
@@ -200,6 +213,7 @@ class CodecPlan:
     source: str = "user"
     sample: tuple[str, ...] = ()
     votes: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    rates: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.source not in _PLAN_SOURCES:
@@ -238,11 +252,13 @@ class CodecPlan:
         return cls(parsed, source=source)
 
     def to_json(self) -> dict[str, Any]:
+        rates = {"rates": dict(self.rates)} if self.rates else {}
         return {
             "chains": {k: chain_to_json(c) for k, c in self.chains.items()},
             "source": self.source,
             "sample": list(self.sample),
             "votes": {k: dict(v) for k, v in self.votes.items()},
+            **rates,
         }
 
     @classmethod
@@ -251,7 +267,19 @@ class CodecPlan:
         votes = {
             str(k): {str(c): int(n) for c, n in v.items()} for k, v in obj.get("votes", {}).items()
         }
-        return dataclasses.replace(plan, sample=tuple(obj.get("sample", ())), votes=votes)
+        return dataclasses.replace(
+            plan, sample=tuple(obj.get("sample", ())), votes=votes, rates=obj.get("rates", {})
+        )
+
+    @property
+    def rate_keys(self) -> tuple[str, ...]:
+        """The keys whose crf the plan allocated (:attr:`rates`)."""
+        return tuple(k for k in self.chains if k in self.rates.get("keys", {}))
+
+    def rate_part(self) -> CodecPlan:
+        """This plan restricted to its :attr:`rate_keys` (what its sample was encoded with)."""
+        chains = {k: self.chains[k] for k in self.rate_keys}
+        return dataclasses.replace(self, chains=chains, votes={})
 
     def describe(self) -> str:
         """One line per key: its chain and, for a chosen plan, the votes it had.
@@ -261,11 +289,22 @@ class CodecPlan:
             obs/rgb: ffv1(level=3)
         """
         lines = []
+        keys = self.rates.get("keys", {})
         for key, chain in self.chains.items():
             votes = self.votes.get(key, {})
             won = votes.get(_name(chain))
             note = f" (won {won} of {sum(votes.values())} sample episodes)" if votes else ""
+            if key in keys:
+                rate = keys[key]
+                psnr = next(p for c, _, p in rate["measured"] if c == rate["crf"])
+                note = f" (allocated: {psnr:.2f} dB on {rate['streams']} sample episodes)"
             lines.append(f"{key}: {_name(chain)}{note}")
+        if keys:
+            mean, target = self.rates["mean_psnr_db"], self.rates["target_psnr_db"]
+            short = "" if mean >= target - 1e-9 else ", not reached at the lowest crfs searched"
+            lines.append(
+                f"mean camera PSNR {mean:.2f} dB on the sample (target {target:.2f} dB{short})"
+            )
         return "\n".join(lines)
 
 
@@ -352,7 +391,14 @@ LOWDIM_CANDIDATES: tuple[CodecChain, ...] = (
 
 @dataclass(frozen=True)
 class Preset:
-    """Codec policies per stream kind (``rgb``/``gray``/``depth``/``array``) and per key."""
+    """Codec policies per stream kind (``rgb``/``gray``/``depth``/``array``) and per key.
+
+    ``psnr_target`` (dB), for a lossy preset: the mean camera PSNR an ``"auto"`` codec
+    plan allocates each camera's crf for (:attr:`allocates`; the plan's sample is held
+    to it, so choose it a little above the quality promised on other episodes);
+    ``psnr_floor`` (dB): no camera key's mean PSNR on the sample below it. ``None``:
+    no rate plan, every camera keeps its chain's crf.
+    """
 
     name: str
     rgb: StreamPolicy = field(default_factory=lambda: StreamPolicy(ARRAY_CANDIDATES))
@@ -362,8 +408,18 @@ class Preset:
     keys: Mapping[str, StreamPolicy] = field(default_factory=dict)
     description: str = ""
     plan: CodecPlan | None = None
+    psnr_target: float | None = None
+    psnr_floor: float | None = None
 
     def __post_init__(self) -> None:
+        for field_name in ("psnr_target", "psnr_floor"):
+            value = getattr(self, field_name)
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if value is not None and not (ok and math.isfinite(value) and value > 0):
+                raise CodecError(
+                    f"preset {self.name!r}: {field_name} must be a positive number of dB "
+                    f"(e.g. 39.25) or None, got {value!r}"
+                )
         for kind in ("gray", "depth", "array"):
             if not getattr(self, kind).lossless:
                 raise CodecError(
@@ -397,6 +453,33 @@ class Preset:
         """This preset with ``plan`` (``None``: without one); same name."""
         return dataclasses.replace(self, plan=plan)
 
+    def rate_chain(self, key: str, spec: ArraySpec) -> CodecChain | None:
+        """The chain whose crf a rate plan allocates for ``key``: with a ``psnr_target``,
+        a camera (``rgb``) key whose policy is one chain with a single lossy crf codec
+        (:func:`~knonik_torchrl.format.rates.rate_codec`); else ``None``.
+
+        Examples:
+            >>> cam = ArraySpec("uint8", (8, 128, 128, 3))
+            >>> get_preset("lossy").rate_chain("obs/agentview_rgb", cam)[0].crf
+            23.5
+            >>> get_preset("lossy-fast").rate_chain("obs/agentview_rgb", cam) is None
+            True
+        """
+        if self.psnr_target is None or stream_kind(spec) != "rgb":
+            return None
+        policy = self.base_policy(key, spec)
+        if len(policy.candidates) != 1 or rate_codec(policy.candidates[0]) is None:
+            return None
+        return policy.candidates[0]
+
+    @property
+    def allocates(self) -> bool:
+        """Whether an ``"auto"`` codec plan allocates camera crfs (:meth:`rate_chain`)."""
+        policies = [self.rgb, *self.keys.values()]
+        return self.psnr_target is not None and any(
+            len(p.candidates) == 1 and rate_codec(p.candidates[0]) is not None for p in policies
+        )
+
     @property
     def searches(self) -> bool:
         """Whether some image policy tries several candidates, so a plan would save work."""
@@ -411,11 +494,13 @@ class Preset:
 
     def to_json(self) -> dict[str, Any]:
         plan = {} if self.plan is None else {"codec_plan": self.plan.to_json()}
+        rates = {f: getattr(self, f) for f in ("psnr_target", "psnr_floor") if getattr(self, f)}
         return {
             "name": self.name,
             "description": self.description,
             **{kind: getattr(self, kind).to_json() for kind in _KINDS},
             "keys": {k: p.to_json() for k, p in self.keys.items()},
+            **rates,
             **plan,
         }
 
@@ -427,6 +512,8 @@ class Preset:
             description=obj.get("description", ""),
             keys={k: StreamPolicy.from_json(v) for k, v in obj.get("keys", {}).items()},
             plan=None if plan is None else CodecPlan.from_json(plan),
+            psnr_target=obj.get("psnr_target"),
+            psnr_floor=obj.get("psnr_floor"),
             **{kind: StreamPolicy.from_json(obj[kind]) for kind in _KINDS if kind in obj},
         )
 
@@ -485,6 +572,15 @@ register_preset(
 # x265 4:4:4 (slow, tune=psnr) needs 3-10% more bytes, SVT-AV1 (4:2:0) 11-15% more.
 # crf 23.5 keeps the mean camera PSNR of the earlier 8-bit crf 23 (+0.1 dB) with ~8%
 # fewer camera bytes. Datasets written before keep their recorded 8-bit chains.
+# Rate plan (knonik convert): one crf per camera for a mean camera PSNR of 39.2 dB on the
+# plan's sample, no camera below 35 dB there. At one crf the eye-in-hand camera costs
+# twice agentview's bytes for less PSNR per byte (LIBERO-Object demo_10 x 3, crf 19-28:
+# agentview ~0.8 dB and -8% bytes per crf step, eye-in-hand ~0.74 dB and -10.7%), so the
+# plan lowers agentview's crf and raises eye-in-hand's (there: 20.75 and 26.25). On 6
+# held-out episodes (demo_0/1 of each task) 10.6% fewer camera bytes: 62.2x overall at a
+# mean 39.22 dB (agentview 43.2, eye-in-hand 35.2) against 57.9x at 39.16 dB (41.1 /
+# 37.2) with one crf; without the floor ~14% at eye-in-hand ~34 dB. 23.5 stays the crf
+# of every camera without a plan (DatasetWriter, online writers).
 _LOSSY_X264 = X264(
     crf=23.5,
     pix_fmt_name="yuv444p10le",
@@ -499,6 +595,8 @@ register_preset(
         gray=StreamPolicy(_LOSSLESS_PLANE),
         depth=StreamPolicy(_LOSSLESS_PLANE),
         description="4:4:4 10-bit H.264, about 39 dB PSNR, for cameras; other arrays bit-exact",
+        psnr_target=39.2,
+        psnr_floor=35.0,
     )
 )
 register_preset(

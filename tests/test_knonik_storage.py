@@ -437,3 +437,61 @@ def test_decoded_data_is_never_cast_to_another_kind(dataset_path, tmp_path,  # n
             storage.get(0)
     finally:
         storage.close()
+
+
+@pytest.mark.parametrize("episodes", [None, [4, 1, 2]], ids=["all", "subset"])
+def test_get_is_the_validated_tensordict_of_the_steps(dataset_path, decoded, episodes):  # noqa: F811
+    """The warm path (unvalidated TensorDict, copies after it) hands out exactly what
+    ``TensorDict(...)`` of the decoded steps is: keys, nesting, dtypes, values, ids."""
+    s = KnonikStorage(dataset_path, cache="ram", episodes=episodes)
+    try:
+        ids = s.episode_ids.tolist()
+        starts = np.concatenate([[0], np.cumsum(s.episode_lengths)[:-1]])
+        sampler = KnonikWindowSampler(10, seed=3)
+        index = [sampler.sample(s, 6)[0] for _ in range(3)][-1]  # padded windows included
+        for idx in (index, torch.tensor([len(s) - 1, 0, 5]), 7):
+            out = s.get(idx)
+            flat = np.asarray(idx).reshape(-1)
+            pos = np.searchsorted(starts, flat, side="right") - 1
+            rows = [(ids[p], int(g - starts[p])) for p, g in zip(pos, flat, strict=True)]
+            shape = tuple(np.asarray(idx).shape)
+            tree = {"obs": {}, "episode": torch.tensor([e for e, _ in rows]).reshape(shape),
+                    "step": torch.tensor([t for _, t in rows]).reshape(shape)}
+            for key in s.keys:
+                leaf = np.stack([as_float32(decoded[e][key][t]) for e, t in rows])
+                leaf = torch.from_numpy(leaf.reshape(shape + decoded[0][key].shape[1:]))
+                node = tree["obs"] if key.startswith("obs/") else tree
+                node[key.removeprefix("obs/")] = leaf
+            want = TensorDict(tree, batch_size=shape)
+            assert sorted(out.keys(True, True), key=str) == sorted(want.keys(True, True), key=str)
+            assert out.batch_size == want.batch_size and out["obs"].batch_size == shape
+            assert (out.device, out.names, out.is_locked) == (None, want.names, False)
+            for key in want.keys(True, True):
+                assert out[key].dtype == want[key].dtype, key
+                assert torch.equal(out[key], want[key]), key
+    finally:
+        s.close()
+
+
+def test_deferred_copies_fill_the_batches_when_run_and_only_in_that_thread(storage, decoded):  # noqa: F811
+    import threading
+
+    index = np.array([[5, 6, 7], [30, 31, 32]])
+    want = storage.get(index)["obs", "agentview_rgb"].clone()
+    copies = storage.defer_copies()
+    try:
+        batch = storage.get(index)
+        other = {}
+        thread = threading.Thread(target=lambda: other.update(out=storage.get(index)))
+        thread.start()
+        thread.join()
+    finally:
+        storage.end_deferred_copies()
+    assert len(copies) == 1  # the other thread copied inside its own get()
+    assert torch.equal(other["out"]["obs", "agentview_rgb"], want)
+    copies[0]()
+    assert torch.equal(batch["obs", "agentview_rgb"], want)
+    assert np.array_equal(batch["actions"][1].numpy(), as_float32(decoded[2]["actions"][11:14]))
+    after = storage.get(index)  # copies inside get() again
+    assert len(copies) == 1 and torch.equal(after["obs", "agentview_rgb"], want)
+    pickle.loads(pickle.dumps(storage)).close()  # the per-thread state is not pickled

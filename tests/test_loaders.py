@@ -181,3 +181,51 @@ def test_importing_the_registry_stays_cheap():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_knonik_to_common_keeps_the_batch_leaves_in_the_common_order():
+    """One ``select`` gives what selecting the keys and setting the mask gave."""
+    shape = [2, 3]
+    raw = TensorDict({
+        "obs": {"agentview_rgb": torch.zeros(*shape, 4, 4, 3, dtype=torch.uint8),
+                "joint_states": torch.ones(*shape, 7), "ee_pos": torch.ones(*shape, 3)},
+        "actions": torch.ones(*shape, 7), "episode": torch.zeros(*shape, dtype=torch.int64),
+        "mask": torch.ones(*shape, dtype=torch.bool), "index": torch.zeros(*shape)}, shape)
+    obs_keys = ["joint_states", "agentview_rgb"]
+    out = to_common(raw, "knonik", batch_size=2, seq_len=3, obs_keys=obs_keys)
+    want = raw.select(*[("obs", k) for k in obs_keys], "actions")
+    want.set("mask", raw["mask"])
+    assert list(out.keys(True, True)) == list(want.keys(True, True)) == [
+        ("obs", "joint_states"), ("obs", "agentview_rgb"), "actions", "mask"]
+    assert all(out[k] is raw[k] for k in out.keys(True, True))  # no copies
+    assert out.batch_size == out["obs"].batch_size == torch.Size(shape)
+
+
+@pytest.mark.parametrize("prefetch", [None, 1], ids=["deferred-copies", "prefetch"])
+def test_knonik_loader_batches_are_the_replay_buffers(sources, tmp_path, prefetch):
+    """The loader's own sampling (the buffer's work done before the storage's copies,
+    which it then runs) hands out exactly the batches of the plain replay-buffer call."""
+    from torchrl.data import TensorDictReplayBuffer
+
+    from knonik_torchrl.loaders import KnonikLoader
+    from knonik_torchrl.samplers import KnonikWindowSampler
+    from knonik_torchrl.storages import KnonikStorage
+
+    loader = make_loader("knonik", sources["knonik"], batch_size=4, seq_len=5, seed=2,
+                         cache="ram", prefetch=prefetch)
+    storage = KnonikStorage(sources["knonik"], cache="ram")
+    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(5, seed=2),
+                                batch_size=4)
+    try:
+        it = iter(loader)
+        for _ in range(12):
+            got = next(it)
+            want = KnonikLoader.to_common(rb.sample(), batch_size=4, seq_len=5,
+                                          obs_keys=loader.obs_keys)
+            assert list(got.keys(True, True)) == list(want.keys(True, True))
+            for key in want.keys(True, True):
+                assert got[key].dtype == want[key].dtype and torch.equal(got[key], want[key])
+        assert storage.__dict__.get("_deferred_obj") is None  # the plain call copies in get
+    finally:
+        loader.close()
+        storage.close()

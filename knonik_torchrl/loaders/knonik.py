@@ -85,6 +85,7 @@ class KnonikLoader(LoaderBase):
             cache_limit=cache_limit,
             tier_limit=tier_limit,
         )
+        self._prefetch = prefetch
         self.sampler: KnonikWindowSampler = KnonikWindowSampler(seq_len, seed=seed)
         self.buffer: TensorDictReplayBuffer = TensorDictReplayBuffer(
             storage=self.storage, sampler=self.sampler, batch_size=batch_size, prefetch=prefetch
@@ -120,18 +121,33 @@ class KnonikLoader(LoaderBase):
             TypeError: ``batch`` is not a TensorDict.
         """
         batch = cls._require_tensordict(batch)
-        keys = [("obs", k) for k in obs_keys] + ["actions"]
-        out = batch.select(*keys)
-        out.set("mask", batch["mask"])
-        return out
+        keys = [("obs", k) for k in obs_keys]
+        return batch.select(*keys, "actions", "mask")  # one selection, nothing revalidated
 
     def next_batch(self) -> TensorDict:
-        return self.to_common(
-            self.buffer.sample(),
-            batch_size=self.batch_size,
-            seq_len=self.seq_len,
-            obs_keys=self.obs_keys,
-        )
+        if self._prefetch:  # the buffer's threads sample (and copy) ahead
+            return self.to_common(
+                self.buffer.sample(),
+                batch_size=self.batch_size,
+                seq_len=self.seq_len,
+                obs_keys=self.obs_keys,
+            )
+        # The replay buffer's own work (merging the sampler's info) and the selection run
+        # before the copies, so that nothing but the return runs after them, cold:
+        # KnonikStorage.defer_copies.
+        copies = self.storage.defer_copies()
+        try:
+            batch = self.to_common(
+                self.buffer.sample(),
+                batch_size=self.batch_size,
+                seq_len=self.seq_len,
+                obs_keys=self.obs_keys,
+            )
+        finally:
+            self.storage.end_deferred_copies()
+        for copy in copies:
+            copy()
+        return batch
 
     def _position(self) -> dict[str, Any]:
         return {"sampler": self.sampler.state_dict()}

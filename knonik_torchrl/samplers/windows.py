@@ -72,12 +72,15 @@ def window_steps(
     """
     episodes = np.asarray(episodes, dtype=np.int64)
     anchors = np.asarray(anchors, dtype=np.int64)
-    offsets = np.arange(-(frame_stack - 1), seq_len, dtype=np.int64)
-    local = anchors[:, None] + offsets[None, :]
+    local = anchors[:, None] + np.arange(-(frame_stack - 1), seq_len, dtype=np.int64)
     length = lengths[episodes][:, None]
-    mask = (local >= 0) & (local < length)
-    local = np.clip(local, 0, length - 1)
-    return local + starts[episodes][:, None], mask
+    mask = local >= 0
+    mask &= local < length
+    # np.clip(local, 0, length - 1) in place (clip is maximum, then minimum)
+    np.maximum(local, 0, out=local)
+    np.minimum(local, length - 1, out=local)
+    local += starts[episodes][:, None]
+    return local, mask
 
 
 class WindowIndex:
@@ -101,15 +104,20 @@ class WindowIndex:
         self.offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
         self.starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
         self.anchor0 = first_anchor(frame_stack, pad)
+        self._size = int(self.offsets[-1])
 
     def __len__(self) -> int:
-        return int(self.offsets[-1])
+        return self._size
 
     def locate(self, window_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(episode, anchor)`` of flat window ids."""
         window_ids = np.asarray(window_ids, dtype=np.int64)
-        episodes = np.searchsorted(self.offsets, window_ids, side="right") - 1
-        return episodes, window_ids - self.offsets[episodes] + self.anchor0
+        episodes = self.offsets.searchsorted(window_ids, "right")
+        episodes -= 1
+        anchors = window_ids - self.offsets[episodes]
+        if self.anchor0:
+            anchors += self.anchor0
+        return episodes, anchors
 
     def window_id(self, episodes: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         """Flat window ids of ``(episode, anchor)`` pairs."""

@@ -13,6 +13,14 @@ episode and key.
 Batch outputs come from a :class:`BatchBuffers` pool: an output array is reused once
 every tensor made from it is gone, so a steady loop writes into memory that is already
 mapped instead of faulting in a fresh 30 MB batch each step.
+
+On a warm batch the copies are at the numpy copy floor; what remains is Python work,
+and after the camera copies have streamed tens of MB through the CPU caches every line
+of it runs cold (several times its warm cost). So the copies come last:
+:func:`plan_gather` does everything else and hands back the tensors with a ``fill()``,
+:func:`batch_tensordict` wraps them without tensordict's per-leaf validation, and a
+caller that wraps the read further (the replay buffer, the loader) can queue the copies
+until its own work is done (:class:`DeferredCopies`).
 """
 
 from __future__ import annotations
@@ -21,12 +29,22 @@ import sys
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
-__all__ = ["normalize_index", "gather", "runs", "BatchBuffers"]
+__all__ = [
+    "normalize_index",
+    "gather",
+    "plan_gather",
+    "runs",
+    "BatchBuffers",
+    "DeferredCopies",
+    "batch_tensordict",
+]
 
 
 def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -55,7 +73,10 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
     elif isinstance(index, torch.Tensor):
         if index.dtype == torch.bool:
             index = index.nonzero().squeeze(-1)
-        arr = index.detach().to("cpu", torch.int64).numpy()
+        if index.dtype == torch.int64 and index.is_cpu and not index.requires_grad:
+            arr = index.numpy()  # a sampler's index: the same view, without conversions
+        else:
+            arr = index.detach().to("cpu", torch.int64).numpy()
         shape = tuple(arr.shape)
         arr = arr.reshape(-1)
     elif isinstance(index, (np.ndarray, Sequence)):
@@ -72,7 +93,8 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
             f"KnonikStorage cannot be indexed with {type(index).__name__}; use an int, "
             "slice, range, list, numpy array or tensor of step indices."
         )
-    if arr.size:
+    # one reduction for the usual in-range index: a negative int64 is >= 2**63 as uint64
+    if arr.size and int(arr.view(np.uint64).max()) >= length:
         low, high = int(arr.min()), int(arr.max())
         if low < -length or high >= length:
             bad = low if low < -length else high
@@ -181,8 +203,10 @@ def runs(episodes: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarra
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
     # one int64 per step, in which consecutive steps of one episode differ by exactly 1
-    code = (episodes.astype(np.int64, copy=False) << 32) + local
-    cuts = np.flatnonzero(code[1:] - code[:-1] != 1) + 1
+    code = episodes.astype(np.int64, copy=False) << 32
+    code += local
+    cuts = (code[1:] - code[:-1] != 1).nonzero()[0]
+    cuts += 1
     edges = np.concatenate(([0], cuts, [n]))
     return edges[:-1], edges[1:] - edges[:-1]
 
@@ -202,6 +226,8 @@ def gather(
     arrays: Callable[[int], Mapping[str, np.ndarray]],
     specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
     buffers: BatchBuffers | None = None,
+    *,
+    cuts: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Copy the steps at ``(episodes, local)`` into tensors of batch ``shape``.
 
@@ -215,6 +241,9 @@ def gather(
         specs: ``{key: (per-step shape, dtype)}`` of the output.
         buffers: where output arrays come from (``None``: fresh ones every call).
 
+    Keyword Args:
+        cuts: ``runs(episodes, local)`` when the caller has computed it already.
+
     Examples:
         >>> cache = {7: {"x": np.arange(5.0).reshape(5, 1)}}
         >>> local = np.array([3, 4, 4])  # a window padded at its end
@@ -222,6 +251,42 @@ def gather(
         ...              {"x": ((1,), np.dtype("float64"))})
         >>> out["x"].shape, out["x"].flatten().tolist()
         (torch.Size([1, 3, 1]), [3.0, 4.0, 4.0])
+    """
+    tensors, fill = plan_gather(
+        steps, shape, episodes, local, arrays, specs, buffers, cuts=cuts
+    )  # fmt: skip
+    fill()
+    return tensors
+
+
+def plan_gather(
+    steps: np.ndarray,
+    shape: tuple[int, ...],
+    episodes: np.ndarray,
+    local: np.ndarray,
+    arrays: Callable[[int], Mapping[str, np.ndarray]],
+    specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
+    buffers: BatchBuffers | None = None,
+    *,
+    cuts: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[dict[str, torch.Tensor], Callable[[], None]]:
+    """:func:`gather` in two steps: the output tensors (not yet written) and ``fill()``.
+
+    Everything but the copies happens here (outputs, runs, every key's slices, the
+    tensors), so that a caller can also build what wraps the tensors (the batch's
+    TensorDict) *before* ``fill()`` streams tens of MB of camera rows through the CPU
+    caches: Python work after the copies runs cold (measured: the same views cost 3.5x
+    as much built between the copies). The tensors hold their values once ``fill()``
+    has returned; it is to be called once. Same arguments as :func:`gather`.
+
+    Examples:
+        >>> cache = {0: {"x": np.arange(4.0)}}
+        >>> tensors, fill = plan_gather(np.arange(2), (2,), np.zeros(2, np.int64),
+        ...                             np.array([2, 3]), cache.__getitem__,
+        ...                             {"x": ((), np.dtype("float64"))})
+        >>> fill()
+        >>> tensors["x"].tolist()
+        [2.0, 3.0]
     """
     n = steps.size
     outputs: dict[str, np.ndarray] = {}
@@ -231,32 +296,49 @@ def gather(
         outputs[key] = (
             np.empty(full, dtype=dtype) if buffers is None else buffers.take(key, full, dtype)
         )
-    if n:
-        starts, lengths = runs(episodes, local)
-        if starts.size <= max(_MIN_RUNS, n // _STEPS_PER_RUN):
-            first = local[starts]
-            plan = list(zip(
-                map(arrays, episodes[starts].tolist()), first.tolist(),
-                (first + lengths).tolist(), strict=True,
-            ))  # fmt: skip
-            # Every key's slices first, then the copies, smallest rows first: the camera
-            # copies stream tens of MB through the caches, and Python work after them runs
-            # cold (measured: the same views cost 3.5x as much built between the copies).
-            jobs = [
-                (out.nbytes, out.reshape(n, *out.shape[len(shape):]),  # views: contiguous
-                 [source[key][a:b] for source, a, b in plan])
-                for key, out in outputs.items()
-            ]  # fmt: skip
-            jobs.sort(key=lambda job: job[0])
-            for _, flat, parts in jobs:
-                np.concatenate(parts, axis=0, out=flat)
-        else:
-            for episode in np.unique(episodes):
-                sel = np.flatnonzero(episodes == episode)
-                source = arrays(int(episode))
-                for key, out in outputs.items():
-                    out.reshape(n, *out.shape[len(shape):])[sel] = source[key][local[sel]]
-    return {key: torch.from_numpy(out) for key, out in outputs.items()}
+    tensors = {key: torch.from_numpy(out) for key, out in outputs.items()}
+    if not n:
+        return tensors, _nothing
+    starts, lengths = runs(episodes, local) if cuts is None else cuts
+    if starts.size > max(_MIN_RUNS, n // _STEPS_PER_RUN):
+        return tensors, partial(_fill_by_episode, n, len(shape), episodes, local, arrays, outputs)
+    first = local[starts]
+    sources = list(map(arrays, episodes[starts].tolist()))
+    slices = list(map(slice, first.tolist(), (first + lengths).tolist()))
+    # every key's slices first, then the copies, smallest rows first
+    jobs = [
+        (out.nbytes, out.reshape(n, *out.shape[len(shape):]),  # views: contiguous
+         [source[key][cut] for source, cut in zip(sources, slices, strict=True)])
+        for key, out in outputs.items()
+    ]  # fmt: skip
+    jobs.sort(key=lambda job: job[0])
+    return tensors, partial(_fill_by_runs, jobs)
+
+
+def _nothing() -> None:
+    return None
+
+
+def _fill_by_runs(jobs: list[tuple[int, np.ndarray, list[np.ndarray]]]) -> None:
+    """One ``np.concatenate`` of the runs' slices per key."""
+    for _, flat, parts in jobs:
+        np.concatenate(parts, axis=0, out=flat)
+
+
+def _fill_by_episode(
+    n: int,
+    batch_dims: int,
+    episodes: np.ndarray,
+    local: np.ndarray,
+    arrays: Callable[[int], Mapping[str, np.ndarray]],
+    outputs: Mapping[str, np.ndarray],
+) -> None:
+    """Indices that are no windows: one fancy index per episode and key."""
+    for episode in np.unique(episodes):
+        sel = np.flatnonzero(episodes == episode)
+        source = arrays(int(episode))
+        for key, out in outputs.items():
+            out.reshape(n, *out.shape[batch_dims:])[sel] = source[key][local[sel]]
 
 
 _DTYPES = {
@@ -279,3 +361,68 @@ def _torch_dtype(dtype: np.dtype) -> torch.dtype:
         return _DTYPES[np.dtype(dtype)]
     except KeyError:
         raise TypeError(f"KnonikStorage cannot hold arrays of dtype {dtype} in tensors.") from None
+
+
+def batch_tensordict(
+    tree: dict[str, Any], batch_size: torch.Size, device: torch.device | None = None
+) -> TensorDict:
+    """The TensorDict of ``tree`` (nested dicts of tensors), built without validation.
+
+    ``TensorDict(tree, batch_size=...)`` checks every leaf's type, device and leading
+    shape; on a warm batch of 32 x 10 windows that is about 0.2 ms of CPU, most of it
+    cache misses after the camera copies. The batch path makes every leaf itself (CPU
+    tensors whose leading dimensions are ``batch_size``), so tensordict's unchecked
+    constructor, the one it uses for results it built itself, gives the same TensorDict:
+    nested dicts become TensorDicts of the same batch size and device, no names, unlocked.
+
+    Examples:
+        >>> td = batch_tensordict({"obs": {"x": torch.zeros(2, 3)}, "y": torch.ones(2)},
+        ...                       torch.Size([2]))
+        >>> td.batch_size, td["obs"].batch_size, td["obs", "x"].shape, td.device
+        (torch.Size([2]), torch.Size([2]), torch.Size([2, 3]), None)
+    """
+    return TensorDict._new_unsafe(tree, batch_size=batch_size, device=device)
+
+
+class DeferredCopies(threading.local):
+    """Per thread: whether a batch path copies at once or queues its copies for its caller.
+
+    A caller that wraps a batch read (TorchRL's replay buffer merging the sampler's
+    ``info`` into the batch, :class:`~knonik_torchrl.loaders.KnonikLoader` selecting the
+    common keys) and can run the copies itself at its end calls :meth:`begin`: its
+    wrapping code then runs before the camera copies stream tens of MB through the CPU
+    caches instead of after them, cold (measured: 0.1 ms of CPU per warm batch of 32 x
+    10 LIBERO windows). The tensors hold their values once every queued copy has been
+    called, each once and in order; nothing may read them before.
+
+    Examples:
+        >>> deferred, done = DeferredCopies(), []
+        >>> deferred.run(lambda: done.append("now"))  # not deferring: copies at once
+        >>> copies = deferred.begin()
+        >>> deferred.run(lambda: done.append("later"))
+        >>> deferred.end()
+        >>> done, len(copies)
+        (['now'], 1)
+        >>> for copy in copies:
+        ...     copy()
+        >>> done
+        ['now', 'later']
+    """
+
+    fills: list[Callable[[], None]] | None = None
+
+    def begin(self) -> list[Callable[[], None]]:
+        """Queue this thread's copies from now on, in the list returned."""
+        self.fills = []
+        return self.fills
+
+    def end(self) -> None:
+        """Copy at once again (copies queued so far stay in their list)."""
+        self.fills = None
+
+    def run(self, fill: Callable[[], None]) -> None:
+        """``fill()`` now, or queue it while this thread defers."""
+        if self.fills is None:
+            fill()
+        else:
+            self.fills.append(fill)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,14 @@ from knonik_torchrl.storages.backends import cache_limits, warn_unbounded_mappin
 from knonik_torchrl.storages.budget import ResidencyBudget
 from knonik_torchrl.storages.cache import EpisodeCache
 from knonik_torchrl.storages.episodes import nested_of, select_keys
-from knonik_torchrl.storages.gather import BatchBuffers, gather, normalize_index
+from knonik_torchrl.storages.gather import (
+    BatchBuffers,
+    DeferredCopies,
+    batch_tensordict,
+    normalize_index,
+    plan_gather,
+    runs,
+)
 from knonik_torchrl.storages.ingest import EpisodeIngest
 from knonik_torchrl.storages.memory import release_freed_memory_to_os
 from knonik_torchrl.storages.step_storage import StepStorage
@@ -49,6 +56,33 @@ def _check_remote(path: str, options: dict[str, Any] | None, writable: bool) -> 
             "append episodes with DatasetWriter(url, append=True)"
         )
     return dict(options or {})
+
+
+def _batch_tree(
+    tensors: dict[str, torch.Tensor], episodes: np.ndarray, local: np.ndarray,
+    shape: tuple[int, ...],
+) -> dict[str, Any]:
+    """The batch as nested dicts: ``"obs/x"`` under ``["obs"]["x"]``, plus ``episode`` and
+    ``step`` (int64 source indices)."""
+    tree: dict[str, Any] = {}
+    for key, tensor in tensors.items():
+        parts = nested_of(key)
+        node = tree
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = tensor
+    tree["episode"] = torch.from_numpy(episodes.reshape(shape))
+    tree["step"] = torch.from_numpy(local.reshape(shape))
+    return tree
+
+
+def _copy_or_queue(deferred: DeferredCopies | None, fill: Callable[[], None]) -> None:
+    """The batch's copies, last: nothing but the return runs after them, cold; or queued
+    for the caller while this thread defers them (:meth:`KnonikStorage.defer_copies`)."""
+    if deferred is None:
+        fill()
+    else:
+        deferred.run(fill)
 
 
 def _prefetch_remote(dataset: Any, cache: EpisodeCache, ids: list[int], keys: list[str]) -> None:
@@ -238,6 +272,7 @@ class KnonikStorage(WritePath, StepStorage):
 
     def _set_view(self, ids: np.ndarray, lengths: np.ndarray, schema: dict[str, Any]) -> None:
         self._ids = ids
+        self._ids_are_positions = bool(np.array_equal(ids, np.arange(ids.size)))  # id = position
         self._lengths = lengths
         self._starts = (
             np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
@@ -426,29 +461,38 @@ class KnonikStorage(WritePath, StepStorage):
         return self._num_steps
 
     def get(self, index: Any) -> TensorDict:
+        """The steps at ``index``: a TensorDict of batch shape ``index.shape``."""
         self._sync()
         steps, shape = normalize_index(index, self._num_steps)
-        visible = np.searchsorted(self._starts, steps, side="right") - 1
+        visible = self._starts.searchsorted(steps, "right") - 1
         local = steps - self._starts[visible]
-        episodes = self._ids[visible]
-        cache = self.cache
-        loaded = cache.get_many(np.unique(episodes).tolist()) if steps.size else {}
-        tensors = gather(
-            steps, shape, episodes, local, loaded.__getitem__, self._specs, self._buffers
-        )
-        tree: dict[str, Any] = {}
-        for key, tensor in tensors.items():
-            parts = nested_of(key)
-            node = tree
-            for part in parts[:-1]:
-                node = node.setdefault(part, {})
-            node[parts[-1]] = tensor
-        tree["episode"] = torch.from_numpy(episodes.reshape(shape))
-        tree["step"] = torch.from_numpy(local.reshape(shape))
-        out = TensorDict(tree, batch_size=shape)
+        episodes = visible if self._ids_are_positions else self._ids[visible]
+        cuts = runs(episodes, local)
+        wanted = sorted(set(episodes[cuts[0]].tolist()))  # np.unique(episodes), from the runs
+        loaded = self.cache.get_many(wanted) if wanted else {}
+        tensors, fill = plan_gather(steps, shape, episodes, local, loaded.__getitem__,
+                                    self._specs, self._buffers, cuts=cuts)  # fmt: skip
+        out = batch_tensordict(_batch_tree(tensors, episodes, local, shape), torch.Size(shape))
         if self.device.type != "cpu":
-            out = out.to(self.device, non_blocking=True)
+            fill()
+            return out.to(self.device, non_blocking=True)
+        _copy_or_queue(self.__dict__.get("_deferred_obj"), fill)
         return out
+
+    def defer_copies(self) -> list[Callable[[], None]]:
+        """Until :meth:`end_deferred_copies`, this thread's :meth:`get` calls return their
+        TensorDicts before copying into them and queue the copies in the list returned
+        (:class:`~knonik_torchrl.storages.gather.DeferredCopies`; CPU storages only)."""
+        deferred = self.__dict__.get("_deferred_obj")
+        if deferred is None:
+            deferred = self.__dict__["_deferred_obj"] = DeferredCopies()
+        return deferred.begin()
+
+    def end_deferred_copies(self) -> None:
+        """Back to copying inside :meth:`get` in this thread (queued copies stay queued)."""
+        deferred = self.__dict__.get("_deferred_obj")
+        if deferred is not None:
+            deferred.end()
 
     # ---------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
@@ -485,6 +529,7 @@ class KnonikStorage(WritePath, StepStorage):
         state.pop("_dataset", None)
         state.pop("_cache_obj", None)
         state.pop("_buffers_obj", None)
+        state.pop("_deferred_obj", None)
         state.pop("_workspace_memo", None)
         state.pop("_budget", None)  # holds this storage's methods: rebuilt on unpickling
         state["_ingest"] = None  # a copy reads; only the original writes

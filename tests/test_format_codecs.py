@@ -528,7 +528,7 @@ def test_zstd_after_an_expanding_codec_is_refused_on_encode():
         CodecError,
         match=re.escape(
             "codec zstd(level=3): cannot encode ArraySpec(dtype='uint8', shape=(3, 16, 16, 3)): "
-            "its input is 3900 bytes, more than the 2304 raw bytes"
+            "its input is 3405 bytes, more than the 2304 raw bytes"
         ),
     ):
         encode_chain((FFV1(), Zstd(3)), noise)

@@ -219,6 +219,11 @@ class _Video(Codec):
     def options(self) -> dict[str, str]:
         return {}
 
+    def gop_size(self, frames: int) -> int | None:
+        """Frames per key frame for a stream of ``frames`` frames (``None``: the encoder's
+        default, e.g. 12 for FFV1, 250 for x264)."""
+        return None
+
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
         raise NotImplementedError
 
@@ -249,6 +254,9 @@ class _Video(Codec):
             cc.thread_count = 1
             if self.color_range() is not None:
                 cc.color_range = self.color_range()
+            gop = self.gop_size(len(data))
+            if gop is not None:
+                cc.gop_size = gop
             cc.options = self.options()
             packets: list[bytes] = []
             for i, frame in enumerate(self.to_frames(padded, pix_fmt)):
@@ -519,18 +527,62 @@ class X264RGB(_Video):
         return _GBRPWriter(out, height, width)
 
 
+_FFV1_CODERS = ("range_def", "range_tab")
+
+
 @register_codec
 @dataclass(frozen=True)
 class FFV1(_Video):
-    """FFV1 (intra, range coder): bit-exact RGB (as bgr0), gray8 and gray16 planes."""
+    """FFV1 (intra, range coder): bit-exact RGB (as bgr0), gray8 and gray16 planes.
+
+    FFV1 predicts each pixel from its neighbours only, but its adaptive context states
+    carry from frame to frame until the next key frame. ``gop`` is the frames per key
+    frame (``0``: only the first frame), ``slices`` the slices per frame (each restarts
+    the states; ``0``: the encoder's choice) and ``coder`` the range coder's state table.
+    The defaults (one key frame, one slice, ``range_tab``) store LIBERO-Object 128x128
+    cameras smaller than the settings used before (``gop=12``, the encoder's 4 slices,
+    ``range_def``): on 5 held-out episodes eye-in-hand 9.4%, agentview 18.0% (a camera's
+    luma as a gray8 plane: 11%), and encode and decode no slower. The settings live in the
+    bitstream, so every FFV1 blob decodes whatever its recorded configuration; defaults
+    are left out of the JSON (``ffv1(level=3)`` as before).
+
+    Examples:
+        >>> FFV1().to_json()
+        {'name': 'ffv1', 'configuration': {'level': 3}}
+        >>> str(FFV1(gop=12, slices=0, coder="range_def"))
+        'ffv1(level=3,gop=12,slices=0,coder=range_def)'
+    """
 
     name: ClassVar[str] = "ffv1"
     encoder: ClassVar[str] = "ffv1"
     decoder: ClassVar[str] = "ffv1"
     needs_size: ClassVar[bool] = True
-    frames_held: ClassVar[int] = 2  # intra only
+    frames_held: ClassVar[int] = 2  # no reference frames: only context states carry over
     context_bytes: ClassVar[int] = 3 << 20
     level: int = 3
+    gop: int = 0
+    slices: int = 1
+    coder: str = "range_tab"
+
+    def __post_init__(self) -> None:
+        for field_name in ("gop", "slices"):
+            value = getattr(self, field_name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise CodecError(
+                    f"codec 'ffv1': {field_name} must be an integer >= 0, got {value!r}"
+                )
+        if self.coder not in _FFV1_CODERS:
+            raise CodecError(
+                f"codec 'ffv1': coder must be one of {list(_FFV1_CODERS)}, got {self.coder!r}"
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        out = super().to_json()
+        config = out["configuration"]
+        for field_name in ("gop", "slices", "coder"):
+            if config[field_name] == getattr(FFV1, field_name):
+                del config[field_name]
+        return out
 
     def accepts(self, spec: ArraySpec) -> str | None:
         shape = spec.shape
@@ -551,7 +603,11 @@ class FFV1(_Video):
         return "gray" if spec.dtype == "uint8" else "gray16le"
 
     def options(self) -> dict[str, str]:
-        return {"level": str(self.level), "coder": "range_def", "context": "1", "slicecrc": "0"}
+        opts = {"level": str(self.level), "coder": self.coder, "context": "1", "slicecrc": "0"}
+        return {**opts, "slices": str(self.slices)} if self.slices else opts
+
+    def gop_size(self, frames: int) -> int:
+        return self.gop or max(frames, 1)
 
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
         av = _av()

@@ -1,0 +1,133 @@
+"""Video codec settings (format/codecs/video.py): FFV1's GOP, slices and coder table."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from knonik_torchrl.errors import CodecError
+from knonik_torchrl.format import (
+    ArraySpec,
+    Dataset,
+    DatasetWriter,
+    Preset,
+    StreamPolicy,
+    read_episode_file,
+)
+from knonik_torchrl.format.codecs import (
+    FFV1,
+    chain_from_json,
+    decode_chain,
+    encode_chain,
+    get_codec,
+)
+
+# What FFV1 was before gop/slices/coder existed, and what its headers recorded.
+LEGACY = FFV1(gop=12, slices=0, coder="range_def")
+LEGACY_JSON = [{"name": "ffv1", "configuration": {"level": 3}}]
+
+
+def _moving(t=24, h=24, w=32, seed=0, channels=3):
+    """A textured scene panning by one pixel a frame, with a little sensor noise."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0 : w + t]
+    texture = 25 * np.sin(1.7 * xx * yy / 40)
+    waves = [np.sin(0.45 * xx + c) * np.cos(0.3 * yy - c) for c in range(channels)]
+    scene = np.stack([128 + 60 * wave + texture for wave in waves], -1)
+    frames = np.stack([scene[:, i : i + w] for i in range(t)])
+    noisy = frames + rng.normal(0, 2, frames.shape)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+STREAMS = {
+    "rgb": _moving(),
+    "rgb-odd": _moving(t=7, h=17, w=21, seed=1),
+    "gray": _moving(channels=1)[..., 0],
+    "depth16": _moving(t=9, channels=1)[..., 0].astype(np.uint16) * 250 + 3,
+}
+
+
+@pytest.mark.parametrize("stream", list(STREAMS), ids=str)
+@pytest.mark.parametrize(
+    "codec",
+    [FFV1(), LEGACY, FFV1(gop=5), FFV1(slices=4, coder="range_def"), FFV1(level=1)],
+    ids=str,
+)
+def test_ffv1_settings_round_trip_exactly(codec, stream):
+    frames = STREAMS[stream]
+    data = encode_chain((codec,), frames)
+    # decoded with the codec its header JSON names: the settings live in the bitstream
+    chain = chain_from_json(json.loads(json.dumps([codec.to_json()])))
+    assert chain == (codec,)
+    back = decode_chain(chain, data, ArraySpec.of(frames))
+    assert back.dtype == frames.dtype and np.array_equal(back, frames)
+
+
+@pytest.mark.parametrize("stream", ["rgb", "gray", "depth16"], ids=str)
+def test_ffv1_defaults_are_smaller_than_the_legacy_settings(stream):
+    # context states kept across frames (one key frame, one slice) are the gain
+    frames = STREAMS[stream]
+    new, old = (len(encode_chain((c,), frames)) for c in (FFV1(), LEGACY))
+    assert new < 0.97 * old, (new, old)
+    assert len(encode_chain((FFV1(gop=1),), frames)) > new  # a key frame each frame costs
+
+
+def test_legacy_settings_are_the_earlier_encoder_options():
+    assert LEGACY.options() == {
+        "level": "3", "coder": "range_def", "context": "1", "slicecrc": "0",
+    }  # fmt: skip
+    assert LEGACY.gop_size(200) == 12  # PyAV's default GOP, which the earlier encoder used
+    assert FFV1().options()["slices"] == "1" and FFV1().gop_size(200) == 200
+    assert FFV1(gop=8).gop_size(200) == 8 and FFV1().gop_size(0) == 1
+
+
+def test_a_blob_of_the_earlier_encoder_decodes_from_its_recorded_chain():
+    frames = STREAMS["rgb"]
+    blob = encode_chain((LEGACY,), frames)
+    chain = chain_from_json(LEGACY_JSON)  # what headers written before recorded
+    assert chain == (FFV1(),)
+    assert np.array_equal(decode_chain(chain, blob, ArraySpec.of(frames)), frames)
+
+
+def test_ffv1_json_leaves_defaults_out():
+    assert FFV1().to_json() == LEGACY_JSON[0]
+    assert str(FFV1()) == "ffv1(level=3)"
+    assert LEGACY.to_json()["configuration"] == {
+        "level": 3, "gop": 12, "slices": 0, "coder": "range_def",
+    }  # fmt: skip
+    assert get_codec(LEGACY.to_json()) == LEGACY
+    assert get_codec(FFV1(gop=5).to_json()) == FFV1(gop=5)
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        (
+            {"coder": "golomb"},
+            "codec 'ffv1': coder must be one of ['range_def', 'range_tab'], got 'golomb'",
+        ),
+        ({"gop": -1}, "codec 'ffv1': gop must be an integer >= 0, got -1"),
+        ({"slices": "4"}, "codec 'ffv1': slices must be an integer >= 0, got '4'"),
+        ({"gop": True}, "codec 'ffv1': gop must be an integer >= 0, got True"),
+    ],
+    ids=["coder", "negative-gop", "string-slices", "bool-gop"],
+)
+def test_ffv1_refuses_bad_settings(config, message):
+    with pytest.raises(CodecError, match=re.escape(message)):
+        get_codec({"name": "ffv1", "configuration": {"level": 3, **config}})
+
+
+def test_episode_with_ffv1_reads_back_from_its_header(tmp_path):
+    frames = STREAMS["rgb"]
+    preset = Preset("ffv1-only", rgb=StreamPolicy(((FFV1(),),)))
+    with DatasetWriter(tmp_path / "ds", preset=preset) as w:
+        w.add_episode({"cam": frames, "t": np.arange(len(frames), dtype=np.int64)})
+    ds = Dataset(tmp_path / "ds")
+    header = ds.read_header(0)
+    assert header.blobs["cam"].codecs == LEGACY_JSON  # same record as before
+    assert np.array_equal(ds.read_episode(0)["cam"], frames)
+    _, arrays = read_episode_file(tmp_path / "ds" / ds.episode(0).file)
+    assert np.array_equal(arrays["cam"], frames)

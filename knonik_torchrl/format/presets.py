@@ -204,7 +204,7 @@ class CodecPlan:
     Examples:
         >>> plan = CodecPlan.from_chains({"obs/rgb": ["ffv1"]})
         >>> plan.chains["obs/rgb"]
-        (FFV1(level=3),)
+        (FFV1(level=3, gop=0, slices=1, coder='range_tab'),)
         >>> CodecPlan.from_json(plan.to_json()) == plan
         True
     """
@@ -333,7 +333,7 @@ def choose_plan(
         >>> won = [{"cam": (spec, (FFV1(),))}, {"cam": (spec, (Bytes(), Zstd(19)))},
         ...        {"cam": (spec, (FFV1(),))}]
         >>> choose_plan(get_preset("lossless"), won).chains["cam"]
-        (FFV1(level=3),)
+        (FFV1(level=3, gop=0, slices=1, coder='range_tab'),)
     """
     votes: dict[str, Counter[CodecChain]] = {}
     order: dict[str, list[CodecChain]] = {}

@@ -448,6 +448,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for name in ("cache_limit", "tier_limit"):
         if getattr(args, name) is not None:
             loader_kwargs[name] = getattr(args, name)
+    if args.without_replacement:
+        loader_kwargs["without_replacement"] = True
     storage_options = _parse_storage_options(args.storage_options)
     if storage_options is not None:
         loader_kwargs["storage_options"] = storage_options
@@ -573,6 +575,9 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
                    metavar="BYTES", help="RAM for decoded episodes kept zstd-compressed "
                    "beside a capped ram cache, e.g. 2GB: an evicted episode comes back "
                    "without a video decode (Knonik loader, --cache ram)")
+    p.add_argument("--without-replacement", action="store_true",
+                   help="draw each window once per pass, in a seeded order, as robomimic's "
+                   "loader does (Knonik loader; default: uniform with replacement)")
     _add_storage_options(p)
     p.add_argument("--epochs", type=int, default=50, help="epochs (LIBERO: 50)")
     p.add_argument("--batch-size", type=int, default=32, help="windows per batch (LIBERO: 32)")

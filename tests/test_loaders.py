@@ -8,6 +8,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -229,3 +230,42 @@ def test_knonik_loader_batches_are_the_replay_buffers(sources, tmp_path, prefetc
     finally:
         loader.close()
         storage.close()
+
+
+def test_knonik_loader_without_replacement_draws_each_window_once_per_pass(sources):
+    """``without_replacement=True``: robomimic's order (every window once per pass, seeded);
+    the default draws uniformly with replacement, so some window repeats within a pass."""
+    counts = {}
+    for flag in (True, False):
+        loader = make_loader("knonik", sources["knonik"], batch_size=4, seq_len=5, seed=3,
+                             cache="ram", without_replacement=flag)
+        try:
+            n = loader.sampler.sampleable_count(loader.storage)
+            ids = np.concatenate([loader.sampler.sample_windows(loader.storage, 3)
+                                  for _ in range(n)])  # 3 passes
+            counts[flag] = np.bincount(ids, minlength=n)
+            batch = next(iter(loader))  # the loader itself samples in that order
+            assert batch["actions"].shape[:2] == (4, 5)
+        finally:
+            loader.close()
+    assert n == 9 + 13 + 17  # one window per step (padded at episode ends)
+    assert len(counts[True]) == n and set(counts[True].tolist()) == {3}
+    assert counts[False].max() > 3
+
+
+def test_train_cli_passes_without_replacement(tmp_path, monkeypatch):
+    from knonik_torchrl import trainers
+    from knonik_torchrl.cli import main
+    from knonik_torchrl.errors import KnonikError
+
+    seen = []
+
+    def fake_train(config):
+        seen.append(config.loader_kwargs)
+        raise KnonikError("stop here")
+
+    monkeypatch.setattr(trainers, "train", fake_train)
+    base = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run")]
+    assert main([*base, "--without-replacement"]) == 2
+    assert main(base) == 2
+    assert seen == [{"without_replacement": True}, {}]

@@ -67,6 +67,8 @@ class LoaderOptions:
         scratch_dir: where ``memmap`` writes its files.
         prefetch: ``knonik``/``memmap``/``compressed``: replay-buffer prefetch depth.
         storage_options: ``knonik``: options of a dataset URL's filesystem (``s3://``...).
+        without_replacement: ``knonik``: each window once per pass, in a seeded order
+            (robomimic's order), instead of uniformly with replacement.
     """
 
     batch_size: int = 32
@@ -83,6 +85,7 @@ class LoaderOptions:
     storage_options: Mapping[str, Any] | None = None
     cache_limit: int | str | None = None
     tier_limit: int | str | None = None
+    without_replacement: bool = False
 
 
 class LoaderBase(ABC):

@@ -37,6 +37,9 @@ class KnonikLoader(LoaderBase):
         storage_options: options of a dataset URL's filesystem (``s3://``...).
         cache_limit, tier_limit: the mmap cache's disk budget, the ram cache's
             compressed tier (bytes or ``"20GB"``).
+        without_replacement: draw each window once per pass over the dataset, in a
+            seeded order (as robomimic's ``RandomSampler`` does), instead of uniformly
+            with replacement (default).
 
     Raises:
         TypeError: ``source`` is not one path.
@@ -61,6 +64,7 @@ class KnonikLoader(LoaderBase):
         storage_options: Mapping[str, Any] | None = None,
         cache_limit: int | str | None = None,
         tier_limit: int | str | None = None,
+        without_replacement: bool = False,
     ) -> None:
         from torchrl.data import TensorDictReplayBuffer
 
@@ -86,7 +90,9 @@ class KnonikLoader(LoaderBase):
             tier_limit=tier_limit,
         )
         self._prefetch = prefetch
-        self.sampler: KnonikWindowSampler = KnonikWindowSampler(seq_len, seed=seed)
+        self.sampler: KnonikWindowSampler = KnonikWindowSampler(
+            seq_len, seed=seed, without_replacement=without_replacement
+        )
         self.buffer: TensorDictReplayBuffer = TensorDictReplayBuffer(
             storage=self.storage, sampler=self.sampler, batch_size=batch_size, prefetch=prefetch
         )
@@ -109,6 +115,7 @@ class KnonikLoader(LoaderBase):
             storage_options=options.storage_options,
             cache_limit=options.cache_limit,
             tier_limit=options.tier_limit,
+            without_replacement=options.without_replacement,
         )
 
     @classmethod

@@ -74,6 +74,7 @@ def make_loader(
     storage_options: Mapping[str, Any] | None = None,
     cache_limit: int | str | None = None,
     tier_limit: int | str | None = None,
+    without_replacement: bool = False,
 ) -> LoaderBase:
     """One of :data:`LOADER_KINDS` as an endless iterable of common-format batches.
 
@@ -97,6 +98,9 @@ def make_loader(
         storage_options: ``knonik``: options of a dataset URL's filesystem (``s3://``...).
         cache_limit, tier_limit: ``knonik``: the mmap cache's disk budget and the ram
             cache's compressed tier (bytes or ``"20GB"``; see :class:`KnonikStorage`).
+        without_replacement: ``knonik``: draw each window once per pass over the
+            dataset in a seeded order, as ``robomimic-hdf5``'s ``RandomSampler`` does
+            (default: uniformly with replacement, each window equally likely per draw).
 
     Returns:
         A :class:`~knonik_torchrl.loaders.Loader` (``close()``, ``state_dict()``,
@@ -122,6 +126,7 @@ def make_loader(
         storage_options=storage_options,
         cache_limit=cache_limit,
         tier_limit=tier_limit,
+        without_replacement=without_replacement,
     )
     return cls.open(source, options)
 

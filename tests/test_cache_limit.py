@@ -249,9 +249,9 @@ def test_a_limit_without_a_cap_warns_that_mappings_keep_the_disk(twelve, tmp_pat
     storage.close()
 
 
-def test_train_cli_passes_cache_and_tier_limits(tmp_path, monkeypatch, capsys):
+def _fake_train(monkeypatch):
+    """``knonik train`` stops before training; returns the loader kwargs it was given."""
     from knonik_torchrl import trainers
-    from knonik_torchrl.cli import main
     from knonik_torchrl.errors import KnonikError
 
     seen = []
@@ -261,6 +261,13 @@ def test_train_cli_passes_cache_and_tier_limits(tmp_path, monkeypatch, capsys):
         raise KnonikError("stop here")
 
     monkeypatch.setattr(trainers, "train", fake_train)
+    return seen
+
+
+def test_train_cli_passes_cache_and_tier_limits(tmp_path, monkeypatch, capsys):
+    from knonik_torchrl.cli import main
+
+    seen = _fake_train(monkeypatch)
     base = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run")]
     assert main([*base, "--cache", "mmap", "--cache-limit", "20GB"]) == 2
     assert main([*base, "--cache", "ram", "--max-active-episodes", "2",
@@ -271,3 +278,13 @@ def test_train_cli_passes_cache_and_tier_limits(tmp_path, monkeypatch, capsys):
         main([*base, "--cache-limit", "lots"])
     assert "argument --cache-limit: --cache-limit='lots' is not a byte size" in (
         capsys.readouterr().err)
+
+
+def test_train_cli_passes_without_replacement(tmp_path, monkeypatch):
+    from knonik_torchrl.cli import main
+
+    seen = _fake_train(monkeypatch)
+    base = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run")]
+    assert main([*base, "--without-replacement"]) == 2
+    assert main(base) == 2
+    assert seen == [{"without_replacement": True}, {}]

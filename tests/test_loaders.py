@@ -252,20 +252,3 @@ def test_knonik_loader_without_replacement_draws_each_window_once_per_pass(sourc
     assert len(counts[True]) == n and set(counts[True].tolist()) == {3}
     assert counts[False].max() > 3
 
-
-def test_train_cli_passes_without_replacement(tmp_path, monkeypatch):
-    from knonik_torchrl import trainers
-    from knonik_torchrl.cli import main
-    from knonik_torchrl.errors import KnonikError
-
-    seen = []
-
-    def fake_train(config):
-        seen.append(config.loader_kwargs)
-        raise KnonikError("stop here")
-
-    monkeypatch.setattr(trainers, "train", fake_train)
-    base = ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run")]
-    assert main([*base, "--without-replacement"]) == 2
-    assert main(base) == 2
-    assert seen == [{"without_replacement": True}, {}]

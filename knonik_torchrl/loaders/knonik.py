@@ -133,28 +133,26 @@ class KnonikLoader(LoaderBase):
 
     def next_batch(self) -> TensorDict:
         if self._prefetch:  # the buffer's threads sample (and copy) ahead
-            return self.to_common(
-                self.buffer.sample(),
-                batch_size=self.batch_size,
-                seq_len=self.seq_len,
-                obs_keys=self.obs_keys,
-            )
+            return self._sample()
         # The replay buffer's own work (merging the sampler's info) and the selection run
         # before the copies, so that nothing but the return runs after them, cold:
         # KnonikStorage.defer_copies.
         copies = self.storage.defer_copies()
         try:
-            batch = self.to_common(
-                self.buffer.sample(),
-                batch_size=self.batch_size,
-                seq_len=self.seq_len,
-                obs_keys=self.obs_keys,
-            )
+            batch = self._sample()
         finally:
             self.storage.end_deferred_copies()
         for copy in copies:
             copy()
         return batch
+
+    def _sample(self) -> TensorDict:
+        return self.to_common(
+            self.buffer.sample(),
+            batch_size=self.batch_size,
+            seq_len=self.seq_len,
+            obs_keys=self.obs_keys,
+        )
 
     def _position(self) -> dict[str, Any]:
         return {"sampler": self.sampler.state_dict()}

@@ -209,6 +209,44 @@ def test_a_hint_never_breaks_the_caps_beyond_one_workspace(
         assert len(set(rest) | flight) <= capacity
 
 
+class _MembershipOnly:
+    """A resident set that may be tested for membership but not iterated (a huge cache)."""
+
+    def __init__(self, episodes):
+        self._episodes = set(episodes)
+
+    def __contains__(self, episode):
+        return episode in self._episodes
+
+    def __len__(self):
+        return len(self._episodes)
+
+    def __iter__(self):
+        raise AssertionError("an uncapped plan iterated every resident episode")
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    resident=st.lists(st.integers(0, 9), unique=True, max_size=6),
+    in_flight=st.sets(st.integers(0, 9), max_size=3),
+    episodes=st.lists(st.integers(0, 9), max_size=6),
+)
+def test_uncapped_plans_only_test_membership_and_match_the_general_rule(
+    resident, in_flight, episodes
+):
+    resident = [e for e in resident if e not in in_flight]
+    free, huge = ResidencyBudget(), ResidencyBudget(capacity=10**9)
+    view = _MembershipOnly(resident)
+    assert free.plan_hint(view, in_flight, episodes) == huge.plan_hint(
+        resident, in_flight, episodes
+    )
+    batch = list(dict.fromkeys(episodes))
+    assert free.plan_batch(view, in_flight, batch, episodes) == huge.plan_batch(
+        resident, in_flight, batch, episodes
+    )
+    assert free.settle(view, batch[0] if batch else 0, episodes) == []
+
+
 # ------------------------------------------------------------- construction
 def test_mean_sized_caps_bytes_at_k_mean_episodes():
     b = ResidencyBudget.mean_sized(3, [10, 20], 100, nbytes=lambda e: 0)

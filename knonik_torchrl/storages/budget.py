@@ -27,6 +27,8 @@ The rules:
   cap may stay exceeded on hinted episodes, which go first later).
 
 Every eviction goes through :meth:`ResidencyBudget.choose_victims`.
+Without caps no rule needs the resident episodes' order: a plan only tests membership,
+so a batch costs O(batch) however many episodes are resident.
 """
 
 from __future__ import annotations
@@ -227,7 +229,7 @@ class ResidencyBudget:
     # ------------------------------------------------------------- eviction
     def choose_victims(
         self,
-        resident: Sequence[int],
+        resident: Collection[int],
         *,
         keep: Collection[int] = (),
         hinted: Sequence[int] = (),
@@ -254,7 +256,7 @@ class ResidencyBudget:
 
     @staticmethod
     def _candidates(
-        resident: Sequence[int], keep: set[int], hinted: Sequence[int]
+        resident: Collection[int], keep: set[int], hinted: Sequence[int]
     ) -> Iterator[int]:
         spare, present = set(hinted), set(resident)
         unhinted = (e for e in resident if e not in keep and e not in spare)
@@ -290,7 +292,7 @@ class ResidencyBudget:
             start = not rest or self.fits(rest, (), new, workspace=False)
         return Admission(tuple(victims), start)
 
-    def settle(self, resident: Sequence[int], landed: int, hint: Sequence[int] = ()) -> list[int]:
+    def settle(self, resident: Collection[int], landed: int, hint: Sequence[int] = ()) -> list[int]:
         """Victims once the decode of ``landed`` joined ``resident`` (decodes in flight
         were counted when they started: only the resident count here).
 
@@ -309,16 +311,19 @@ class ResidencyBudget:
 
     # ------------------------------------------------------------ decisions
     def plan_hint(
-        self, resident: Sequence[int], in_flight: Collection[int], hint: Sequence[int]
+        self, resident: Collection[int], in_flight: Collection[int], hint: Sequence[int]
     ) -> Plan:
         """What a standing prefetch ``hint`` (priority order) does now.
 
         Its considered episodes are taken in order: a resident one is marked recently
         used, one in flight is left alone, a missing one starts once :meth:`admit` makes
         room for it without evicting any considered episode; the first that may not
-        start holds back those after it.
+        start holds back those after it. ``resident`` is iterated least recently used
+        first; without caps it is only tested for membership: O(hint), not O(resident).
         """
         considered = self.considered(hint)
+        if not self.capped:
+            return _plan_uncapped(resident, in_flight, considered)
         keep = set(considered)
         rest, present, decoding = list(resident), set(resident), set(in_flight)
         touch: list[int] = []
@@ -340,7 +345,7 @@ class ResidencyBudget:
 
     def plan_batch(
         self,
-        resident: Sequence[int],
+        resident: Collection[int],
         in_flight: Collection[int],
         batch: Sequence[int],
         hint: Sequence[int] = (),
@@ -351,11 +356,14 @@ class ResidencyBudget:
         those in ``hint``, least wanted first; then each missing episode starts in turn
         after one more try at room that spares the batch and the considered hint. The
         batch's episodes start whatever the caps say: the batch reads them now.
+        Without caps ``resident`` is only tested for membership: O(batch).
         """
+        if not self.capped:
+            return _plan_uncapped(resident, in_flight, batch)
         rest, present, decoding = list(resident), set(resident), set(in_flight)
         victims: list[int] = []
         missing = [e for e in batch if e not in present and e not in decoding]
-        if missing and self.capped:
+        if missing:
             first = self.admit(rest, decoding, missing, keep=set(batch), hinted=hint)
             _evict(rest, present, first.victims, victims)
         keep = set(batch) | set(self.considered(hint))
@@ -392,6 +400,16 @@ class ResidencyBudget:
         episodes = max(1, int(self.capacity) - reserve)
         steps = None if self.mean_steps is None else episodes * self.mean_steps
         return PoolLimits(episodes, steps)
+
+
+def _plan_uncapped(
+    resident: Collection[int], in_flight: Collection[int], episodes: Sequence[int]
+) -> Plan:
+    """Without caps nothing is evicted: touch the resident episodes, start the missing ones
+    not already decoding (``resident``/``in_flight`` only tested for membership)."""
+    touch = tuple(e for e in episodes if e in resident)
+    start = tuple(dict.fromkeys(e for e in episodes if e not in resident and e not in in_flight))
+    return Plan(touch, (), start)
 
 
 def _evict(rest: list[int], present: set[int], chosen: Iterable[int], victims: list[int]) -> None:

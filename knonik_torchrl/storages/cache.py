@@ -239,7 +239,7 @@ class EpisodeCache:
         episodes = list(dict.fromkeys(int(e) for e in episodes))
         with self._lock:
             plan = self._budget.plan_batch(
-                list(self._entries), self._pending.keys(), episodes, self._wanted
+                self._entries.keys(), self._pending.keys(), episodes, self._wanted
             )
             self._apply(plan)
         return {e: self.get(e) for e in episodes}
@@ -260,7 +260,7 @@ class EpisodeCache:
 
     # --------------------------------------------------- private, lock held
     def _resume_hint(self) -> None:
-        plan = self._budget.plan_hint(list(self._entries), self._pending.keys(), self._wanted)
+        plan = self._budget.plan_hint(self._entries.keys(), self._pending.keys(), self._wanted)
         self._apply(plan)
 
     def _apply(self, plan: Plan) -> None:
@@ -283,7 +283,7 @@ class EpisodeCache:
     def _insert(self, episode: int, arrays: dict[str, np.ndarray]) -> None:
         self._entries[episode] = arrays
         self._entries.move_to_end(episode)
-        self._evict(self._budget.settle(list(self._entries), episode, self._wanted))
+        self._evict(self._budget.settle(self._entries.keys(), episode, self._wanted))
 
     def _count(self, loaded: Loaded) -> None:
         self.loads += 1

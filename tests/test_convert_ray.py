@@ -12,11 +12,12 @@ import sys
 
 import numpy as np
 import pytest
+from test_convert_sources import add_damaged_chunk
 
 from knonik_torchrl.cli import main
 from knonik_torchrl.envs import hdf5
 from knonik_torchrl.envs.convert import convert
-from knonik_torchrl.errors import DependencyUnavailableError, InvalidEpisodeError
+from knonik_torchrl.errors import CorruptEpisodeError, DependencyUnavailableError
 from knonik_torchrl.format import Dataset, DatasetWriter
 
 EPISODES = 5
@@ -98,17 +99,15 @@ def test_interrupted_ray_run_resumes(ray_instance, source, local_tree, tmp_path,
 
 @pytest.mark.slow
 def test_a_failing_ray_task_raises_its_error(ray_instance, tmp_path):
-    import h5py
-
+    """A fault only the worker sees (a damaged compressed chunk: the up-front checks read
+    metadata and small arrays only) comes back from Ray as the local engine raises it."""
     src = tmp_path / "bad_demo.hdf5"
-    hdf5.write_demos(src, {"demo_0": ({"actions": np.zeros((5, 7))}, {})})
-    with h5py.File(src, "a") as f:
-        f["data/demo_0/obs/label"] = np.array([b"ab"] * 5)
-    with pytest.raises(InvalidEpisodeError, match=re.escape(
-            f"{str(src)!r} demo_0: key 'obs/label' has dtype |S2 and shape (5,); expected a "
-            "numeric per-step array")) as info:
+    hdf5.write_demos(src, {"demo_0": ({"actions": np.zeros((30, 7))}, {})})
+    add_damaged_chunk(src)
+    with pytest.raises(CorruptEpisodeError, match=re.escape(
+            f"{str(src)!r} demo_0: key 'obs/blob' cannot be read (h5py: ")) as info:
         convert(src, tmp_path / "knk", engine="ray", progress=False)
-    assert type(info.value) is InvalidEpisodeError  # as the local engine raises it
+    assert type(info.value) is CorruptEpisodeError  # as the local engine raises it
 
 
 def test_missing_ray_is_named_before_anything_is_written(source, tmp_path, monkeypatch):

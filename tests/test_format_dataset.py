@@ -538,3 +538,51 @@ def test_check_key_layout_for_readers():
         + re.escape("(and 1 more problem(s))"),
     ):
         check_key_layout(["mask", "obs", "obs/a"], where="/data/ds", error=SchemaMismatchError)
+
+
+# --- one preset per dataset ----------------------------------------------------------
+def test_append_with_another_preset_is_refused_and_none_keeps_the_datasets(tmp_path):
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        w.add_episode({"x": np.arange(4)})
+    with pytest.raises(SchemaMismatchError, match=re.escape(
+            f"{path}: the dataset was written with preset 'test-fast', not 'ultra'; appending "
+            "would mix presets in one dataset: omit preset= (preset=None) to keep the dataset's")):
+        DatasetWriter(path, preset="ultra", append=True)
+    with DatasetWriter(path, append=True) as w:  # the default keeps the dataset's preset
+        assert w.preset.name == "test-fast"
+        w.add_episode({"x": np.arange(2)})
+    with DatasetWriter(path, preset=FAST, append=True) as w:  # the same preset, named
+        w.add_episode({"x": np.arange(3)})
+    ds = Dataset(path)
+    assert ds.preset == "test-fast" and ds.episode_lengths.tolist() == [4, 2, 3]
+    assert {tuple(ds.episode(i).codecs["x"]) for i in range(3)} == {("bytes", "zstd")}
+
+
+def test_add_encoded_refuses_another_preset_but_takes_a_plan_of_its_own(tmp_path):
+    from knonik_torchrl.format.presets import CodecPlan, get_preset
+
+    path = tmp_path / "ds"
+    y, x = np.mgrid[0:32, 0:32]
+    cam = np.stack([np.stack([np.sin((x + t) / 5) * 100 + 128] * 3, -1) for t in range(4)])
+    arrays = {"obs/cam": cam.astype(np.uint8), "actions": np.zeros((4, 7), np.float32)}
+    with DatasetWriter(path, preset="lossless") as w:
+        with pytest.raises(SchemaMismatchError, match=re.escape(
+                f"{path}: the episode was encoded with preset 'ultra' but the dataset is "
+                "written with preset 'lossless'")):
+            w.add_encoded(encode_episode(arrays, preset="ultra"))
+        planned = get_preset("lossless").with_plan(
+            CodecPlan.from_chains({"obs/cam": ["bytes", "zstd"]}))
+        assert w.add_encoded(encode_episode(arrays, preset=planned)) == 0
+    ds = Dataset(path)
+    assert len(ds) == 1 and np.array_equal(ds.read_episode(0)["obs/cam"], arrays["obs/cam"])
+
+
+def test_writer_on_a_regular_file_names_it(tmp_path):
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    for path in (target, target / "sub"):
+        with pytest.raises(DatasetExistsError, match=re.escape(
+                f"{path}: is a file or lies under one, not a dataset directory")):
+            DatasetWriter(path)
+    assert target.read_text() == "x"

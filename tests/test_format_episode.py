@@ -605,7 +605,7 @@ def _column_episode():
         encoded[key] = EncodedArray(
             ArraySpec.of(a), (*stages[key], Bytes()), encode_chain((Bytes(),), stored)
         )
-    return arrays, EncodedEpisode(6, encoded, "hand")
+    return arrays, EncodedEpisode(6, encoded, FAST.name)  # as a FAST writer takes it
 
 
 @pytest.fixture(scope="module")

@@ -129,3 +129,32 @@ def test_write_demos_does_not_follow_a_planted_temporary_link(tmp_path, episode_
     assert victim.read_bytes() == b"precious"
     assert hdf5.list_demos(target) == ["demo_0"]
     assert sorted(p.name for p in target.parent.iterdir()) == ["x.hdf5"]
+
+
+def test_open_file_names_missing_and_unreadable_files(tmp_path):
+    with pytest.raises(EpisodeNotFoundError, match=re.escape(
+            f"{str(tmp_path / 'gone.hdf5')!r} does not exist; expected an HDF5 file")):
+        hdf5.list_demos(tmp_path / "gone.hdf5")
+    bad = tmp_path / "image.hdf5"
+    bad.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 40)  # the signature, then nothing
+    for read in (hdf5.list_demos, hdf5.read_file_attrs, hdf5.scan_file):
+        with pytest.raises(CorruptEpisodeError, match=re.escape(
+                f"{str(bad)!r}: cannot be opened as HDF5 (48 bytes; h5py: ")):
+            read(bad)
+
+
+def test_write_demos_writes_robomimic_filter_keys(tmp_path, episode_factory):
+    demos = _demos(episode_factory, 3)
+    path = hdf5.write_demos(tmp_path / "x.hdf5", demos,
+                            masks={"train": ["demo_0", "demo_2"], "valid": ["demo_1"]})
+    with h5py.File(path) as f:
+        assert f["mask/train"][()].tolist() == [b"demo_0", b"demo_2"]
+    scan = hdf5.scan_file(path)
+    assert scan.filter_keys == {"train": ("demo_0", "demo_2"), "valid": ("demo_1",)}
+    assert [d.filter_keys for d in scan.demos] == [("train",), ("valid",), ("train",)]
+    with pytest.raises(InvalidEpisodeError, match=re.escape(
+            "filter key mask/test lists ['demo_9'], which are not demos of the file")):
+        hdf5.write_demos(tmp_path / "y.hdf5", demos, masks={"test": ["demo_9"]})
+    with pytest.raises(InvalidEpisodeError, match=re.escape("filter key 'a/b' is not valid")):
+        hdf5.write_demos(tmp_path / "y.hdf5", demos, masks={"a/b": ["demo_0"]})
+    assert not (tmp_path / "y.hdf5").exists()

@@ -7,17 +7,29 @@
 :meth:`~knonik_torchrl.format.DatasetWriter.add_encoded`, one atomic episode at a
 time and in source order whatever order the encodes finish in, so every engine and
 worker count writes the same bytes. Every episode carries the metadata ``task``,
-``task_id``, ``suite``, ``language_instruction``, ``demo_id`` and ``source_file``; a
-rerun (with either engine) skips the episodes whose ``(source_file, demo_id)`` is
-already present, so an interrupted or killed conversion resumes.
+``task_id``, ``suite``, ``language_instruction``, ``demo_id``, ``source_file`` and
+``source_fingerprint`` (:func:`~knonik_torchrl.envs.hdf5.demo_fingerprint`: keys,
+dtypes, shapes, actions and small arrays, read without a camera frame); a rerun (with
+either engine) skips the episodes whose ``(source_file, demo_id, source_fingerprint)``
+is already present, so an interrupted or killed conversion resumes, and a different
+file of the same name (robomimic names every file ``image.hdf5``) is converted as new
+episodes (:attr:`ConvertReport.differing`). Episodes written before fingerprints were
+recorded match on ``(source_file, demo_id)`` and their length.
+
+Every source file is opened and every demo checked against the first one (or the
+destination's schema) from h5py's metadata before anything is encoded
+(:mod:`~knonik_torchrl.envs.convert_sources`); errors name the file and demo. A file
+with robomimic filter keys (``mask/train``...) records each demo's in its metadata
+(``hdf5_filter_keys``); :func:`export_hdf5` writes ``mask/<name>`` back.
 
 :func:`export_hdf5` writes LIBERO's layout back: for a lossless dataset every array
 equals the source bit for bit (HDF5 attributes are restored too).
 
 Names that come from data never become paths as they are. A source HDF5 file must hold
-its arrays itself (no external, soft or virtual links to other files); export file
-names derived from metadata are reduced to one plain file name inside the output
-directory, and an existing output file is replaced only with ``overwrite=True``.
+its arrays itself (no external or virtual links to other files; soft and hard links to
+a dataset of the same file are read as that dataset); export file names derived from
+metadata are reduced to one plain file name inside the output directory, and an
+existing output file is replaced only with ``overwrite=True``.
 """
 
 from __future__ import annotations
@@ -40,12 +52,24 @@ import numpy as np
 
 from knonik_torchrl.envs import hdf5
 from knonik_torchrl.envs.codec_plan import plan_conversion
+from knonik_torchrl.envs.convert_sources import (
+    FILTER_KEYS,
+    FINGERPRINT,
+    Reference,
+    ResumeIndex,
+    check_demo,
+    check_destination,
+    check_schema,
+    step_specs,
+    with_context,
+)
 from knonik_torchrl.envs.engines import check_engine
 from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
     InvalidEpisodeError,
+    KnonikError,
 )
 from knonik_torchrl.format.io import is_url
 from knonik_torchrl.format.presets import CodecPlan
@@ -105,6 +129,13 @@ class _Source:
     item: str | int  # demo group name or episode index
     source_file: str
     demo_id: int
+    length: int | None = None  # steps, as the source's metadata says
+
+    @property
+    def label(self) -> str:
+        """``'{path}' {demo}: ``, the prefix of errors about this source."""
+        item = self.item if self.kind == "hdf5" else f"episode {self.item}"
+        return f"{self.path!r} {item}: "
 
 
 def _task_fields(file_attrs: Mapping[str, Any], path: Path) -> dict[str, Any]:
@@ -149,41 +180,55 @@ def _lookup_task_id(suite: str, task: str) -> int | None:
 
 
 def _check_self_contained(path: Path) -> None:
-    """Refuse an HDF5 file whose ``data`` group reads anything from outside the file.
+    """Refuse an HDF5 file whose ``data`` (or ``mask``) group reads anything from outside
+    the file.
 
-    HDF5 lets a file name other files: external and soft links, virtual datasets
-    mapping other files, datasets whose raw bytes live in external files (any file,
-    read as array data). Every object under ``data`` must be reached through exactly
-    one hard link (a second link can loop or repeat a subtree exponentially).
+    HDF5 lets a file name other files: external links, virtual datasets mapping other
+    files, datasets whose raw bytes live in external files (any file, read as array
+    data). A soft link or a second hard link to a dataset of the same file is read as
+    that dataset (the key keeps the link's name); one to a group is refused (it can loop
+    or repeat a subtree exponentially), as is a soft link whose target is missing.
 
     Raises:
         CorruptEpisodeError: naming the file, the object and what it points to.
     """
     import h5py
 
-    def refuse(key: str, what: str) -> CorruptEpisodeError:
-        return CorruptEpisodeError(
-            f"{str(path)!r} {key}: {what}; convert reads only arrays stored in the file "
-            "itself (copy the data into the file, e.g. with h5copy, or convert the "
-            "file it points to)"
-        )
+    copy = ("convert reads only arrays stored in the file itself (copy the data into the "
+            "file, e.g. with h5copy, or convert the file it points to)")
 
-    with h5py.File(path, "r") as f:
-        stack: list[tuple[h5py.Group, str, str]] = [(f, "", "data")]
+    def refuse(key: str, what: str, fix: str = copy) -> CorruptEpisodeError:
+        return CorruptEpisodeError(f"{str(path)!r} {key}: {what}; {fix}")
+
+    group_link = ("convert reads only arrays stored in the file itself and follows links "
+                  "only to datasets (replace the link with a copy of the group, e.g. with "
+                  "h5copy, or delete it)")
+    with hdf5.open_file(path) as f:
+        stack: list[tuple[h5py.Group, str, str]] = [(f, "", "mask"), (f, "", "data")]
         seen: dict[Any, str] = {}
         while stack:
             group, prefix, name = stack.pop()
             key = f"{prefix}{name}"
             link = group.get(name, getlink=True)
-            if link is None:  # only "data": the reader names the missing group
+            if link is None:  # only "data"/"mask": the reader names a missing data group
                 continue
             if isinstance(link, h5py.ExternalLink):
                 raise refuse(key, f"an HDF5 external link to {link.filename!r}:{link.path!r}")
+            item = group.get(name)
             if isinstance(link, h5py.SoftLink):
-                raise refuse(key, f"an HDF5 soft link to {link.path!r}")
-            item = group[name]
+                if item is None:
+                    raise refuse(key, f"an HDF5 soft link to {link.path!r}, which does not "
+                                      "exist", "delete the link or restore its target")
+                if not isinstance(item, h5py.Dataset):
+                    raise refuse(key, f"an HDF5 soft link to the group {link.path!r}",
+                                 group_link)
+                if item.file.filename != f.filename:  # its path crosses an external link
+                    raise refuse(key, f"an HDF5 soft link to {link.path!r} in "
+                                      f"{item.file.filename!r}")
             if item in seen:
-                raise refuse(key, f"a second link to {seen[item]!r}")
+                if isinstance(item, h5py.Dataset):
+                    continue  # a dataset read twice: checked at its first link
+                raise refuse(key, f"a second link to the group {seen[item]!r}", group_link)
             seen[item] = key
             if isinstance(item, h5py.Group):
                 stack.extend((item, f"{key}/", child) for child in item)
@@ -195,35 +240,72 @@ def _check_self_contained(path: Path) -> None:
                 raise refuse(key, f"a dataset whose bytes are stored in external files {files}")
 
 
-def _hdf5_sources(src: Path) -> Iterator[tuple[_Source, dict[str, Any], bool]]:
+def _no_demos(scan: hdf5.FileScan) -> EpisodeNotFoundError:
+    held = list(scan.groups[:10]) + (["..."] if len(scan.groups) > 10 else [])
+    has = f"its data group holds {held}" if held else "its data group is empty"
+    return EpisodeNotFoundError(
+        f"{scan.path!r} holds no demo group: {has}; expected data/demo_<i> groups "
+        "(robomimic/LIBERO layout): rename them demo_0, demo_1, ... or move the file out "
+        "of the source"
+    )
+
+
+def _hdf5_sources(
+    src: Path, schema: Mapping[str, Any] | None
+) -> Iterator[tuple[_Source, dict[str, Any], bool]]:
+    """Every demo of every file, each checked (from h5py metadata) before any is yielded,
+    so a bad file or demo fails before anything is encoded."""
     files = hdf5.iter_hdf5_files(src)
     root = src if src.is_dir() else src.parent
+    scans = []
     for f in files:
         _check_self_contained(f)
-        file_attrs = hdf5.read_file_attrs(f)
-        fields = _task_fields(file_attrs, f)
+        scan = hdf5.scan_file(f)
+        if not scan.demos:
+            raise _no_demos(scan)
+        scans.append(scan)
+    reference = None if not schema else Reference(schema, "the destination dataset's schema")
+    out = []
+    for f, scan in zip(files, scans, strict=True):
+        fields = _task_fields(scan.attrs, f)
         rel = str(f.relative_to(root))
-        for k, demo in enumerate(hdf5.list_demos(f)):
+        for k, demo in enumerate(scan.demos):
+            length = check_demo(str(f), demo, reference)
+            if reference is None:
+                reference = Reference(step_specs(demo), f"{str(f)!r} {demo.name} (the first demo)")
             meta = {
                 **fields,
-                "demo_id": int(demo.split("_")[1]),
+                "demo_id": int(demo.name.split("_")[1]),
                 "source_file": rel,
-                _DEMO_NAME: demo,
+                _DEMO_NAME: demo.name,
+                FINGERPRINT: demo.fingerprint,
             }
+            if scan.filter_keys:  # robomimic's mask/<name>: restored by export_hdf5
+                meta[FILTER_KEYS] = list(demo.filter_keys)
             if k == 0:  # once per source file, so the manifest stays small
-                meta[_FILE_ATTRS] = attrs_to_json(file_attrs)
-            yield _Source("hdf5", str(f), demo, rel, meta["demo_id"]), meta, True
+                meta[_FILE_ATTRS] = attrs_to_json(scan.attrs)
+            source = _Source("hdf5", str(f), demo.name, rel, meta["demo_id"], length)
+            out.append((source, meta, True))
+    yield from out
 
 
-def _knonik_sources(src: Path) -> Iterator[tuple[_Source, dict[str, Any], bool]]:
+def _knonik_sources(
+    src: Path, schema: Mapping[str, Any] | None
+) -> Iterator[tuple[_Source, dict[str, Any], bool]]:
     from knonik_torchrl.format import Dataset
 
     ds = Dataset(src)
+    if len(ds) and schema:
+        check_schema(ds.schema, Reference(schema, "the destination dataset's schema"),
+                     f"{str(src)!r}: ")
     for i in range(len(ds)):
-        meta = dict(ds.episode(i).metadata)
+        info = ds.episode(i)
+        meta = dict(info.metadata)
         meta.setdefault("source_file", src.name)
         meta.setdefault("demo_id", i)
-        source = _Source("knonik", str(src), i, str(meta["source_file"]), int(meta["demo_id"]))
+        meta.setdefault(FINGERPRINT, f"knk:{info.checksum}")  # kept when it came from HDF5
+        source = _Source("knonik", str(src), i, str(meta["source_file"]), int(meta["demo_id"]),
+                         int(info.length))
         yield source, meta, False
 
 
@@ -250,10 +332,16 @@ def _encode_job(args: tuple[_Source, dict[str, Any], bool, Any]) -> tuple[Any, f
 
     source, meta, with_attrs, preset = args
     t0 = time.perf_counter()
-    if with_attrs:
-        demo_attrs = hdf5.read_demo_attrs(source.path, str(source.item))
-        meta = {**meta, _DEMO_ATTRS: attrs_to_json(demo_attrs)}
-    encoded = encode_episode(_read_arrays(source), preset=preset, metadata=meta)
+    try:
+        if with_attrs:
+            demo_attrs = hdf5.read_demo_attrs(source.path, str(source.item))
+            meta = {**meta, _DEMO_ATTRS: attrs_to_json(demo_attrs)}
+        encoded = encode_episode(_read_arrays(source), preset=preset, metadata=meta)
+    except KnonikError as exc:  # name the file and demo, keep the class
+        named = with_context(exc, source.label)
+        if named is exc:
+            raise
+        raise named from exc
     return encoded, time.perf_counter() - t0
 
 
@@ -270,6 +358,9 @@ class ConvertReport:
     seconds: float = 0.0
     engine: str = "local"  # where the episodes were encoded: "local" or "ray"
     codec_plan: dict[str, Any] | None = None  # CodecPlan.to_json() of the plan used, if any
+    # "file:demo" of source demos whose source_file and demo_id an episode already had,
+    # with other content (another file of the same name): converted as new episodes
+    differing: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def episodes_per_second(self) -> float:
@@ -289,7 +380,18 @@ class ConvertReport:
             f"bytes: source on disk {self.source_bytes / 1e6:.1f} MB, raw arrays "
             f"{self.raw_bytes / 1e6:.1f} MB -> encoded {self.encoded_bytes / 1e6:.1f} MB "
             f"({ratio:.1f}x smaller than raw)"
-        ) + _plan_summary(self.codec_plan)
+        ) + _differing_summary(self.differing) + _plan_summary(self.codec_plan)
+
+
+def _differing_summary(differing: list[str]) -> str:
+    if not differing:
+        return ""
+    more = f" and {len(differing) - 5} more" if len(differing) > 5 else ""
+    return (
+        f"\n{len(differing)} source demo(s) have the source_file and demo_id of an episode "
+        f"already present but other content (source_fingerprint): converted as new "
+        f"episodes: {differing[:5]}{more}"
+    )
 
 
 def _plan_summary(plan: dict[str, Any] | None) -> str:
@@ -372,8 +474,8 @@ def convert(
         )
     if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
         raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
-    sources = list(_knonik_sources(srcp) if is_dataset(srcp) else _hdf5_sources(srcp))
-    done: set[tuple[str, int]] = set()
+    if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
+        check_destination(dstp)
     existing, writer = None, None
     if is_dataset(dstp, **remote):
         existing = Dataset(dstp, **remote)
@@ -383,16 +485,14 @@ def convert(
                 f"not {preset!r}; convert into a new directory or pass --preset "
                 f"{existing.preset}"
             )
-        for i in range(len(existing)):
-            m = existing.episode(i).metadata
-            if "source_file" in m and "demo_id" in m:
-                done.add((str(m["source_file"]), int(m["demo_id"])))
+    schema = dict(existing.schema) if existing is not None and len(existing) else None
+    # every source file opened and every demo checked before anything is encoded
+    sources = list(_knonik_sources(srcp, schema) if is_dataset(srcp)
+                   else _hdf5_sources(srcp, schema))
+    if existing is not None:
         writer = DatasetWriter(dstp, preset=None, append=True, **remote)  # its recorded plan
     report = ConvertReport(source_bytes=_disk_bytes(srcp), engine=engine)
-    # Workers (a Ray node's included) open the sources by absolute path.
-    jobs = [(dataclasses.replace(s, path=os.path.abspath(s.path)), m, w, preset)
-            for s, m, w in sources if (s.source_file, s.demo_id) not in done]
-    report.skipped = len(sources) - len(jobs)
+    jobs = _pending_jobs(sources, existing, preset, report)
     bar = tqdm(total=len(jobs), desc=f"convert ({preset}, {engine})", unit="ep",
                disable=not progress)
     try:
@@ -409,26 +509,56 @@ def convert(
         writer = DatasetWriter(dstp, preset=run.preset, **remote)
     results = run.results(_encode_job, jobs, engine=engine, workers=workers,
                           ray_address=ray_address)
-    commit_in_order(results, writer, report, bar)
+    commit_in_order(results, writer, report, bar, labels=[job[0].label for job in jobs])
     report.seconds = time.perf_counter() - started  # the sample's search included
     return report
 
 
+def _pending_jobs(
+    sources: list[tuple[_Source, dict[str, Any], bool]], existing: Any, preset: str,
+    report: ConvertReport,
+) -> list[tuple[_Source, dict[str, Any], bool, str]]:
+    """The encode jobs of the sources ``existing`` does not hold yet (resume: the
+    :class:`~knonik_torchrl.envs.convert_sources.ResumeIndex` rule); counts the skipped
+    ones and names the differing ones in ``report``."""
+    resume = ResumeIndex() if existing is None else ResumeIndex.of(existing)
+    jobs = []
+    for source, meta, with_attrs in sources:
+        state = resume.decide(source.source_file, source.demo_id, meta.get(FINGERPRINT),
+                              source.length)
+        if state == "present":
+            report.skipped += 1
+            continue
+        if state == "differs":
+            report.differing.append(f"{source.path}:{source.item}")
+        # Workers (a Ray node's included) open the sources by absolute path.
+        jobs.append((dataclasses.replace(source, path=os.path.abspath(source.path)), meta,
+                     with_attrs, preset))
+    return jobs
+
+
 def commit_in_order(
     results: Generator[tuple[Any, float], None, None], writer: Any, report: ConvertReport,
-    bar: Any,
+    bar: Any, *, labels: list[str] | None = None,
 ) -> ConvertReport:
     """Commit ``(encoded, seconds)`` results as they come (in source order, one atomic
     commit each: a killed run leaves a prefix to resume); fill ``report``; close
-    ``results``, ``writer`` and the tqdm ``bar``."""
+    ``results``, ``writer`` and the tqdm ``bar``. ``labels[i]`` (``"'{path}' {demo}: "``)
+    prefixes an error the writer raises for result ``i``."""
     from knonik_torchrl.format import Dataset
 
     added: list[int] = []
     t0 = time.perf_counter()
     try:
         with contextlib.closing(results), writer:
-            for encoded, _ in results:
-                added.append(writer.add_encoded(encoded))
+            for k, (encoded, _) in enumerate(results):
+                try:
+                    added.append(writer.add_encoded(encoded))
+                except KnonikError as exc:
+                    named = exc if labels is None else with_context(exc, labels[k])
+                    if named is exc:
+                        raise
+                    raise named from exc
                 report.episodes += 1
                 report.raw_bytes += int(encoded.raw_nbytes)
                 bar.update(1)
@@ -591,6 +721,23 @@ def _demo_names(metas: list[tuple[int, Mapping[str, Any]]]) -> tuple[list[str], 
     return wanted, notes
 
 
+def _filter_key_masks(metas: list[Mapping[str, Any]], demos: list[str]) -> dict[str, list[str]]:
+    """robomimic's ``mask/<name>`` of one exported file: for each filter key recorded in
+    the episodes' ``hdf5_filter_keys``, the demo groups written for them, in file order.
+
+    Examples:
+        >>> _filter_key_masks([{"hdf5_filter_keys": ["train"]}, {"hdf5_filter_keys": ["valid"]},
+        ...                    {"hdf5_filter_keys": ["train"]}, {}], ["demo_0", "demo_3", "demo_5", "demo_6"])
+        {'train': ['demo_0', 'demo_5'], 'valid': ['demo_3']}
+    """  # noqa: E501
+    masks: dict[str, list[str]] = {}
+    for meta, demo in zip(metas, demos, strict=True):
+        names = meta.get(FILTER_KEYS)
+        for name in names if isinstance(names, list) else ():
+            masks.setdefault(str(name), []).append(demo)
+    return masks
+
+
 def _exists_error(path: Path, others: int = 0) -> DatasetExistsError:
     more = f" (and {others} more output file(s) in {str(path.parent)!r})" if others else ""
     return DatasetExistsError(
@@ -611,8 +758,9 @@ def export_hdf5(
 
     Episodes are grouped by their ``source_file`` metadata (else ``task``, else
     ``task_id`` as ``task_XX.hdf5``) and written as ``data/demo_<demo_id>``; the HDF5
-    attributes recorded at conversion are restored. For a lossless dataset every
-    array is bit-exact.
+    attributes recorded at conversion are restored, and so are robomimic's filter keys
+    (``mask/<name>``, from each episode's ``hdf5_filter_keys``, listing the demo groups
+    written). For a lossless dataset every array is bit-exact.
 
     Every file lands directly in ``dst``: a name that is not one plain file name
     (``..``, an absolute path, separators, control characters, over 200 bytes) is
@@ -670,6 +818,7 @@ def export_hdf5(
             demo_names, notes = _demo_names([(i, metas[i]) for i in out.indices])
             file_attrs: dict[str, Any] = {}
             demos: dict[str, tuple[dict[str, np.ndarray], dict[str, Any]]] = {}
+            masks = _filter_key_masks([metas[i] for i in out.indices], demo_names)
             for i, demo, note in zip(out.indices, demo_names, notes, strict=True):
                 m = metas[i]
                 if note:
@@ -691,9 +840,8 @@ def export_hdf5(
                     if first.get(k) is not None
                 }
             try:
-                written.append(
-                    hdf5.write_demos(path, demos, file_attrs=file_attrs, overwrite=overwrite)
-                )
+                written.append(hdf5.write_demos(path, demos, file_attrs=file_attrs,
+                                                overwrite=overwrite, masks=masks))
             except DatasetExistsError:  # created since the check above
                 raise _exists_error(path) from None
     finally:

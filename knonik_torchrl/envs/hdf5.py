@@ -13,16 +13,26 @@ One file per task::
         robot_states           (T, 9) float64
         phase                  (T,) int8 (our collector only)
 
+robomimic files may add a top-level ``mask/`` group of filter keys: ``mask/<name>`` is a
+1-D array of demo group names (``mask/train``, ``mask/valid``); :func:`scan_file` reads
+them and :func:`write_demos` writes them (``masks=``).
+
 Arrays are addressed by flat ``/``-separated keys relative to the demo group
 (``"obs/agentview_rgb"``), the key convention of the Knonik format layer.
 Writes go to a temporary file renamed into place, so a reader never sees half a file.
+A file that h5py cannot open (empty, truncated, not HDF5) is a
+:class:`~knonik_torchrl.errors.CorruptEpisodeError` naming it and h5py's reason.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
 import os
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +45,14 @@ from knonik_torchrl.errors import (
     EpisodeNotFoundError,
     InvalidEpisodeError,
 )
+from knonik_torchrl.format.spec import SUPPORTED_DTYPES, ArraySpec
 
 __all__ = [
+    "DemoScan",
+    "FileScan",
+    "open_file",
+    "scan_file",
+    "demo_fingerprint",
     "list_demos",
     "read_demo",
     "read_demo_attrs",
@@ -47,6 +63,14 @@ __all__ = [
 ]
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
+_MASK = "mask"  # robomimic's top-level group of filter keys
+
+#: version tag of :func:`demo_fingerprint` (a change of the recipe changes the tag)
+FINGERPRINT_VERSION = "h5v1"
+#: datasets of at most this many bytes are hashed whole by :func:`demo_fingerprint`
+FINGERPRINT_WHOLE_BYTES = 64 << 10
+#: ``actions`` is hashed whole up to this size (it always is in LIBERO/robomimic files)
+FINGERPRINT_ACTIONS_BYTES = 64 << 20
 
 
 def is_hdf5(path: str | os.PathLike[str]) -> bool:
@@ -79,6 +103,45 @@ def iter_hdf5_files(src: str | os.PathLike[str]) -> list[Path]:
     return files
 
 
+@contextlib.contextmanager
+def open_file(path: str | os.PathLike[str]) -> Iterator[h5py.File]:
+    """Open ``path`` read-only, as ``h5py.File(path, "r")``; an unreadable file is named.
+
+    Raises:
+        EpisodeNotFoundError: ``path`` does not exist.
+        CorruptEpisodeError: h5py cannot open it (empty, truncated, not HDF5): the
+            message names the file, its size and h5py's reason.
+
+    Examples:
+        >>> import tempfile
+        >>> empty = os.path.join(tempfile.mkdtemp(), "image.hdf5")
+        >>> open(empty, "wb").close()
+        >>> with open_file(empty) as f:
+        ...     pass  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.CorruptEpisodeError: '...image.hdf5': cannot be opened as HDF5 (0 bytes; h5py: Unable to synchronously open file (file signature not found)); ...
+    """  # noqa: E501
+    try:
+        f = h5py.File(path, "r")
+    except FileNotFoundError as exc:
+        raise EpisodeNotFoundError(f"{str(path)!r} does not exist; expected an HDF5 file") from exc
+    except PermissionError:
+        raise
+    except OSError as exc:
+        try:
+            size = f"{os.path.getsize(path)} bytes"
+        except OSError:
+            size = "size unknown"
+        raise CorruptEpisodeError(
+            f"{str(path)!r}: cannot be opened as HDF5 ({size}; h5py: {exc}); the file is "
+            "empty, truncated or not HDF5: copy it again from its source, or move it out "
+            "of the directory being converted"
+        ) from exc
+    with f:
+        yield f
+
+
 def _open_data(f: h5py.File, path: str | os.PathLike[str]) -> h5py.Group:
     if "data" not in f:
         raise CorruptEpisodeError(
@@ -90,9 +153,12 @@ def _open_data(f: h5py.File, path: str | os.PathLike[str]) -> h5py.Group:
 
 def list_demos(path: str | os.PathLike[str]) -> list[str]:
     """Demo group names of a file, sorted by their index (``demo_2`` before ``demo_10``)."""
-    with h5py.File(path, "r") as f:
-        names = list(_open_data(f, path).keys())
-    demos = [n for n in names if _DEMO_RE.match(n)]
+    with open_file(path) as f:
+        return _demo_names(_open_data(f, path))
+
+
+def _demo_names(data: h5py.Group) -> list[str]:
+    demos = [n for n in data.keys() if _DEMO_RE.match(n)]
     return sorted(demos, key=lambda n: int(n.split("_")[1]))
 
 
@@ -104,13 +170,13 @@ def _attr_value(value: Any) -> Any:
 
 def read_file_attrs(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Attributes of the ``data`` group (strings decoded, arrays as numpy)."""
-    with h5py.File(path, "r") as f:
+    with open_file(path) as f:
         return {k: _attr_value(v) for k, v in _open_data(f, path).attrs.items()}
 
 
 def read_demo_attrs(path: str | os.PathLike[str], demo: str) -> dict[str, Any]:
     """Attributes of ``data/<demo>``."""
-    with h5py.File(path, "r") as f:
+    with open_file(path) as f:
         data = _open_data(f, path)
         if demo not in data:
             raise EpisodeNotFoundError(f"{str(path)!r} has no group data/{demo}")
@@ -139,13 +205,13 @@ def read_demo(
     Raises:
         EpisodeNotFoundError: the demo or a requested key is missing.
     """
-    with h5py.File(path, "r") as f:
+    with open_file(path) as f:
         data = _open_data(f, path)
         if demo not in data:
             raise EpisodeNotFoundError(
-                f"{str(path)!r} has no group data/{demo}; it holds {list_demos(path)[:5]}..."
+                f"{str(path)!r} has no group data/{demo}; it holds {_demo_names(data)[:5]}..."
             )
-        arrays = {k: ds[()] for k, ds in _walk(data[demo])}
+        arrays = {k: _read(ds, path, f"{demo}: key {k!r}") for k, ds in _walk(data[demo])}
     if keys is not None:
         missing = [k for k in keys if k not in arrays]
         if missing:
@@ -154,6 +220,120 @@ def read_demo(
             )
         arrays = {k: arrays[k] for k in keys}
     return arrays
+
+
+def _read(ds: h5py.Dataset, path: str | os.PathLike[str], name: str) -> Any:
+    """``ds[()]``; bytes h5py cannot read (a truncated file) name the file and dataset."""
+    try:
+        return ds[()]
+    except OSError as exc:
+        raise CorruptEpisodeError(
+            f"{str(path)!r} {name} cannot be read (h5py: {exc}); the file is damaged or "
+            "truncated: copy it again from its source"
+        ) from exc
+
+
+@dataclass(frozen=True)
+class DemoScan:
+    """What h5py's metadata says about one demo group (no frame is read)."""
+
+    name: str  # "demo_3"
+    specs: Mapping[str, ArraySpec]  # flat key -> dtype name and whole shape (T, *step)
+    fingerprint: str  # demo_fingerprint(): identifies the demo's content
+    filter_keys: tuple[str, ...] = ()  # the mask/<name> filter keys listing this demo
+
+    @property
+    def lengths(self) -> dict[str, int]:
+        """Leading dimension of each key (0-d datasets count as 0)."""
+        return {k: (s.shape[0] if s.shape else 0) for k, s in self.specs.items()}
+
+
+@dataclass(frozen=True)
+class FileScan:
+    """One HDF5 source file: ``data`` attributes, its demos and filter keys."""
+
+    path: str
+    attrs: Mapping[str, Any]
+    groups: tuple[str, ...]  # every name directly under data/ (demo groups or not)
+    demos: tuple[DemoScan, ...]  # the demo_<digits> groups, by index
+    filter_keys: Mapping[str, tuple[str, ...]]  # mask/<name> -> demo names, as stored
+
+
+def _spec(ds: h5py.Dataset) -> ArraySpec:
+    """dtype name (byte order dropped; numpy's ``str`` of one Knonik cannot store)."""
+    name = ds.dtype.name if ds.dtype.name in SUPPORTED_DTYPES else str(ds.dtype)
+    return ArraySpec(name, tuple(int(n) for n in ds.shape))
+
+
+def demo_fingerprint(group: h5py.Group, path: str | os.PathLike[str] = "") -> str:
+    """A digest of a demo group's content that reads no camera frame.
+
+    SHA-256 over every dataset's key, dtype (with byte order) and shape, and the bytes
+    of ``actions`` and of every dataset of at most :data:`FINGERPRINT_WHOLE_BYTES`
+    (rewards, dones, low-dim observations of short demos). Two demos with the same
+    fingerprint have the same keys, dtypes, shapes and actions: the key
+    :func:`~knonik_torchrl.envs.convert.convert` resumes on, with the file name and
+    the demo id.
+
+    Examples:
+        >>> import tempfile
+        >>> p = os.path.join(tempfile.mkdtemp(), "x.hdf5")
+        >>> _ = write_demos(p, {"demo_0": ({"actions": np.zeros((3, 7))}, {}),
+        ...                     "demo_1": ({"actions": np.ones((3, 7))}, {})})
+        >>> with open_file(p) as f:
+        ...     a, b = (demo_fingerprint(f[f"data/demo_{i}"]) for i in (0, 1))
+        >>> a.startswith("h5v1:"), len(a), a == b
+        (True, 37, False)
+    """
+    digest = hashlib.sha256()
+    for key, ds in sorted(_walk(group)):
+        digest.update(json.dumps([key, ds.dtype.str, list(ds.shape)]).encode("utf-8"))
+        limit = FINGERPRINT_ACTIONS_BYTES if key == "actions" else FINGERPRINT_WHOLE_BYTES
+        if ds.nbytes <= limit:
+            value = np.asarray(_read(ds, path, f"{group.name.lstrip('/')}: key {key!r}"))
+            digest.update(np.ascontiguousarray(value).tobytes() if value.dtype != object
+                          else repr(value.tolist()).encode("utf-8"))
+    return f"{FINGERPRINT_VERSION}:{digest.hexdigest()[:32]}"
+
+
+def _filter_keys(f: h5py.File, path: str | os.PathLike[str]) -> dict[str, tuple[str, ...]]:
+    """robomimic's ``mask/<name>`` datasets (1-D arrays of demo names) as names."""
+    group = f.get(_MASK)
+    if not isinstance(group, h5py.Group):
+        return {}
+    out = {}
+    for name, ds in group.items():
+        value = np.asarray(_read(ds, path, f"filter key {_MASK}/{name}")) if isinstance(
+            ds, h5py.Dataset) else None
+        if value is None or value.ndim != 1 or value.dtype.kind not in "SUO":
+            got = "a group" if value is None else f"dtype {value.dtype}, shape {value.shape}"
+            raise CorruptEpisodeError(
+                f"{str(path)!r} {_MASK}/{name}: expected a robomimic filter key, a 1-D "
+                f"array of demo group names, got {got}; fix or delete it (h5py: "
+                f"del f['{_MASK}/{name}'])"
+            )
+        out[name] = tuple(_attr_value(v) if isinstance(v, bytes) else str(v) for v in value)
+    return out
+
+
+def scan_file(path: str | os.PathLike[str]) -> FileScan:
+    """Attributes, demos (specs and fingerprints from h5py metadata) and filter keys.
+
+    Raises:
+        CorruptEpisodeError: the file cannot be opened, has no ``data`` group, or a
+            ``mask/<name>`` is not a 1-D array of names.
+    """
+    with open_file(path) as f:
+        data = _open_data(f, path)
+        masks = _filter_keys(f, path)
+        demos = []
+        for name in _demo_names(data):
+            group = data[name]
+            specs = {k: _spec(ds) for k, ds in _walk(group)}
+            member = tuple(k for k, names in masks.items() if name in names)
+            demos.append(DemoScan(name, specs, demo_fingerprint(group, path), member))
+        attrs = {k: _attr_value(v) for k, v in data.attrs.items()}
+        return FileScan(str(path), attrs, tuple(data.keys()), tuple(demos), masks)
 
 
 def _write_attrs(obj: h5py.HLObject, attrs: Mapping[str, Any]) -> None:
@@ -206,6 +386,7 @@ def write_demos(
     file_attrs: Mapping[str, Any] | None = None,
     compression: str | None = None,
     overwrite: bool = True,
+    masks: Mapping[str, Sequence[str]] | None = None,
 ) -> Path:
     """Write a LIBERO-layout file atomically (temporary file, then rename).
 
@@ -225,13 +406,16 @@ def write_demos(
         compression: h5py compression for the arrays (``None``: as LIBERO, none).
         overwrite: replace an existing ``path`` (default). With ``False`` an existing
             file (or link) at ``path`` is left alone and the write fails.
+        masks: robomimic filter keys, ``{"train": ["demo_0", ...], ...}``, written as
+            ``mask/<name>`` (an ``S`` array of the demo names); every name must be a
+            demo of ``demos``.
 
     Returns:
         The written path.
 
     Raises:
-        InvalidEpisodeError: a demo is empty, its arrays have different lengths, or a
-            demo name or key would leave its group.
+        InvalidEpisodeError: a demo is empty, its arrays have different lengths, a
+            demo name or key would leave its group, or a filter key names another demo.
         DatasetExistsError: ``overwrite=False`` and ``path`` exists.
     """
     path = Path(path)
@@ -239,6 +423,14 @@ def write_demos(
         _check_name(path, name, what="demo name", nested=False)
         for key in arrays:
             _check_name(path, key, what=f"data/{name} key", nested=True)
+    for name, members in (masks or {}).items():
+        _check_name(path, name, what="filter key", nested=False)
+        unknown = sorted(set(members) - set(demos))
+        if unknown:
+            raise InvalidEpisodeError(
+                f"{str(path)!r}: filter key mask/{name} lists {unknown[:5]}, which are not "
+                f"demos of the file (it writes {sorted(demos)[:5]}...); list only its demos"
+            )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     if os.path.lexists(tmp):  # a leftover of a crashed run of this pid, or a planted link
@@ -263,6 +455,9 @@ def write_demos(
             attrs.setdefault("num_demos", len(demos))
             attrs.setdefault("total", total)
             _write_attrs(data, attrs)
+            for name, members in (masks or {}).items():
+                names = [m.encode("utf-8") for m in members]
+                f.create_dataset(f"{_MASK}/{name}", data=np.array(names, dtype="S"))
         _publish(tmp, path, overwrite=overwrite)
     finally:
         if os.path.lexists(tmp):

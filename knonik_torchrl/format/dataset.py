@@ -163,7 +163,13 @@ def _manifest_lock(fs: FileSystem, path: str) -> Iterator[None]:
     if local is None:
         yield
         return
-    os.makedirs(local, exist_ok=True)
+    try:
+        os.makedirs(local, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):  # a file at the path or above it
+        raise DatasetExistsError(
+            f"{local}: is a file or lies under one, not a dataset directory; a dataset "
+            "is a directory: choose another path or remove the file"
+        ) from None
     lock = os.path.join(local, LOCK_FILE)
     try:
         # 0o666 less the umask; never follow a link planted under the lock's name
@@ -378,6 +384,17 @@ def upgrade_dataset(
             except CommitConflict:
                 return False  # another writer upgraded it meanwhile (object stores)
     return True
+
+
+def _check_same_preset(path: str, manifest: Mapping[str, Any], chosen: Preset | None) -> None:
+    """Refuse to append episodes of ``chosen`` to a dataset recording another preset."""
+    recorded = manifest.get("preset")
+    if chosen is not None and chosen.name != recorded:
+        raise SchemaMismatchError(
+            f"{path}: the dataset was written with preset {recorded!r}, not "
+            f"{chosen.name!r}; appending would mix presets in one dataset: omit preset= "
+            "(preset=None) to keep the dataset's, or write a new dataset"
+        )
 
 
 def _schema_for(index: Mapping[str, Any], encoded: EncodedEpisode) -> dict[str, Any]:
@@ -874,13 +891,17 @@ class DatasetWriter:
         path: dataset directory (local path or fsspec URL); created if missing.
 
     Keyword Args:
-        preset: preset name or :class:`~knonik_torchrl.format.Preset` for new episodes
-            (when appending, ``None`` keeps the dataset's own preset).
+        preset: preset name or :class:`~knonik_torchrl.format.Preset` of a new
+            dataset (``None``, the default: ``"lossless"``). When appending, ``None``
+            keeps the dataset's own preset (with its recorded codec plan); a preset of
+            another name is refused, so one dataset never mixes presets.
         append: open an existing dataset and add episodes after its last one.
         storage_options: options of a URL's filesystem (see :class:`Dataset`).
 
     Raises:
-        DatasetExistsError: ``path`` already holds a dataset and ``append`` is false.
+        DatasetExistsError: ``path`` already holds a dataset and ``append`` is false, or
+            is a file (or lies under one).
+        SchemaMismatchError: appending with a ``preset`` whose name is not the dataset's.
         OSError: the disk or quota is full (``errno`` ENOSPC/EDQUOT; the message names
             the dataset, the file and the bytes needed); nothing is left half-written.
 
@@ -901,7 +922,7 @@ class DatasetWriter:
         self,
         path: str | os.PathLike[str],
         *,
-        preset: str | Preset | None = "lossless",
+        preset: str | Preset | None = None,
         append: bool = False,
         storage_options: Mapping[str, Any] | None = None,
     ) -> None:
@@ -929,6 +950,7 @@ class DatasetWriter:
                 if not append:
                     raise DatasetExistsError(exists)
                 self._manifest = read_index(self._fs, self.path)
+                _check_same_preset(self.path, self._manifest, chosen)
                 stale = STALE_TEMP_SECONDS if self._unlocked else None
                 self.removed_temps += remove_unlisted_segments(
                     self._fs, self.path, self._manifest, claims_older_than=stale
@@ -1026,11 +1048,20 @@ class DatasetWriter:
         ``metadata`` is merged over the metadata the episode was encoded with.
 
         Raises:
+            SchemaMismatchError: ``encoded`` was encoded with a preset of another name
+                than the writer's (a codec plan of the same preset is fine).
             CommitConflictError: (object stores) other writers kept the manifest from
                 being committed for :data:`COMMIT_WAIT_SECONDS`; nothing was added.
         """
         if self._closed:
             raise ValueError(f"{self.path}: DatasetWriter is closed")
+        if encoded.preset != self.preset.name:
+            raise SchemaMismatchError(
+                f"{self.path}: the episode was encoded with preset {encoded.preset!r} but "
+                f"the dataset is written with preset {self.preset.name!r}; encode it with "
+                "encode_episode(arrays, preset=writer.preset), or add it to a dataset of "
+                f"preset {encoded.preset!r}"
+            )
         check_key_layout(encoded.arrays, where=self.path)
         meta = {**encoded.metadata, **check_metadata(metadata)}
         self._check_schema_of({k: a.spec for k, a in encoded.arrays.items()}, where="episode")

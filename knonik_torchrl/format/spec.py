@@ -17,6 +17,7 @@ __all__ = [
     "MAX_ARRAY_NBYTES",
     "MAX_NDIM",
     "validate_arrays",
+    "check_lengths",
     "check_key",
     "stream_kind",
 ]
@@ -209,17 +210,33 @@ def validate_arrays(arrays: Mapping[str, object]) -> dict[str, np.ndarray]:
         if array.dtype.byteorder == ">":
             array = array.astype(array.dtype.newbyteorder("<"))
         out[key] = np.ascontiguousarray(array)
-    lengths = {key: a.shape[0] for key, a in out.items()}
+    check_lengths({key: a.shape[0] for key, a in out.items()})
+    return out
+
+
+def check_lengths(lengths: Mapping[str, int], prefix: str = "", fix: str = "") -> int:
+    """The episode length of arrays with these leading dimensions (``key -> steps``).
+
+    Raises:
+        InvalidEpisodeError: the lengths differ (ragged) or are 0 (empty); the message is
+            ``prefix`` + the problem, then ``fix`` if given.
+
+    Examples:
+        >>> check_lengths({"actions": 4, "obs/x": 4})
+        4
+    """
     if len(set(lengths.values())) > 1:
         first = next(iter(lengths))
         other = next(k for k, n in lengths.items() if n != lengths[first])
         raise InvalidEpisodeError(
-            f"ragged episode: key {other!r} has {lengths[other]} steps but key {first!r} has "
-            f"{lengths[first]}; every array must share the leading time dimension "
-            f"(lengths: {lengths})"
+            f"{prefix}ragged episode: key {other!r} has {lengths[other]} steps but key "
+            f"{first!r} has {lengths[first]}; every array must share the leading time "
+            f"dimension (lengths: {dict(lengths)})"
         )
-    if next(iter(lengths.values())) == 0:
+    length = next(iter(lengths.values()))
+    if length == 0:
         raise InvalidEpisodeError(
-            f"empty episode: every array has 0 steps (keys: {sorted(out)}); expected at least one"
+            f"{prefix}empty episode: every array has 0 steps (keys: {sorted(lengths)}); "
+            f"expected at least one{fix}"
         )
-    return out
+    return int(length)

@@ -93,6 +93,33 @@ def test_normalize_index_refuses_steps_out_of_range(bad):
     assert normalize_index(torch.zeros(0, dtype=torch.int64), 0)[0].size == 0
 
 
+@pytest.mark.parametrize("index", [
+    torch.tensor([1.7]), torch.tensor([[0.0, 2.0]], dtype=torch.float64),
+    torch.tensor([1 + 0j]), np.array([1.7]), [0.5, 2.0],
+], ids=["tensor-float32", "tensor-float64-2d", "tensor-complex", "array-float", "list-float"])
+def test_normalize_index_refuses_non_integer_dtypes(index):
+    dtype = index.dtype if hasattr(index, "dtype") else np.asarray(index).dtype
+    message = f"KnonikStorage indices must be integers (or a bool mask), got dtype {dtype}."
+    with pytest.raises(TypeError, match=re.escape(message)):  # never truncated (1.7 -> 1)
+        normalize_index(index, LENGTH)
+    assert normalize_index(torch.zeros(0), LENGTH)[0].size == 0  # empty: nothing to select
+
+
+@pytest.mark.parametrize("mask", [
+    torch.tensor([True, False, True]), np.ones(LENGTH + 1, dtype=bool),
+    torch.ones(2, LENGTH // 2, dtype=torch.bool), np.ones((LENGTH, 1), dtype=bool),
+    [True, False], torch.tensor(True),
+], ids=["tensor-short", "array-long", "tensor-2d", "array-2d", "list-short", "tensor-0d"])
+def test_normalize_index_refuses_bool_masks_of_another_shape(mask):
+    shape = list(np.shape(mask.numpy() if isinstance(mask, torch.Tensor) else mask))
+    message = (
+        f"a bool mask of shape {shape} does not match the KnonikStorage's shape [{LENGTH}] "
+        f"({LENGTH} steps)"
+    )
+    with pytest.raises(IndexError, match=re.escape(message)):
+        normalize_index(mask, LENGTH)
+
+
 def reference_runs(episodes, local):
     """Maximal runs of consecutive steps of one episode, one step at a time."""
     starts = []

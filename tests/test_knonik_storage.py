@@ -12,7 +12,7 @@ from fixtures_storage import LENGTHS, as_float32, dataset_path, decoded  # noqa:
 from tensordict import TensorDict
 from torchrl.data import ReplayBuffer, TensorDictReplayBuffer
 
-from knonik_torchrl.errors import ReadOnlyDatasetError
+from knonik_torchrl.errors import ReadOnlyDatasetError, SchemaMismatchError
 from knonik_torchrl.format import Dataset, DatasetWriter
 from knonik_torchrl.samplers import KnonikWindowSampler
 from knonik_torchrl.storages import KnonikStorage, episodes_where
@@ -81,6 +81,15 @@ def test_index_errors_are_explicit(storage):
         storage[n]
     with pytest.raises(TypeError, match=re.escape("KnonikStorage cannot be indexed with float")):
         storage[1.5]
+    with pytest.raises(TypeError, match=re.escape(
+            "KnonikStorage indices must be integers (or a bool mask), got dtype torch.float32.")):
+        storage.get(torch.tensor([1.7]))  # not step 1
+    with pytest.raises(IndexError, match=re.escape(
+            f"a bool mask of shape [3] does not match the KnonikStorage's shape [{n}]")):
+        storage.get(torch.tensor([True, False, True]))
+    mask = torch.zeros(n, dtype=torch.bool)
+    mask[[2, 40]] = True
+    assert storage.get(mask)["step"].tolist() == storage.get([2, 40])["step"].tolist()
     assert storage.contains(3) and not storage.contains(n)
     assert storage.contains(torch.tensor([0, n])).tolist() == [True, False]
 
@@ -258,6 +267,28 @@ def episode_td(episode_factory, length, seed, *, done_key=("next", "done")):
     return td
 
 
+def test_a_writable_storage_appends_in_the_dataset_s_own_preset(tmp_path, episode_factory):
+    path = tmp_path / "lossy"
+    first = KnonikStorage(path, writable=True, cache="ram", preset="lossy", encode_workers=0)
+    TensorDictReplayBuffer(storage=first).extend(episode_td(episode_factory, 6, 0))
+    first.close()
+    with pytest.raises(SchemaMismatchError, match=re.escape(
+            f"KnonikStorage({str(path)!r}): preset='lossless', but the dataset was written "
+            "with preset 'lossy'; appending would mix presets")):
+        KnonikStorage(path, writable=True, cache="ram", preset="lossless")
+    storage = KnonikStorage(path, writable=True, cache="ram", encode_workers=0)
+    assert storage.preset == "lossy"
+    rb = TensorDictReplayBuffer(storage=storage, sampler=KnonikWindowSampler(4, seed=0))
+    rb.extend(episode_td(episode_factory, 5, 1))
+    storage.close()
+    ds = Dataset(path)
+    assert len(ds) == 2 and ds.preset == "lossy"
+    chains = {str(ds.episode(i).codecs["obs/agentview_rgb"]) for i in range(2)}
+    assert len(chains) == 1, chains  # the appended episode is coded like the first
+    assert KnonikStorage(path, preset="ultra").preset == "lossy"  # read-only: ignored
+    assert KnonikStorage(tmp_path / "new", writable=True).preset == "lossless"
+
+
 def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
     path = tmp_path / "w"
     storage = KnonikStorage(path, writable=True, cache="ram", preset="lossless")
@@ -293,6 +324,24 @@ def test_writable_storage_appends_whole_episodes(tmp_path, episode_factory):
         storage[0] = episode_td(episode_factory, 1, 0)
 
 
+def test_add_of_single_steps_commits_the_episode_one_extend_would(tmp_path, episode_factory):
+    episode = episode_td(episode_factory, 5, 0)
+    one = KnonikStorage(tmp_path / "extend", writable=True, cache="ram", encode_workers=0)
+    TensorDictReplayBuffer(storage=one, batch_size=2).extend(episode)
+    steps = KnonikStorage(tmp_path / "add", writable=True, cache="ram", encode_workers=0)
+    rb = TensorDictReplayBuffer(storage=steps, batch_size=2)
+    for t in range(5):
+        rb.add(episode[t])  # batch_size []: one step each, as TorchRL's storages take them
+        assert steps.episode_lengths.tolist() == ([5] if t == 4 else [])
+        assert steps.staged_steps == (0 if t == 4 else t + 1)
+    one.close()
+    steps.close()
+    want, got = Dataset(tmp_path / "extend"), Dataset(tmp_path / "add")
+    assert got.episode_lengths.tolist() == [5] and got.schema == want.schema
+    a, b = want.read_episode(0), got.read_episode(0)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def test_state_dict_and_checkpoint_round_trip(dataset_path, tmp_path):  # noqa: F811
     storage = KnonikStorage(dataset_path, cache="ram", episodes=[4, 1, 2])
     state = storage.state_dict()
@@ -319,6 +368,49 @@ def test_state_dict_and_checkpoint_round_trip(dataset_path, tmp_path):  # noqa: 
     bad = dict(state, checksums=["0" * 8] * 3)
     with pytest.raises(ValueError, match=re.escape("whose content changed since it was saved")):
         other.load_state_dict(bad)
+
+
+def test_load_state_dict_restores_the_saved_keys_and_checks_the_steps(tmp_path,
+                                                                    episode_factory):
+    path = tmp_path / "grow"
+    with DatasetWriter(path) as w:
+        for i in range(3):
+            w.add_episode(episode_factory(5 + i, size=8, seed=i))
+    saved = KnonikStorage(path, cache="ram", keys=["actions", "obs/ee_pos"])
+    state = saved.state_dict()
+    other = KnonikStorage(path, cache="ram", keys=["obs/agentview_rgb"], episodes=[1])
+    other.load_state_dict(state)  # the saved view, keys included (the ReplayBuffer.loads view)
+    assert other.keys == ["actions", "obs/ee_pos"] and other.episode_ids.tolist() == [0, 1, 2]
+    assert sorted(other[0:2].keys()) == ["actions", "episode", "obs", "step"]
+    with DatasetWriter(path, append=True) as w:  # the dataset grows: the saved view is kept
+        w.add_episode(episode_factory(4, size=8, seed=9))
+    grown = KnonikStorage(path, cache="ram")
+    assert len(grown) == 22
+    grown.load_state_dict(state)
+    assert grown.episode_ids.tolist() == [0, 1, 2] and len(grown) == 18
+    assert torch.equal(grown[:]["actions"], saved[:]["actions"])
+    before = (other.keys, other.episode_ids.tolist())
+    with pytest.raises(ValueError, match=re.escape(
+            f"{state['path']}: the saved KnonikStorage state describes a view of 19 steps over "
+            "3 episode(s), but those episodes hold 18 steps here now")):
+        other.load_state_dict(dict(state, num_steps=19))
+    with pytest.raises(KeyError, match=re.escape("key 'obs/depth' is not in the dataset")):
+        other.load_state_dict(dict(state, keys=["obs/depth"]))
+    with pytest.raises(ValueError, match=re.escape("the state lacks ['keys', 'num_steps']")):
+        other.load_state_dict({k: state[k] for k in ("path", "episodes", "checksums")})
+    assert (other.keys, other.episode_ids.tolist()) == before  # a refused state changes nothing
+    assert torch.equal(other[:]["actions"], saved[:]["actions"])
+
+
+def test_float_dtype_must_be_a_floating_dtype(dataset_path):  # noqa: F811
+    for bad in (torch.int32, torch.bool, torch.bfloat16, "float32", np.float32):
+        with pytest.raises(ValueError, match=re.escape(
+                f"KnonikStorage: float_dtype={bad!r} is not a floating dtype the storage can "
+                "cast to; pass one of torch.float16, torch.float32, torch.float64, or None")):
+            KnonikStorage(dataset_path, cache="ram", float_dtype=bad)
+    half = KnonikStorage(dataset_path, cache="ram", float_dtype=torch.float16, keys=["actions"])
+    assert half[0:2]["actions"].dtype == torch.float16
+    assert KnonikStorage(dataset_path, cache="ram", float_dtype=None).float_dtype is None
 
 
 def test_pickling_reopens_files(storage):

@@ -86,6 +86,21 @@ def test_unknown_kind():
 
 
 @pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
+@pytest.mark.parametrize("option, value, unit", [
+    ("batch_size", 0, "windows per batch"), ("batch_size", -3, "windows per batch"),
+    ("batch_size", True, "windows per batch"), ("seq_len", 0, "steps per window"),
+    ("seq_len", 2.0, "steps per window"),
+], ids=["batch-0", "batch-neg", "batch-bool", "seq-0", "seq-float"])
+def test_sizes_are_checked_before_anything_is_opened(kind, option, value, unit, tmp_path):
+    message = f"make_loader: {option} must be an int >= 1 ({unit}), got {value!r}."
+    with pytest.raises(ValueError, match=re.escape(message)):  # no source is read
+        make_loader(kind, tmp_path / "absent", **{option: value})
+    cls = LOADERS[kind]  # built directly, the loader checks them too
+    with pytest.raises(ValueError, match=re.escape(f"{cls.__name__}: {option} must be an int")):
+        cls(str(tmp_path / "absent"), **{option: value})
+
+
+@pytest.mark.parametrize("kind", LOADER_KINDS, ids=LOADER_KINDS)
 def test_loader_state_resumes_the_exact_sequence(kind, sources, tmp_path):
     source = source_of(kind, sources)
 

@@ -12,6 +12,8 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
+from fixtures_storage import LENGTHS as STORED_LENGTHS
+from fixtures_storage import dataset_path  # noqa: F401
 
 from knonik_torchrl.samplers import KnonikWindowSampler, RankShard, WindowIndex, window_counts
 
@@ -539,3 +541,47 @@ def test_a_storage_changed_in_place_is_seen():
     before = sampler.sampleable_count(storage)
     storage.episode_lengths[0] += 10  # the same array object, another total
     assert sampler.sampleable_count(storage) == before + 10
+
+
+def test_replay_buffer_passes_each_cover_every_window_once(dataset_path):  # noqa: F811
+    """``for batch in rb`` clears ``ran_out`` at each pass (TorchRL's ReplayBuffer.__iter__)."""
+    from torchrl.data import TensorDictReplayBuffer
+
+    from knonik_torchrl.storages import KnonikStorage
+
+    storage = KnonikStorage(dataset_path, cache="ram", keys=["actions"])
+    sampler = KnonikWindowSampler(4, seed=0, without_replacement=True)
+    windows = sum(STORED_LENGTHS)  # pad=True: every step anchors one window
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=windows // 9)
+    every = sorted((e, s) for e, n in enumerate(STORED_LENGTHS) for s in range(n))
+    try:
+        for _ in range(3):
+            batches = list(rb)
+            assert len(batches) == 9 and sampler.ran_out
+            starts = [(int(b["episode"][i, 0]), int(b["step"][i, 0]))
+                      for b in batches for i in range(b.shape[0])]  # fmt: skip
+            assert sorted(starts) == every
+    finally:
+        storage.close()
+    position = sampler.state_dict()["order"]
+    sampler.ran_out = False  # the flag alone: the epoch position stays
+    assert not sampler.ran_out
+    assert sampler.state_dict()["order"] == dict(position, ran_out=False)
+
+
+def test_batch_size_is_checked_and_zero_draws_nothing():
+    storage = FakeStorage(LENGTHS)
+    for bad in (-2, True, 2.0):
+        with pytest.raises(ValueError, match=re.escape(
+            f"KnonikWindowSampler: batch_size must be an int >= 0 (windows per batch), got "
+            f"{bad!r}."
+        )):
+            KnonikWindowSampler(4, seed=0).sample(storage, bad)
+    for options in ({}, {"without_replacement": True}, {"pool_size": 2}):
+        sampler = KnonikWindowSampler(4, seed=0, **options)
+        sampler.sample(storage, 3)
+        before = sampler.state_dict()
+        index, info = sampler.sample(storage, 0)  # as TorchRL's samplers: an empty batch
+        assert index.shape == (0, 4) and info["mask"].shape == (0, 4)
+        assert sampler.sample_windows(storage, 0).shape == (0,)
+        assert sampler.state_dict() == before

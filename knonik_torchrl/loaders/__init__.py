@@ -25,6 +25,7 @@ from knonik_torchrl.loaders.dataloader import (
     KnonikDataset,
     WindowBatch,
     WindowBatchSampler,
+    WindowDataLoader,
     make_dataloader,
 )
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, IMAGE_KEYS, stored_keys
@@ -58,6 +59,7 @@ __all__ = [
     "SliceLoader",
     "WindowBatch",
     "WindowBatchSampler",
+    "WindowDataLoader",
     "hdf5_files",
     "loader_class",
     "make_dataloader",

@@ -11,6 +11,7 @@ the library's loaders: a subclass names its ``kind``, converts its raw batches
 
 from __future__ import annotations
 
+import numbers
 import os
 import queue
 import time
@@ -23,7 +24,45 @@ from tensordict import TensorDict, TensorDictBase
 
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS
 
-__all__ = ["Loader", "LoaderBase", "LoaderOptions", "stop_dataloader_workers"]
+__all__ = [
+    "Loader",
+    "LoaderBase",
+    "LoaderOptions",
+    "check_positive_int",
+    "stop_dataloader_workers",
+]
+
+_BATCH_UNIT = "windows per batch"
+_WINDOW_UNIT = "steps per window"
+
+
+def check_positive_int(value: Any, name: str, *, where: str, unit: str) -> int:
+    """``value`` as an ``int``, when it is an integer >= 1 (a bool is not one).
+
+    The one check of the loaders' sizes (``batch_size``, ``seq_len``, ``num_batches``).
+
+    Args:
+        value: what the caller passed.
+        name: the argument's name, for the message.
+
+    Keyword Args:
+        where: the function or class the argument was given to.
+        unit: what one of ``value`` counts (``"windows per batch"``).
+
+    Raises:
+        ValueError: ``value`` is a bool, not an integer, or < 1.
+
+    Examples:
+        >>> check_positive_int(4, "batch_size", where="make_loader", unit="windows per batch")
+        4
+        >>> check_positive_int(0, "batch_size", where="make_loader", unit="windows per batch")
+        Traceback (most recent call last):
+        ...
+        ValueError: make_loader: batch_size must be an int >= 1 (windows per batch), got 0.
+    """
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool) and int(value) >= 1:
+        return int(value)
+    raise ValueError(f"{where}: {name} must be an int >= 1 ({unit}), got {value!r}.")
 
 
 @runtime_checkable
@@ -57,7 +96,8 @@ class LoaderOptions:
     """Every option :func:`~knonik_torchrl.loaders.make_loader` takes; each kind reads its own.
 
     Attributes:
-        batch_size, seq_len: windows per batch and steps per window.
+        batch_size, seq_len: windows per batch and steps per window (ints >= 1, checked
+            on construction: a ``ValueError`` names the argument and value).
         obs_keys: observation keys under ``obs/``.
         seed: sampling seed.
         num_workers: ``knonik``: decode threads; ``robomimic-hdf5``: DataLoader workers.
@@ -87,6 +127,12 @@ class LoaderOptions:
     tier_limit: int | str | None = None
     without_replacement: bool = False
 
+    def __post_init__(self) -> None:
+        # every kind samples windows: refuse sizes that give empty or no batches up front
+        where = "make_loader"
+        check_positive_int(self.batch_size, "batch_size", where=where, unit=_BATCH_UNIT)
+        check_positive_int(self.seq_len, "seq_len", where=where, unit=_WINDOW_UNIT)
+
 
 class LoaderBase(ABC):
     """Base of the library's loaders (implements :class:`Loader`).
@@ -97,8 +143,11 @@ class LoaderBase(ABC):
     ``_restore`` (its inverse) and ``_release`` (called once, by the first ``close()``).
 
     Args:
-        batch_size, seq_len: windows per batch and steps per window.
+        batch_size, seq_len: windows per batch and steps per window (ints >= 1).
         obs_keys: observation keys under ``obs/``.
+
+    Raises:
+        ValueError: ``batch_size`` or ``seq_len`` is not an int >= 1.
     """
 
     #: The registry name, also saved in :meth:`state_dict`.
@@ -107,8 +156,10 @@ class LoaderBase(ABC):
     for_training: ClassVar[bool] = True
 
     def __init__(self, *, batch_size: int, seq_len: int, obs_keys: Sequence[str]) -> None:
-        self.batch_size = batch_size
-        self.seq_len = seq_len
+        where = type(self).__name__
+        self.batch_size = check_positive_int(batch_size, "batch_size", where=where,
+                                             unit=_BATCH_UNIT)  # fmt: skip
+        self.seq_len = check_positive_int(seq_len, "seq_len", where=where, unit=_WINDOW_UNIT)
         self.obs_keys = obs_keys
         self.info: dict[str, Any] = {}
         self._closed = False

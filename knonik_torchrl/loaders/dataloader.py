@@ -10,6 +10,7 @@ list of window ids plus a prefetch hint, and the worker copies the windows into 
 from __future__ import annotations
 
 import os
+from collections import deque
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +19,8 @@ import torch
 import torch.utils.data
 from tensordict import TensorDict
 
+from knonik_torchrl.loaders.base import check_positive_int
+
 if TYPE_CHECKING:
     from knonik_torchrl.samplers import KnonikWindowSampler
     from knonik_torchrl.storages import KnonikStorage
@@ -25,7 +28,13 @@ if TYPE_CHECKING:
 # storages/ and samplers/ (and torchrl with them) are imported where they are used, so
 # importing the loaders' registry (the CLI and the trainer do) stays cheap.
 
-__all__ = ["KnonikDataset", "WindowBatch", "WindowBatchSampler", "make_dataloader"]
+__all__ = [
+    "KnonikDataset",
+    "WindowBatch",
+    "WindowBatchSampler",
+    "WindowDataLoader",
+    "make_dataloader",
+]
 
 
 class WindowBatch(list):
@@ -121,11 +130,37 @@ class _Lengths:
         self.hint = tuple(int(e) for e in episode_ids)
 
 
+def _check_sizes(where: str, **sizes: int | None) -> None:
+    """Each of ``batch_size``, ``seq_len``, ``num_batches`` given (not None) is an int >= 1."""
+    units = {"batch_size": "windows per batch", "seq_len": "steps per window",
+             "num_batches": "batches per pass"}  # fmt: skip
+    for name, value in sizes.items():
+        if value is not None or name != "num_batches":
+            check_positive_int(value, name, where=where, unit=units[name])
+
+
 class WindowBatchSampler(torch.utils.data.Sampler):
     """Batches of window ids drawn by a :class:`KnonikWindowSampler`.
 
     One pass yields ``num_batches`` batches (default: windows // batch_size). The window
     sampler's state carries over between passes; ``state_dict`` resumes it exactly.
+
+    DataLoader workers make batches ahead of the caller (``num_workers *
+    prefetch_factor`` of them), so the window sampler itself stands that far ahead of the
+    batches received. Under a :class:`WindowDataLoader` (what :func:`make_dataloader`
+    returns), which reports each batch it hands out (:meth:`consumed`), the batch sampler
+    records the window sampler's state before each batch it yields and
+    :meth:`state_dict` is the state before the first batch the caller has **not**
+    received: a run resumed from it sees exactly the batches the interrupted one would
+    have seen next, whatever ``num_workers`` and ``prefetch_factor``. Records of received
+    batches are dropped (at most the batches in flight are kept). Batches drawn but never
+    received (a pass left early: the DataLoader drops its workers' prefetched batches when
+    the next pass starts) are skipped as they would be without a resume. Iterated by
+    anything else (a plain ``DataLoader``, a loop), :meth:`state_dict` is the window
+    sampler's own, ahead by the batches drawn but not consumed.
+
+    Raises:
+        ValueError: ``batch_size`` or ``num_batches`` is not an int >= 1.
     """
 
     def __init__(
@@ -137,27 +172,120 @@ class WindowBatchSampler(torch.utils.data.Sampler):
         budget: Any = None,
         num_batches: int | None = None,
     ) -> None:
+        _check_sizes(type(self).__name__, batch_size=batch_size, num_batches=num_batches)
         self.sampler = sampler
         self.view = _Lengths(np.asarray(lengths, dtype=np.int64), budget)
         self.batch_size = int(batch_size)
         windows = sampler.sampleable_count(self.view)
-        self.num_batches = num_batches if num_batches is not None else max(1, windows // batch_size)
+        self.num_batches = (
+            int(num_batches) if num_batches is not None else max(1, windows // self.batch_size)
+        )
+        self._tracking = False  # a WindowDataLoader reports the batches it hands out
+        self._drawn = 0  # batches yielded (drawn from the window sampler)
+        self._received = 0  # batches the caller received (when tracking)
+        # (batch number, window sampler state before it) of the batches not received yet
+        self._before: deque[tuple[int, dict[str, Any]]] = deque()
 
     def __len__(self) -> int:
         return self.num_batches
 
     def __iter__(self) -> Iterator[WindowBatch]:
+        if self._tracking and self._drawn > self._received:
+            # a new pass: the batches drawn last pass but never received are gone (the
+            # DataLoader drops what its workers had prefetched); number on from here
+            self._drawn = self._received
+            self._before.clear()
         for _ in range(self.num_batches):
+            if self._tracking:
+                self._before.append((self._drawn, self.sampler.state_dict()))
             ids = self.sampler.sample_windows(self.view, self.batch_size)
             batch = WindowBatch(ids.tolist())
             batch.prefetch = self.view.hint
+            self._drawn += 1
             yield batch
 
+    def track_consumption(self) -> None:
+        """From now on, record states so that :meth:`state_dict` follows :meth:`consumed`."""
+        self._tracking = True
+        self._received = self._drawn
+        self._before.clear()
+
+    def consumed(self, batches: int = 1) -> None:
+        """The caller received ``batches`` more batches (the :class:`WindowDataLoader`
+        iterator calls it for each batch it hands out)."""
+        self._received += batches
+        while self._before and self._before[0][0] < self._received:
+            self._before.popleft()
+
     def state_dict(self) -> dict[str, Any]:
+        """The window sampler's state before the first batch the caller has not received
+        (tracked by a :class:`WindowDataLoader`; else the window sampler's own state)."""
+        if self._tracking and self._before and self._before[0][0] == self._received:
+            return self._before[0][1]
         return self.sampler.state_dict()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from ``state``: the next batch drawn is the one it was saved before."""
         self.sampler.load_state_dict(state)
+        self._drawn = self._received
+        self._before.clear()
+
+
+class _CountingIterator:
+    """A DataLoader iterator that reports each batch it hands out to the batch sampler.
+
+    Every other attribute is the wrapped iterator's (``_shutdown_workers`` and the rest
+    that :func:`~knonik_torchrl.loaders.base.stop_dataloader_workers` reads).
+    """
+
+    def __init__(self, inner: Any, batch_sampler: WindowBatchSampler) -> None:
+        self._inner = inner
+        self._batch_sampler = batch_sampler
+
+    def __iter__(self) -> _CountingIterator:
+        return self
+
+    def __next__(self) -> Any:
+        batch = next(self._inner)
+        self._batch_sampler.consumed()
+        return batch
+
+    def __len__(self) -> int:
+        return len(self._inner)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+class WindowDataLoader(torch.utils.data.DataLoader):
+    """The ``DataLoader`` :func:`make_dataloader` returns: its position is exact.
+
+    Its iterators count the batches they hand out, so ``batch_sampler.state_dict()``
+    (and :meth:`state_dict`, the same state) is the position of the first batch not yet
+    received, however many batches the workers have made ahead (see
+    :class:`WindowBatchSampler`); :meth:`load_state_dict` resumes from it, as
+    torchdata's ``StatefulDataLoader`` does. Batches received inside a pass are counted
+    at once (pin-memory and worker threads included: the count is taken in the
+    caller's thread, when ``next()`` returns).
+    """
+
+    batch_sampler: WindowBatchSampler
+
+    def __init__(self, dataset: KnonikDataset, *, batch_sampler: WindowBatchSampler,
+                 **kwargs: Any) -> None:  # fmt: skip
+        super().__init__(dataset, batch_sampler=batch_sampler, **kwargs)
+        batch_sampler.track_consumption()
+
+    def __iter__(self) -> Any:
+        return _CountingIterator(super().__iter__(), self.batch_sampler)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The window sampler's state before the first batch not yet received (plain data)."""
+        return self.batch_sampler.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`state_dict` (or ``batch_sampler.state_dict()``)."""
+        self.batch_sampler.load_state_dict(state)
 
 
 def make_dataloader(
@@ -183,7 +311,7 @@ def make_dataloader(
     pin_memory: bool = False,
     multiprocessing_context: str | None = None,
     **storage_kwargs: Any,
-) -> torch.utils.data.DataLoader:
+) -> WindowDataLoader:
     """A ``DataLoader`` of ``[batch_size, seq_len]`` window TensorDicts.
 
     Args:
@@ -208,11 +336,18 @@ def make_dataloader(
         pin_memory, multiprocessing_context: passed to ``DataLoader``.
 
     Returns:
-        A DataLoader whose ``batch_sampler.state_dict()`` resumes the order.
+        A :class:`WindowDataLoader` (a ``DataLoader``) whose ``batch_sampler.state_dict()``
+        (or ``state_dict()``) is the position before the first batch the caller has not
+        received, with any ``num_workers``: ``load_state_dict`` of it resumes the order.
+
+    Raises:
+        ValueError: ``batch_size``, ``seq_len`` or ``num_batches`` is not an int >= 1.
     """
     from knonik_torchrl.samplers import KnonikWindowSampler
     from knonik_torchrl.storages import KnonikStorage
 
+    _check_sizes("make_dataloader", batch_size=batch_size, seq_len=seq_len,
+                 num_batches=num_batches)  # fmt: skip
     if isinstance(path, KnonikStorage):
         storage = path
     else:
@@ -244,7 +379,7 @@ def make_dataloader(
         budget=storage.budget,
         num_batches=num_batches,
     )
-    return torch.utils.data.DataLoader(
+    return WindowDataLoader(
         dataset,
         batch_sampler=batch_sampler,
         num_workers=num_workers,

@@ -41,7 +41,8 @@ class UniformOrder:
 
     With a warm-up ``prefix``: uniform over the windows of the first ``prefix`` episodes
     of ``shard.warmup_order``. Stateless (every draw comes from ``rng``); ``ran_out`` is
-    always False.
+    False after every draw (it never runs out; setting it, as ``ReplayBuffer.__iter__``
+    may, only sets the flag until the next draw).
 
     Examples:
         >>> shard = RankShard(np.array([3, 5]), seq_len=2, seed=0)
@@ -53,11 +54,13 @@ class UniformOrder:
         True
     """
 
-    ran_out = False
+    def __init__(self) -> None:
+        self.ran_out = False
 
     def draw(
         self, shard: RankShard, rng: np.random.Generator, batch_size: int, prefix: int | None,
     ) -> tuple[np.ndarray, np.ndarray]:
+        self.ran_out = False
         if prefix is None:
             return shard.windows.locate(rng.integers(0, len(shard.windows), batch_size))
         held = int(shard.warmup_held[prefix - 1])
@@ -86,7 +89,9 @@ class EpochOrder:
     order ``shard.warmup_permutation(epoch, windows)`` gives them (then the next windows
     at the cursor, if too few), and the cursor later skips them ("taken"), so the
     warm-up only reorders the epoch. ``taken`` holds at most a batch per warm-up batch
-    (``log2(episodes)`` of them).
+    (``log2(episodes)`` of them). ``ran_out`` is a plain flag, as TorchRL's
+    ``SamplerWithoutReplacement.ran_out``: setting it (``ReplayBuffer.__iter__`` clears
+    it at each pass) moves nothing, and each draw sets it anew.
 
     Examples:
         >>> shard = RankShard(np.array([3, 5]), seq_len=2, seed=0)

@@ -299,8 +299,22 @@ class KnonikWindowSampler(Sampler):
 
     # --------------------------------------------------------------- sampling
     def _draw(self, storage: Any, batch_size: int) -> tuple[RankShard, np.ndarray, np.ndarray]:
-        """The shard, and ``(sub_episode, anchor)`` of ``batch_size`` windows; hints prefetches."""
+        """The shard, and ``(sub_episode, anchor)`` of ``batch_size`` windows; hints prefetches.
+
+        ``batch_size=0`` draws nothing and moves nothing (an empty batch, as TorchRL's
+        samplers give).
+        """
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or (
+            batch_size < 0
+        ):
+            raise ValueError(
+                f"KnonikWindowSampler: batch_size must be an int >= 0 (windows per batch), "
+                f"got {batch_size!r}."
+            )
         shard = self._ensure_geometry(storage)
+        if batch_size == 0:
+            empty = np.zeros(0, dtype=np.int64)
+            return shard, empty, empty
         hint = _prefetch_hint(storage, shard)
         capacity = pool_capacity(
             self.pool_size, self.prefetch_depth, getattr(storage, "budget", None)
@@ -361,8 +375,17 @@ class KnonikWindowSampler(Sampler):
 
     @property
     def ran_out(self) -> bool:
-        """True after a draw that ended an epoch (``without_replacement`` or no shuffle)."""
+        """True after a draw that ended an epoch (``without_replacement`` or no shuffle).
+
+        Settable, as TorchRL's ``SamplerWithoutReplacement.ran_out``: the flag alone (the
+        epoch position stays), which ``ReplayBuffer.__iter__`` clears at the start of each
+        pass; the next draw sets it again.
+        """
         return self._order.ran_out
+
+    @ran_out.setter
+    def ran_out(self, value: bool) -> None:
+        self._order.ran_out = bool(value)
 
     # ------------------------------------------------------------ persistence
     def _empty(self) -> None:

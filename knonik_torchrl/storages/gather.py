@@ -47,12 +47,41 @@ __all__ = [
 ]
 
 
+def _dtype_message(dtype: Any) -> str:
+    return f"KnonikStorage indices must be integers (or a bool mask), got dtype {dtype}."
+
+
+def _check_mask(shape: tuple[int, ...], length: int) -> None:
+    """A bool mask selects steps: it must be ``(length,)``, as torch indexing requires."""
+    if shape != (length,):
+        raise IndexError(
+            f"a bool mask of shape {list(shape)} does not match the KnonikStorage's shape "
+            f"[{length}] ({length} steps): a mask needs one entry per step (1-D, length "
+            f"{length}); pass integer step indices to select steps of another shape."
+        )
+
+
 def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """Flat ``np.int64`` step indices and the output batch shape of ``index``.
 
+    Integer arrays and tensors of any shape give that batch shape; a bool mask (numpy or
+    torch) must be one-dimensional with one entry per step, as torch indexing requires.
+
     Raises:
-        IndexError: an index is out of ``[-length, length)``.
-        TypeError: the index is not an int, slice, range, sequence, array or tensor.
+        IndexError: an index is out of ``[-length, length)``, or a bool mask is not of
+            shape ``(length,)``.
+        TypeError: the index is not an int, slice, range, sequence, array or tensor, or
+            its dtype is neither an integer nor bool (floats are never truncated).
+
+    Examples:
+        >>> normalize_index(torch.tensor([[1, -1]]), 5)
+        (array([1, 4]), (1, 2))
+        >>> normalize_index(np.array([True, False, True]), 3)
+        (array([0, 2]), (2,))
+        >>> normalize_index(torch.tensor([1.7]), 5)
+        Traceback (most recent call last):
+        ...
+        TypeError: KnonikStorage indices must be integers (or a bool mask), got dtype torch.float32.
     """
     if isinstance(index, tuple):
         if len(index) != 1:
@@ -72,7 +101,10 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
         shape = (arr.size,)
     elif isinstance(index, torch.Tensor):
         if index.dtype == torch.bool:
+            _check_mask(tuple(index.shape), length)
             index = index.nonzero().squeeze(-1)
+        elif index.numel() and (index.is_floating_point() or index.is_complex()):
+            raise TypeError(_dtype_message(index.dtype))
         if index.dtype == torch.int64 and index.is_cpu and not index.requires_grad:
             arr = index.numpy()  # a sampler's index: the same view, without conversions
         else:
@@ -82,9 +114,10 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
     elif isinstance(index, (np.ndarray, Sequence)):
         arr = np.asarray(index)
         if arr.dtype == bool:
+            _check_mask(arr.shape, length)
             arr = np.flatnonzero(arr)
         if arr.size and arr.dtype.kind not in "iu":
-            raise TypeError(f"KnonikStorage indices must be integers, got dtype {arr.dtype}.")
+            raise TypeError(_dtype_message(arr.dtype))
         arr = arr.astype(np.int64)
         shape = tuple(arr.shape)
         arr = arr.reshape(-1)

@@ -44,6 +44,7 @@ from knonik_torchrl.storages.writable import WritePath
 __all__ = ["KnonikStorage", "KnonikStorageCheckpointer"]
 
 _STATE_FILE = "knonik_storage.json"
+_STATE_KEYS = ("path", "episodes", "checksums", "keys", "num_steps")
 _UNBOUNDED = 2**62
 
 
@@ -56,6 +57,52 @@ def _check_remote(path: str, options: dict[str, Any] | None, writable: bool) -> 
             "append episodes with DatasetWriter(url, append=True)"
         )
     return dict(options or {})
+
+
+#: The ``float_dtype`` values: floating torch dtypes numpy also has (the cache casts in numpy).
+_FLOAT_DTYPES = (torch.float16, torch.float32, torch.float64)
+
+
+def _check_float_dtype(float_dtype: Any) -> torch.dtype | None:
+    """``float_dtype`` if it is None or one of :data:`_FLOAT_DTYPES` (floats are cast to it).
+
+    Examples:
+        >>> _check_float_dtype(torch.float16)
+        torch.float16
+        >>> _check_float_dtype(torch.int32)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: KnonikStorage: float_dtype=torch.int32 is not a floating dtype ...
+    """
+    if float_dtype is None or (
+        isinstance(float_dtype, torch.dtype) and float_dtype in _FLOAT_DTYPES
+    ):
+        return float_dtype
+    allowed = ", ".join(str(d) for d in _FLOAT_DTYPES)
+    raise ValueError(
+        f"KnonikStorage: float_dtype={float_dtype!r} is not a floating dtype the storage "
+        f"can cast to; pass one of {allowed}, or None to keep the stored float dtypes "
+        "(only floating-point arrays are cast)."
+    )
+
+
+def _writer_preset(dataset: Any, preset: str | None, path: str) -> str:
+    """The preset a writable storage encodes with: the dataset's own (``preset`` may only
+    name it), or ``preset`` (default ``"lossless"``) for a dataset not created yet.
+
+    Raises:
+        SchemaMismatchError: ``preset`` names another preset than the dataset's.
+    """
+    if dataset is None:
+        return "lossless" if preset is None else preset
+    recorded = str(dataset.preset)
+    if preset is not None and preset != recorded:
+        raise SchemaMismatchError(
+            f"KnonikStorage({path!r}): preset={preset!r}, but the dataset was written with "
+            f"preset {recorded!r}; appending would mix presets in one dataset: omit preset= "
+            "to keep the dataset's, or write to a new dataset"
+        )
+    return recorded
 
 
 def _batch_tree(
@@ -94,6 +141,66 @@ def _prefetch_remote(dataset: Any, cache: EpisodeCache, ids: list[int], keys: li
     busy = cache.snapshot()
     skip = {*busy.resident, *busy.in_flight}
     dataset.prefetch([e for e in ids if e not in skip], keys=keys)
+
+
+def _restore_view(storage: KnonikStorage, state: dict[str, Any]) -> None:
+    """Open ``storage`` on the view ``state`` (a :meth:`KnonikStorage.state_dict`) describes.
+
+    The saved key selection is restored whatever ``keys`` the storage was built with (a
+    state saved before a writable storage's first write has none: the schema then decides
+    them). The state lists its episodes explicitly, so episodes appended to the dataset
+    since stay out of the view (a writable storage shows those it commits from now on).
+
+    Raises:
+        ValueError: ``state`` is not a state of a ``KnonikStorage``; a saved episode's
+            content changed (checksums differ); or the view holds another number of steps
+            than saved (e.g. the dataset is gone from a writable storage's path).
+        IndexError / KeyError: a saved episode or key is not in the dataset.
+    """
+    missing = [key for key in _STATE_KEYS if key not in state]
+    if missing:
+        raise ValueError(
+            f"KnonikStorage.load_state_dict: the state lacks {missing}: it is not a "
+            "KnonikStorage.state_dict(); pass the state this storage class saved."
+        )
+    previous = (storage.path, storage.episodes_requested, storage.keys_requested,
+                storage.exclude_quarantined, storage._cache_obj)  # fmt: skip
+    storage.path = state["path"]
+    storage.episodes_requested = [int(e) for e in state["episodes"]]
+    saved_keys = list(state["keys"])
+    storage.keys_requested = saved_keys if saved_keys or storage.episodes_requested else None
+    storage.exclude_quarantined = False  # the saved view is restored exactly
+    try:
+        storage._open()
+        _check_restored(storage, state)
+    except BaseException:
+        (storage.path, storage.episodes_requested, storage.keys_requested,
+         storage.exclude_quarantined, cache) = previous  # fmt: skip
+        storage._open()
+        storage._cache_obj = cache
+        raise
+    if previous[-1] is not None:
+        previous[-1].close()
+
+
+def _check_restored(storage: KnonikStorage, state: dict[str, Any]) -> None:
+    """The view ``storage`` just opened from ``state`` is the one ``state`` describes."""
+    dataset = storage.dataset
+    if dataset is not None:
+        now = [str(dataset.episode(int(i)).checksum) for i in storage.episode_ids]
+        if now != list(state["checksums"]):
+            raise ValueError(
+                f"{storage.path}: the saved KnonikStorage state names episodes whose "
+                "content changed since it was saved (checksums differ); load it with the "
+                "dataset it was saved from."
+            )
+    saved, steps = int(state["num_steps"]), storage._num_steps
+    if steps != saved:
+        raise ValueError(
+            f"{storage.path}: the saved KnonikStorage state describes a view of {saved} "
+            f"steps over {len(state['episodes'])} episode(s), but those episodes hold "
+            f"{steps} steps here now; load it with the dataset it was saved from."
+        )
 
 
 class KnonikStorageCheckpointer(StorageCheckpointerBase):
@@ -160,7 +267,10 @@ class KnonikStorage(WritePath, StepStorage):
             RAM) and each trajectory is encoded in the background and committed as an
             episode when it ends; committed episodes are sampled at once, staged steps
             never. See :meth:`flush` and :mod:`~knonik_torchrl.storages.ingest`.
-        preset: codec preset of appended episodes (and of a new dataset).
+        preset: codec preset of a new dataset (``None``, the default: ``"lossless"``);
+            appended episodes use the dataset's own preset, and naming another one is
+            a :class:`~knonik_torchrl.errors.SchemaMismatchError` (one dataset never
+            mixes presets). Read-only storages ignore it.
         staging_bytes: RAM bound of staged steps (they are also on disk, in the
             dataset's ``staging/`` directory).
         encode_workers: background encode threads (0: ``extend`` encodes and commits
@@ -171,7 +281,8 @@ class KnonikStorage(WritePath, StepStorage):
             previous writer left open: ``"continue"`` (later steps with the same
             trajectory id, or the same row, continue them), ``"commit"`` or ``"drop"``.
         float_dtype: floating-point arrays are returned in this dtype (default
-            ``torch.float32``; ``None`` keeps the stored dtype).
+            ``torch.float32``; ``torch.float16``/``torch.float64`` too; ``None`` keeps
+            the stored dtype; anything else is a ``ValueError``).
         storage_options: options of a dataset URL's filesystem (``s3://``...), as
             :class:`~knonik_torchrl.format.Dataset` takes them (see :func:`_prefetch_remote`).
 
@@ -197,7 +308,7 @@ class KnonikStorage(WritePath, StepStorage):
         episodes: Sequence[int] | None = None,
         exclude_quarantined: bool = True,
         writable: bool = False,
-        preset: str = "lossless",
+        preset: str | None = None,
         float_dtype: torch.dtype | None = torch.float32,
         checkpointer: StorageCheckpointerBase | None = None,
         staging_bytes: int = 256 << 20,
@@ -221,18 +332,21 @@ class KnonikStorage(WritePath, StepStorage):
         self.episodes_requested = None if episodes is None else [int(e) for e in episodes]
         self.exclude_quarantined = exclude_quarantined
         self.writable = writable
-        self.preset = preset
-        self.float_dtype = float_dtype
+        self.float_dtype = _check_float_dtype(float_dtype)
         self.initialized = True
         self._storage = None
         self._last_cursor = None
         self.__dict__["_storage_keys"] = None
         self._open()
+        #: the preset appended episodes are encoded with; read-only: the source's (an
+        #: HDF5 view has none)
+        self.preset: str | None = getattr(self._dataset, "preset", None)
         self._ingest: EpisodeIngest | None = None
         self._seen_commits = 0
         if writable:
+            self.preset = _writer_preset(self._dataset, preset, self.path)
             self._ingest = EpisodeIngest(
-                self.path, preset, self._schema_specs(), self._staging_ids,
+                self.path, self.preset, self._schema_specs(), self._staging_ids,
                 staging_bytes=staging_bytes, encode_workers=encode_workers,
                 on_close=on_close, resume_staged=resume_staged,
                 where=f"KnonikStorage({self.path!r})",
@@ -509,19 +623,13 @@ class KnonikStorage(WritePath, StepStorage):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.path = state_dict["path"]
-        self.episodes_requested = list(state_dict["episodes"])
-        self.exclude_quarantined = False  # the saved view is restored exactly
-        self._cache_obj = None
-        self._open()
-        if self._dataset is not None:
-            now = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
-            if now != list(state_dict["checksums"]):
-                raise ValueError(
-                    f"{self.path}: the saved KnonikStorage state names episodes whose "
-                    "content changed since it was saved (checksums differ); load it with the "
-                    "dataset it was saved from."
-                )
+        """Restore the saved view: the dataset at ``path``, its episodes (by index and
+        checksum, in order) and its keys, without re-applying quarantine. A dataset grown
+        by appends since is accepted and the appended episodes stay hidden (a sampler state
+        saved beside it still fits). A changed episode or step count (``ValueError``), a
+        missing episode or key (``IndexError``/``KeyError``) is refused, and the storage
+        then keeps its view. See :func:`_restore_view`."""
+        _restore_view(self, state_dict)
         self._bump_mutation_revision()
 
     def __getstate__(self) -> dict[str, Any]:

@@ -79,6 +79,10 @@ class WritePath:
     def set(self, cursor: Any, data: Any, *, set_cursor: bool = True) -> None:
         """Stage collector output; commit each trajectory it ends (``ReplayBuffer.extend``).
 
+        ``data`` is ``[T]`` or ``[N, T]`` steps; a ``[]`` TensorDict (``ReplayBuffer.add``
+        of one step) is ``data.unsqueeze(0)``: one step of the stream ``[T]`` batches
+        continue, so steps added one by one form the episode one ``extend`` would.
+
         Background decodes finish first; an error one of them raised (a corrupt episode
         hinted for prefetch, say) is raised here, before anything is written. Episodes
         are committed in the background: ``len(storage)`` and the sampler see each one
@@ -87,7 +91,8 @@ class WritePath:
         Raises:
             ReadOnlyDatasetError: the storage is not writable, or ``set_cursor=False``.
             TypeError: ``data`` is not a TensorDict.
-            ValueError: ``data`` is not ``[T]``/``[N, T]`` steps with done flags or ids.
+            ValueError: ``data`` is not ``[]``/``[T]``/``[N, T]`` steps with done flags
+                or ids.
         """
         where = f"KnonikStorage({self.path!r})"
         if self._ingest is None:
@@ -105,6 +110,8 @@ class WritePath:
             raise TypeError(
                 f"{where}: extend() takes a TensorDict of steps, got {type(data).__name__}."
             )
+        if not data.batch_size:  # ReplayBuffer.add(step): one step, as TorchRL's storages
+            data = data.unsqueeze(0)
         if self._cache_obj is not None:
             self._cache_obj.wait()
         self._ingest.extend(data)

@@ -24,6 +24,10 @@ __all__ = [
     "DependencyUnavailableError",
     "StorageURLError",
     "CommitConflictError",
+    "ObjectStoreError",
+    "ObjectStoreAccessError",
+    "ObjectStoreConnectionError",
+    "InvalidArgumentError",
 ]
 
 
@@ -96,3 +100,20 @@ class StorageURLError(KnonikError, ValueError):
 
 class CommitConflictError(KnonikError, RuntimeError):
     """Writers on an object store raced for one manifest commit and this one gave up."""
+
+
+class ObjectStoreError(KnonikError, OSError):
+    """A request to an object store failed; the message names the URL, endpoint and fix."""
+
+
+class ObjectStoreAccessError(ObjectStoreError, PermissionError):
+    """An object store refused the credentials, or the access they grant, for a URL."""
+
+
+class ObjectStoreConnectionError(ObjectStoreError, ConnectionError):
+    """An object store's endpoint could not be reached (down, wrong address, network)."""
+
+
+class InvalidArgumentError(KnonikError, ValueError):
+    """An argument is out of its range (a size below 1, a cache limit of the other cache
+    mode): raised before anything is opened or written."""

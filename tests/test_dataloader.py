@@ -107,3 +107,82 @@ def test_sizes_are_checked(dataset_path, option, value, unit):  # noqa: F811
     message = f"make_dataloader: {option} must be an int >= 1 ({unit}), got {value!r}."
     with pytest.raises(ValueError, match=re.escape(message)):
         make_dataloader(dataset_path, **kw)
+
+
+# -- ranks of a job: the same number of batches everywhere (a DDP loop must not hang) -------
+UNEVEN = {"review": [5, 30, 7, 12, 3, 9, 20], "one-long": [60, 4, 4, 5, 3],
+          "fixture": list(LENGTHS), "ragged": [2, 40, 1, 33, 8, 8, 17, 3]}
+
+
+@pytest.mark.parametrize("world_size", [2, 3])
+@pytest.mark.parametrize("name", list(UNEVEN))
+@pytest.mark.parametrize("without_replacement", [True, False], ids=["epochs", "uniform"])
+def test_every_rank_gets_the_same_number_of_batches(name, world_size, without_replacement):
+    from knonik_torchrl.loaders.dataloader import WindowBatchSampler
+    from knonik_torchrl.samplers import KnonikWindowSampler
+
+    lengths = np.array(UNEVEN[name])
+    per_rank, shares, passes = [], [], []
+    for rank in range(world_size):
+        sampler = KnonikWindowSampler(4, seed=7, rank=rank, world_size=world_size,
+                                      without_replacement=without_replacement)  # fmt: skip
+        batches = WindowBatchSampler(sampler, lengths, batch_size=4)
+        shares.append(sampler.sampleable_count(batches.view))
+        per_rank.append(len(batches))
+        passes.append([len(list(batches)) for _ in range(2)])
+    assert len(set(shares)) > 1  # the split by episode is uneven ...
+    assert len(set(per_rank)) == 1  # ... the batches per pass are not
+    assert passes == [[per_rank[0]] * 2] * world_size
+    assert per_rank[0] == max(1, min(shares) // 4)  # a pass stays within every rank's epoch
+
+
+def test_dataloader_ranks_agree_and_too_many_ranks_fail_on_every_rank(dataset_path):  # noqa: F811
+    storage = KnonikStorage(dataset_path, cache="ram", keys=["actions"])
+    kw = dict(batch_size=4, seq_len=3, seed=0, warmup=False)
+    lengths = [len(make_dataloader(storage, rank=r, world_size=3, **kw)) for r in range(3)]
+    yielded = [sum(1 for _ in make_dataloader(storage, rank=r, world_size=3, **kw))
+               for r in range(3)]  # fmt: skip
+    assert lengths == yielded == [lengths[0]] * 3
+    # 7 ranks for 6 episodes: every rank refuses (rank 6 for itself), none waits for it
+    with pytest.raises(ValueError, match=re.escape(
+            "make_dataloader: ranks [6] of world_size=7 get no window of seq_len=3 from the "
+            "6 episode(s) (the split is by episode), so the ranks could not run the same "
+            "number of batches: use world_size <= 6 or add episodes")):
+        make_dataloader(storage, rank=0, world_size=7, **kw)
+    with pytest.raises(ValueError, match=re.escape("do not reach this rank")):
+        make_dataloader(storage, rank=6, world_size=7, **kw)
+
+
+def test_memory_urls_refuse_worker_processes(episode_factory):
+    from knonik_torchrl.format import DatasetWriter
+
+    url = "memory://knonik-tests/dataloader-workers"
+    with DatasetWriter(url, preset="lossless") as w:
+        w.add_episode(episode_factory(8, size=16, seed=0))
+    with pytest.raises(ValueError, match=re.escape(
+            f"make_dataloader: {url} is a memory:// dataset, which lives only in this "
+            "process's memory, so num_workers=1 worker processes cannot open it; pass "
+            "num_workers=0")):
+        make_dataloader(url, batch_size=2, seq_len=3, num_workers=1, cache="ram")
+    loader = make_dataloader(url, batch_size=2, seq_len=3, num_workers=0, cache="ram")
+    assert next(iter(loader)).batch_size == torch.Size([2, 3])
+
+
+def test_a_memory_storage_unpickled_where_its_dataset_is_not_says_so(episode_factory):
+    import pickle
+
+    import fsspec
+
+    from knonik_torchrl.errors import StorageURLError
+    from knonik_torchrl.format import DatasetWriter
+
+    url = "memory://knonik-tests/pickled-storage"
+    with DatasetWriter(url, preset="lossless") as w:
+        w.add_episode(episode_factory(8, size=16, seed=0))
+    blob = pickle.dumps(KnonikStorage(url, cache="ram"))
+    assert len(pickle.loads(blob)) == 8  # this process sees the dataset
+    fsspec.filesystem("memory").rm(url, recursive=True)  # as another process sees it
+    with pytest.raises(StorageURLError, match=re.escape(
+            f"{url}: a memory:// dataset lives only in the memory of the process that wrote "
+            "it, so a KnonikStorage unpickled in another process")):
+        pickle.loads(blob)

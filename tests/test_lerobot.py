@@ -437,6 +437,56 @@ BAD_INFO = {
 }
 
 
+def _set_dtype(name: str, dtype: str):
+    return lambda info: info["features"][name].update(dtype=dtype)
+
+
+def test_import_refuses_a_dtype_that_would_change_values(documented, tmp_path):
+    data = documented[0] / "data/chunk-000/file-000.parquet"
+    cases = [("observation.state", "float16", "float32"), ("action", "int32", "float32"),
+             ("frame_index", "float64", "int64")]  # int64 -> float64 rounds above 2**53
+    for name, declared, stored in cases:
+        root = _broken(documented, tmp_path, _set_dtype(name, declared))
+        with pytest.raises(CorruptEpisodeError, match=re.escape(
+                f"{str(root / data.relative_to(documented[0]))!r} episode 0 column {name!r}: "
+                f"stored as {stored}, meta/info.json declares {declared}; reading it as "
+                f"{declared} would change values, so it is refused: declare the column's "
+                f"dtype as {stored} in meta/info.json")):
+            import_lerobot(root, tmp_path / "k", progress=False)
+        shutil.rmtree(root)
+    # an exact widening is read as declared, every value unchanged
+    root = _broken(documented, tmp_path, _set_dtype("action", "float64"))
+    import_lerobot(root, tmp_path / "wide", progress=False)
+    got = Dataset(tmp_path / "wide").read_episode(1)["action"]
+    assert got.dtype == np.float64
+    assert np.array_equal(got, documented[1]["columns"][1]["action"].astype(np.float64))
+
+
+@pytest.mark.parametrize("fps, step", [(5, 0.1), (20, 0.1)])
+def test_import_refuses_an_fps_the_timestamps_contradict(documented, tmp_path, fps, step):
+    root = _broken(documented, tmp_path, lambda info: info.update(fps=fps))
+    with pytest.raises(CorruptEpisodeError, match=re.escape(
+            f"{str(root / 'meta/info.json')!r}: fps is {fps} (a step of {1 / fps:.6f} s), but "
+            f"{str(root / 'data/chunk-000/file-000.parquet')!r} episode 0 column 'timestamp' "
+            f"advances by a median {step:.6f} s per frame ({1 / step:g} fps); fix fps in "
+            "meta/info.json")):
+        import_lerobot(root, tmp_path / "k", progress=False)
+
+
+def test_import_tolerates_timestamp_jitter(documented, tmp_path):
+    root = tmp_path / "jitter"
+    shutil.copytree(documented[0], root)
+    path = root / "data/chunk-000/file-001.parquet"  # episode 2 alone
+    table = pq.read_table(path)
+    stamps = table["timestamp"].to_numpy().astype(np.float64)
+    stamps[1:] += np.random.default_rng(0).uniform(-2e-5, 2e-5, len(stamps) - 1)
+    column = table.schema.get_field_index("timestamp")
+    pq.write_table(table.set_column(column, "timestamp", pa.array(stamps.astype(np.float32))),
+                   path)
+    import_lerobot(root, tmp_path / "k", progress=False, tolerance_s=1e-4)
+    assert Dataset(tmp_path / "k").episode_lengths.tolist() == [9, 7, 6]
+
+
 @pytest.mark.parametrize("case", list(BAD_INFO))
 def test_bad_info_json_is_refused_naming_the_field(documented, tmp_path, case):
     change, error, message = BAD_INFO[case]
@@ -484,11 +534,13 @@ def test_export_refusals(knonik_source, tmp_path):
         export_lerobot(knonik_source, tmp_path / "busy", overwrite=True, progress=False)
     with DatasetWriter(tmp_path / "odd") as w:
         w.add_episode({"cam": np.zeros((2, 31, 32, 3), np.uint8)})
-    with pytest.raises(CodecError, match=re.escape(
-            f"{str(tmp_path / 'odd')} episode 0 key 'cam': libsvtav1 yuv420p needs even frame "
-            "sizes, got 31x32; crop or pad the camera to an even size first")):
-        export_lerobot(tmp_path / "odd", tmp_path / "o2", fps=10, progress=False)
-    assert not (tmp_path / "o2" / "meta").exists()
+    for vcodec in ("libsvtav1", "h264"):  # refused from the schema, before any write
+        with pytest.raises(CodecError, match=re.escape(
+                f"{str(tmp_path / 'odd')} key 'cam': {vcodec} yuv420p needs even frame "
+                "sizes, got 31x32; crop or pad the camera to an even size first")):
+            export_lerobot(tmp_path / "odd", tmp_path / "o2", fps=10, vcodec=vcodec,
+                           progress=False)
+        assert not (tmp_path / "o2").exists()  # so a rerun needs no overwrite=True
     with DatasetWriter(tmp_path / "mat") as w:
         w.add_episode({"m": np.zeros((2, 3, 4))})
     with pytest.raises(InvalidEpisodeError, match=re.escape(

@@ -326,6 +326,17 @@ def test_load_state_dict_refuses_a_state_of_another_layout():
         KnonikWindowSampler(10).load_state_dict(state)
 
 
+def test_ranks_without_a_seed_agree_on_one():
+    # each rank drawing its own seed would overlap the shards and unbalance the batches
+    seeds = {KnonikWindowSampler(10, rank=r, world_size=3).seed for r in range(3)}
+    assert seeds == {0}
+    storage = FakeStorage(LENGTHS)
+    shares = [KnonikWindowSampler(10, rank=r, world_size=3).sampleable_count(storage)
+              for r in range(3)]
+    assert sum(shares) == sum(LENGTHS)  # disjoint and complete
+    assert KnonikWindowSampler(10, seed=5, rank=1, world_size=2).seed == 5
+
+
 def test_sampleable_count_is_the_rank_share_of_windows():
     storage = FakeStorage(LENGTHS)
     assert KnonikWindowSampler(10).sampleable_count(storage) == sum(LENGTHS)

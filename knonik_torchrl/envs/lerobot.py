@@ -93,6 +93,34 @@ def _flat_values(column: Any, where: str) -> tuple[Any, int]:
     return arr, per_row
 
 
+def _stored_dtype(arrow_type: Any) -> np.dtype | None:
+    """The numpy dtype of a numeric or bool Arrow type, else ``None`` (strings, dates...)."""
+    import pyarrow as pa
+
+    if not (pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type)
+            or pa.types.is_boolean(arrow_type)):  # fmt: skip
+        return None
+    return np.dtype(arrow_type.to_pandas_dtype())
+
+
+def _exact_cast(stored: np.dtype, declared: np.dtype) -> bool:
+    """Whether every ``stored`` value is exactly a ``declared`` value (an exact widening).
+
+    numpy's "safe" casts, less int64/uint64 -> float64 (53-bit mantissa).
+
+    Examples:
+        >>> [_exact_cast(np.dtype(a), np.dtype(b)) for a, b in [
+        ...     ("float32", "float64"), ("float64", "float32"), ("int16", "float32"),
+        ...     ("int64", "float64"), ("bool", "uint8"), ("int64", "int32")]]
+        [True, False, True, False, True, False]
+    """
+    if not np.can_cast(stored, declared, casting="safe"):
+        return False
+    if stored.kind in "iu" and declared.kind == "f":
+        return stored.itemsize * 8 - (stored.kind == "i") <= np.finfo(declared).nmant + 1
+    return True
+
+
 def _column_array(table: Any, name: str, ft: Mapping[str, Any], where: str) -> np.ndarray:
     """A numeric feature's column as ``(T, *shape)`` (``(T,)`` for shape ``(1,)``)."""
     import pyarrow as pa
@@ -108,6 +136,14 @@ def _column_array(table: Any, name: str, ft: Mapping[str, Any], where: str) -> n
             f"shape {list(shape)}; fix the feature's shape"
         )
     dtype = np.dtype(ft["dtype"])
+    stored = _stored_dtype(values.type)
+    if stored is None or not _exact_cast(stored, dtype):
+        shown = values.type if stored is None else stored
+        raise CorruptEpisodeError(
+            f"{where} column {name!r}: stored as {shown}, meta/info.json declares {dtype}; "
+            f"reading it as {dtype} would change values, so it is refused: declare the "
+            f"column's dtype as {shown} in meta/info.json (or re-create the data file)"
+        )
     try:
         data = values.cast(pa.from_numpy_dtype(dtype)).to_numpy(zero_copy_only=False)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
@@ -171,6 +207,25 @@ def _episode_tasks(job: _ImportJob, table: Any, where: str) -> tuple[list[str], 
     return [job.tasks[int(t)] for t in first], np.array([position[int(t)] for t in indices])
 
 
+#: How far (relative) the median timestamp step may lie from ``1 / fps``: float32
+#: timestamps jitter by far less, a wrong fps (10 vs 15, 30 vs 25) by far more.
+FPS_TOLERANCE = 0.01
+
+
+def _check_fps(stamps: np.ndarray, fps: float, info: Path, where: str) -> None:
+    """Refuse an episode whose timestamps advance at another rate than info.json's fps."""
+    if len(stamps) < 2:
+        return
+    step = float(np.median(np.diff(np.asarray(stamps, dtype=np.float64))))
+    if abs(step * fps - 1.0) > FPS_TOLERANCE:
+        rate = f"{1.0 / step:.6g} fps" if step > 0 else "no frame rate"
+        raise CorruptEpisodeError(
+            f"{str(info)!r}: fps is {fps:g} (a step of {1.0 / fps:.6f} s), but {where} "
+            f"column 'timestamp' advances by a median {step:.6f} s per frame ({rate}); "
+            "fix fps in meta/info.json (or the timestamp column)"
+        )
+
+
 def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     table = _read_rows(job)
     episode = job.row["episode_index"]
@@ -179,6 +234,8 @@ def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any
     strings: dict[str, Any] = {}
     stamps = _column_array(table, "timestamp", job.features.get(
         "timestamp", {"dtype": "float32", "shape": [1]}), where)
+    if job.metadata.get("fps"):
+        _check_fps(stamps, float(job.metadata["fps"]), Path(job.root) / meta.INFO, where)
     for name, ft in job.features.items():
         if ft["dtype"] == "string":
             values = table[name].to_pylist()

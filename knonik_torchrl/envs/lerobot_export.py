@@ -420,6 +420,7 @@ def export_lerobot(
         DatasetExistsError: ``dst`` exists and is not empty (and ``overwrite`` is off or
             it holds other files).
         InvalidEpisodeError: no frame rate, keys LeRobot cannot store, names that collide.
+        CodecError: a camera of odd height or width (checked before anything is written).
     """
     from tqdm import tqdm
 
@@ -446,6 +447,9 @@ def export_lerobot(
         raise InvalidEpisodeError(f"crf={crf!r}: expected an integer, None or 'auto'")
     encoder = {"vcodec": vcodec, "crf": crf, "g": g, "preset": svtav1_preset}
     video.codec_options(vcodec)  # an unknown codec fails before anything is written
+    for c in columns:  # and so does a frame size it cannot take (the schema's shape)
+        if c.dtype == "video":
+            video.check_frame_size(vcodec, c.shape[0], c.shape[1], where=f"{where} key {c.key!r}")
     _prepare_dst(dstp, overwrite)
     dstp.mkdir(parents=True, exist_ok=True)
     info, _ = _source_info(ds)

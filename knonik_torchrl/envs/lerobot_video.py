@@ -30,6 +30,7 @@ __all__ = [
     "LEROBOT_PIX_FMT",
     "LEROBOT_SVTAV1_PRESET",
     "VCODECS",
+    "check_frame_size",
     "codec_options",
     "concat_videos",
     "decode_frames",
@@ -81,6 +82,28 @@ def codec_options(
     return options
 
 
+def check_frame_size(vcodec: str, height: int, width: int, *, where: str) -> None:
+    """Refuse a frame size the encoder cannot take (:data:`LEROBOT_PIX_FMT` 4:2:0 halves
+    both sides, so they must be even); an export calls it on the schema's shape before
+    it writes anything.
+
+    Raises:
+        CodecError: an odd height or width (names ``where``, the size and the fix).
+
+    Examples:
+        >>> check_frame_size("h264", 16, 32, where="cam")
+        >>> check_frame_size("h264", 15, 32, where="cam")
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.CodecError: cam: h264 yuv420p needs even frame sizes, got 15x32; crop or pad the camera to an even size first
+    """  # noqa: E501
+    if height % 2 or width % 2:
+        raise CodecError(
+            f"{where}: {vcodec} {LEROBOT_PIX_FMT} needs even frame sizes, got "
+            f"{height}x{width}; crop or pad the camera to an even size first"
+        )
+
+
 def encode_episode_video(
     frames: np.ndarray, path: str | os.PathLike[str], fps: int, *, vcodec: str = "libsvtav1",
     crf: int | None = LEROBOT_CRF, g: int | None = LEROBOT_GOP, preset: int | None = None,
@@ -104,11 +127,7 @@ def encode_episode_video(
             f"{frames.dtype} {frames.shape}"
         )
     height, width = int(frames.shape[1]), int(frames.shape[2])
-    if height % 2 or width % 2:
-        raise CodecError(
-            f"{where}: {vcodec} {LEROBOT_PIX_FMT} needs even frame sizes, got "
-            f"{height}x{width}; crop or pad the camera to an even size first"
-        )
+    check_frame_size(vcodec, height, width, where=where)
     try:
         with av.open(str(path), "w") as out:
             stream = out.add_stream(vcodec, fps, options=codec_options(vcodec, crf=crf, g=g,

@@ -33,15 +33,24 @@ travels to DataLoader workers (``fork`` or ``spawn``) and Ray tasks.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
-from knonik_torchrl.errors import DependencyUnavailableError, EpisodeNotFoundError, StorageURLError
+from knonik_torchrl.errors import (
+    DependencyUnavailableError,
+    EpisodeNotFoundError,
+    KnonikError,
+    ObjectStoreAccessError,
+    ObjectStoreConnectionError,
+    ObjectStoreError,
+    StorageURLError,
+)
 from knonik_torchrl.format.io import Range
 
-__all__ = ["CLIENTS", "FsspecFileSystem"]
+__all__ = ["BUCKET_PROTOCOLS", "CLIENTS", "FsspecFileSystem", "store_error"]
 
 #: ``protocol -> (extra of knonik-torchrl, client package)`` for the stores we document.
 CLIENTS: dict[str, tuple[str, str]] = {
@@ -54,6 +63,70 @@ CLIENTS: dict[str, tuple[str, str]] = {
     "abfss": ("azure", "adlfs"),
     "adl": ("azure", "adlfs"),
 }
+
+
+#: Protocols whose URLs start with a bucket (container) that only its owner creates: a
+#: writer checks it exists and never creates it (s3fs's ``makedirs`` would).
+BUCKET_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss"})
+
+#: Exception class names (anywhere in the MRO) of clients' "cannot reach the endpoint"
+#: errors that are not a built-in ``ConnectionError`` (botocore's ``ConnectionError``
+#: family, aiohttp's, google-auth's ``TransportError``).
+_CONNECTION_ERRORS = frozenset({
+    "ConnectionError", "EndpointConnectionError", "ConnectTimeoutError", "ReadTimeoutError",
+    "ConnectionClosedError", "HTTPClientError", "ClientConnectorError", "ClientOSError",
+    "ServerDisconnectedError", "ServerTimeoutError", "TransportError",
+})  # fmt: skip
+
+
+def _endpoint(options: Mapping[str, Any]) -> str | None:
+    """The ``endpoint_url`` the storage options set (top level or ``client_kwargs``)."""
+    client_kwargs = options.get("client_kwargs")
+    nested = client_kwargs.get("endpoint_url") if isinstance(client_kwargs, Mapping) else None
+    found = options.get("endpoint_url") or nested
+    return None if found is None else str(found)
+
+
+def store_error(exc: BaseException, url: str, options: Mapping[str, Any]) -> KnonikError | None:
+    """``exc`` (a client's failure on ``url``) as a library error naming the URL, the
+    endpoint and the fix; ``None`` for errors callers handle as they are (missing or
+    existing objects, library errors, programming errors).
+
+    Examples:
+        >>> err = store_error(PermissionError("Forbidden"), "s3://b/ds/manifest.json",
+        ...                   {"endpoint_url": "http://127.0.0.1:9000"})
+        >>> isinstance(err, PermissionError), type(err).__name__
+        (True, 'ObjectStoreAccessError')
+        >>> print(str(err).split(" at ")[1][:34])
+        endpoint_url http://127.0.0.1:9000
+        >>> store_error(FileNotFoundError("gone"), "s3://b/x", {}) is None
+        True
+    """
+    if isinstance(exc, KnonikError | FileNotFoundError | FileExistsError):
+        return None
+    endpoint = _endpoint(options)
+    at = f" at endpoint_url {endpoint}" if endpoint else ""
+    what = f"{type(exc).__name__}: {exc}"
+    names = {cls.__name__ for cls in type(exc).__mro__}
+    if isinstance(exc, PermissionError):
+        return ObjectStoreAccessError(
+            f"{url}: the store refused access ({what}){at}; check the credentials "
+            "(storage_options key/secret or token, else the environment's, e.g. "
+            "AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY), that they may read and write this "
+            "bucket, and the endpoint_url"
+        )
+    if isinstance(exc, ConnectionError | TimeoutError) or names & _CONNECTION_ERRORS:
+        where = f"endpoint_url {endpoint}" if endpoint else "the store's default endpoint"
+        return ObjectStoreConnectionError(
+            f"{url}: cannot reach {where} ({what}); check endpoint_url in storage_options "
+            "and that the server is running and reachable from this machine"
+        )
+    if isinstance(exc, OSError):
+        return ObjectStoreError(
+            f"{url}: the store failed the request ({what}){at}; check the URL, the "
+            "credentials and the endpoint_url, then retry"
+        )
+    return None
 
 
 def _client(protocol: str, options: Mapping[str, Any], url: str) -> Any:
@@ -98,6 +171,14 @@ class FsspecFileSystem:
         protocol: the URL scheme (``"s3"``, ``"memory"``...).
         storage_options: keyword arguments of ``fsspec.filesystem(protocol, ...)``.
 
+    Client failures become library errors that also are the matching built-in
+    (:func:`store_error`): refused credentials :class:`ObjectStoreAccessError`
+    (``PermissionError``), an unreachable endpoint :class:`ObjectStoreConnectionError`
+    (``ConnectionError``), other client ``OSError`` s :class:`ObjectStoreError`; a
+    missing object stays a ``FileNotFoundError`` (:class:`EpisodeNotFoundError` where
+    documented), unless its bucket is missing (:class:`StorageURLError`). Buckets are
+    never created (:meth:`makedirs` checks that the bucket exists).
+
     Examples:
         >>> fs, root = FsspecFileSystem.for_url("memory://knonik-doc/ds", None)
         >>> fs.write_atomic(root + "/a.bin", b"0123456789")
@@ -115,6 +196,7 @@ class FsspecFileSystem:
         self._fs: Any = None
         self._pid = os.getpid()  # the process whose client _fs is
         self._lock = threading.Lock()
+        self._buckets: set[str] = set()  # buckets seen to exist (BUCKET_PROTOCOLS)
 
     @classmethod
     def for_url(
@@ -162,6 +244,55 @@ class FsspecFileSystem:
     def __repr__(self) -> str:
         return f"FsspecFileSystem({self.protocol!r}, options={sorted(self.storage_options)})"
 
+    # -- errors: named, typed, buckets checked ---------------------------------------------
+    @contextlib.contextmanager
+    def _errors(self, path: str) -> Iterator[None]:
+        """Re-raise a client failure on ``path`` as :func:`store_error` words it."""
+        try:
+            yield
+        except Exception as exc:
+            error = store_error(exc, path, self.storage_options)
+            if error is None:
+                raise
+            raise error from exc
+
+    def _bucket(self, path: str) -> str | None:
+        """The bucket (container) ``path`` lies in, on :data:`BUCKET_PROTOCOLS`."""
+        if self.protocol not in BUCKET_PROTOCOLS:
+            return None
+        bucket = path.split("://", 1)[-1].lstrip("/").split("/", 1)[0]
+        return bucket or None
+
+    def check_bucket(self, path: str) -> None:
+        """Refuse ``path`` if its bucket does not exist (one request per bucket and process).
+
+        Raises:
+            StorageURLError: the bucket does not exist (names it, the URL and the fix).
+            ObjectStoreAccessError: the credentials may not see the bucket.
+        """
+        bucket = self._bucket(path)
+        if bucket is None or bucket in self._buckets:
+            return
+        with self._errors(path):
+            self.fs.invalidate_cache(bucket)
+            try:
+                self.fs.info(bucket)
+            except FileNotFoundError:
+                endpoint = _endpoint(self.storage_options)
+                at = f" at endpoint_url {endpoint}" if endpoint else ""
+                raise StorageURLError(
+                    f"{path}: bucket {bucket!r} does not exist{at}; Knonik never creates "
+                    f"buckets: create the bucket first (e.g. `aws s3 mb s3://{bucket}`, "
+                    "`gcloud storage buckets create`, `az storage container create`), or "
+                    "fix the bucket name in the URL"
+                ) from None
+        self._buckets.add(bucket)
+
+    def _not_found(self, path: str, what: str) -> EpisodeNotFoundError:
+        """The error for a missing ``path``; a missing bucket raises its own first."""
+        self.check_bucket(path)
+        return EpisodeNotFoundError(f"{path}: no such {what}")
+
     # -- reads --------------------------------------------------------------------------
     def read_bytes(self, path: str, offset: int = 0, length: int | None = None) -> bytes:
         """One GET (s3fs's ``cat_file`` of a whole object would add a HEAD request)."""
@@ -173,39 +304,51 @@ class FsspecFileSystem:
         paths = [r[0] for r in ranges]
         starts = [r[1] for r in ranges]
         ends = [None if r[2] is None else r[1] + r[2] for r in ranges]
-        out = self.fs.cat_ranges(paths, starts, ends, on_error="return")
+        with self._errors(paths[0]):
+            out = self.fs.cat_ranges(paths, starts, ends, on_error="return")
         for path, got in zip(paths, out, strict=True):
             if isinstance(got, FileNotFoundError):
-                raise EpisodeNotFoundError(f"{path}: no such object") from None
+                raise self._not_found(path, "object") from None
             if isinstance(got, BaseException):
-                raise got
+                error = store_error(got, path, self.storage_options)
+                if error is None:
+                    raise got
+                raise error from got
         return [bytes(b) for b in out]
 
     def exists(self, path: str) -> bool:
-        self.fs.invalidate_cache(path)
-        return bool(self.fs.exists(path))
+        with self._errors(path):
+            self.fs.invalidate_cache(path)
+            return bool(self.fs.exists(path))
 
     def size(self, path: str) -> int:
-        self.fs.invalidate_cache(path)
-        try:
-            return int(self.fs.size(path))
-        except FileNotFoundError:
-            raise EpisodeNotFoundError(f"{path}: no such object") from None
+        with self._errors(path):
+            self.fs.invalidate_cache(path)
+            try:
+                return int(self.fs.size(path))
+            except FileNotFoundError:
+                pass
+        raise self._not_found(path, "object")
 
     def modified(self, path: str) -> float | None:
-        try:
-            return float(self.fs.modified(path).timestamp())
-        except FileNotFoundError:
-            raise EpisodeNotFoundError(f"{path}: no such object") from None
-        except (NotImplementedError, AttributeError, TypeError):
-            return None
+        with self._errors(path):
+            try:
+                return float(self.fs.modified(path).timestamp())
+            except FileNotFoundError:
+                pass
+            except (NotImplementedError, AttributeError, TypeError):
+                return None
+        raise self._not_found(path, "object")
 
     def listdir(self, path: str) -> list[str]:
-        self.fs.invalidate_cache(path)
-        try:
-            names = self.fs.ls(path, detail=False)
-        except FileNotFoundError:
-            raise EpisodeNotFoundError(f"{path}: no such directory") from None
+        with self._errors(path):
+            self.fs.invalidate_cache(path)
+            try:
+                names = self.fs.ls(path, detail=False)
+            except FileNotFoundError:
+                names = None
+        if names is None:
+            raise self._not_found(path, "directory")
         return sorted(str(n).rstrip("/").rsplit("/", 1)[-1] for n in names)
 
     def local_path(self, path: str) -> str | None:
@@ -214,7 +357,8 @@ class FsspecFileSystem:
     # -- writes ---------------------------------------------------------------------------
     def write_atomic(self, path: str, data: bytes) -> None:
         """One PUT: readers see the old object or all of ``data`` (no temporary object)."""
-        self.fs.pipe_file(path, data)
+        with self._errors(path):
+            self.fs.pipe_file(path, data)
 
     def write_new(self, path: str, data: bytes) -> None:
         """Create ``path`` only if no object is there (S3: ``If-None-Match: *``).
@@ -226,21 +370,31 @@ class FsspecFileSystem:
             FileExistsError: the object exists (a concurrent writer created it first).
         """
         try:
-            try:
-                self.fs.pipe_file(path, data, mode="create")
-            except (TypeError, NotImplementedError):
-                if self.exists(path):
-                    raise FileExistsError(path) from None
-                self.fs.pipe_file(path, data)
+            with self._errors(path):
+                try:
+                    self.fs.pipe_file(path, data, mode="create")
+                except (TypeError, NotImplementedError):
+                    if self.exists(path):
+                        raise FileExistsError(path) from None
+                    self.fs.pipe_file(path, data)
         except FileExistsError:
             raise FileExistsError(f"{path}: exists already (a conditional create)") from None
 
     def makedirs(self, path: str) -> None:
-        """Object stores have no directories; clients that do (``memory://``) make them."""
-        self.fs.makedirs(path, exist_ok=True)
+        """Object stores have no directories; clients that do (``memory://``) make them.
+
+        On :data:`BUCKET_PROTOCOLS` nothing is created: the bucket must exist
+        (:meth:`check_bucket`), as s3fs's ``makedirs`` would create a missing one.
+        """
+        if self.protocol in BUCKET_PROTOCOLS:
+            self.check_bucket(path)
+            return
+        with self._errors(path):
+            self.fs.makedirs(path, exist_ok=True)
 
     def remove(self, path: str) -> None:
-        try:
-            self.fs.rm_file(path)
-        except FileNotFoundError:
-            pass
+        with self._errors(path):
+            try:
+                self.fs.rm_file(path)
+            except FileNotFoundError:
+                pass

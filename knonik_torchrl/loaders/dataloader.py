@@ -34,6 +34,7 @@ __all__ = [
     "WindowBatchSampler",
     "WindowDataLoader",
     "make_dataloader",
+    "rank_window_counts",
 ]
 
 
@@ -139,11 +140,72 @@ def _check_sizes(where: str, **sizes: int | None) -> None:
             check_positive_int(value, name, where=where, unit=units[name])
 
 
+def rank_window_counts(sampler: KnonikWindowSampler, lengths: np.ndarray) -> list[int]:
+    """Windows each rank of ``sampler``'s job draws from (one epoch's worth per rank).
+
+    The rank split depends only on the episode lengths, the seed, ``shuffle`` and the
+    world size (:class:`~knonik_torchrl.samplers.shard.RankShard`), so every rank
+    computes the same list locally, without a collective. O(episodes x world size).
+
+    Raises:
+        ValueError: some rank gets no window (more ranks than episodes with windows):
+            raised on every rank, so that no rank waits for one that failed.
+
+    Examples:
+        >>> from knonik_torchrl.samplers import KnonikWindowSampler
+        >>> s = KnonikWindowSampler(2, seed=0, rank=1, world_size=2)
+        >>> rank_window_counts(s, np.array([3, 5, 4, 9]))
+        [12, 9]
+    """
+    from knonik_torchrl.samplers.shard import RankShard
+
+    lengths = np.asarray(lengths, dtype=np.int64)
+    counts = [
+        len(RankShard(lengths, seq_len=sampler.seq_len, frame_stack=sampler.frame_stack,
+                      pad=sampler.pad, seed=sampler.seed, shuffle=sampler.shuffle,
+                      rank=r, world_size=sampler.world_size).windows)
+        for r in range(sampler.world_size)
+    ]  # fmt: skip
+    if lengths.size and min(counts) == 0:
+        empty = [r for r, n in enumerate(counts) if n == 0]
+        raise ValueError(
+            f"make_dataloader: ranks {empty[:8]} of world_size={sampler.world_size} get no "
+            f"window of seq_len={sampler.seq_len} from the {lengths.size} episode(s) (the "
+            "split is by episode), so the ranks could not run the same number of batches: "
+            f"use world_size <= {int(np.count_nonzero(lengths))} or add episodes"
+        )
+    return counts
+
+
+def _check_process_local(path: str | os.PathLike, num_workers: int) -> None:
+    """Refuse DataLoader workers for a ``memory://`` dataset, which they cannot see."""
+    url = os.fspath(path)
+    if num_workers > 0 and isinstance(url, str) and url.lower().startswith("memory://"):
+        raise ValueError(
+            f"make_dataloader: {url} is a memory:// dataset, which lives only in this "
+            f"process's memory, so num_workers={num_workers} worker processes cannot open "
+            "it; pass num_workers=0, or write the dataset to a local path or an object "
+            "store (s3://...)"
+        )
+
+
 class WindowBatchSampler(torch.utils.data.Sampler):
     """Batches of window ids drawn by a :class:`KnonikWindowSampler`.
 
     One pass yields ``num_batches`` batches (default: windows // batch_size). The window
     sampler's state carries over between passes; ``state_dict`` resumes it exactly.
+
+    With ``world_size > 1`` the ranks split the dataset by episode, so their shares hold
+    different numbers of windows; a DDP loop must still run the same number of steps on
+    every rank (else the rank with more batches waits forever in an all-reduce). So the
+    default ``num_batches`` is the **smallest** rank's windows // batch_size on every
+    rank (:func:`rank_window_counts`, computed locally: the split depends only on the
+    lengths, the seed and the world size). Like ``DistributedSampler(drop_last=True)``
+    this keeps a pass within one epoch on every rank (``without_replacement``: no rank
+    sees a window twice in a pass); unlike it nothing is dropped: a rank with more
+    windows continues its epoch in the next pass (the sampler state carries over), so
+    its epochs span passes. Pass the same ``seed`` on every rank; ``num_batches``
+    overrides.
 
     DataLoader workers make batches ahead of the caller (``num_workers *
     prefetch_factor`` of them), so the window sampler itself stands that far ahead of the
@@ -160,7 +222,8 @@ class WindowBatchSampler(torch.utils.data.Sampler):
     sampler's own, ahead by the batches drawn but not consumed.
 
     Raises:
-        ValueError: ``batch_size`` or ``num_batches`` is not an int >= 1.
+        ValueError: ``batch_size`` or ``num_batches`` is not an int >= 1; some rank of a
+            job gets no window (see :func:`rank_window_counts`).
     """
 
     def __init__(
@@ -176,10 +239,12 @@ class WindowBatchSampler(torch.utils.data.Sampler):
         self.sampler = sampler
         self.view = _Lengths(np.asarray(lengths, dtype=np.int64), budget)
         self.batch_size = int(batch_size)
-        windows = sampler.sampleable_count(self.view)
-        self.num_batches = (
-            int(num_batches) if num_batches is not None else max(1, windows // self.batch_size)
-        )
+        if num_batches is None:
+            windows = sampler.sampleable_count(self.view)  # checks this rank's own share
+            if sampler.world_size > 1:
+                windows = min(rank_window_counts(sampler, self.view.episode_lengths))
+            num_batches = max(1, windows // self.batch_size)
+        self.num_batches = int(num_batches)
         self._tracking = False  # a WindowDataLoader reports the batches it hands out
         self._drawn = 0  # batches yielded (drawn from the window sampler)
         self._received = 0  # batches the caller received (when tracking)
@@ -332,7 +397,8 @@ def make_dataloader(
             ``cache_limit="20GB"``, the mmap cache's disk budget, is shared by the
             workers; ``tier_limit``, the ram cache's compressed tier, is per worker;
             ``storage_options`` for a dataset URL such as ``s3://bucket/ds``).
-        num_batches: batches per pass (default: windows // batch_size).
+        num_batches: batches per pass (default: windows // batch_size; with several
+            ranks, the smallest rank's on every rank: see :class:`WindowBatchSampler`).
         pin_memory, multiprocessing_context: passed to ``DataLoader``.
 
     Returns:
@@ -341,25 +407,21 @@ def make_dataloader(
         received, with any ``num_workers``: ``load_state_dict`` of it resumes the order.
 
     Raises:
-        ValueError: ``batch_size``, ``seq_len`` or ``num_batches`` is not an int >= 1.
+        ValueError: ``batch_size``, ``seq_len`` or ``num_batches`` is not an int >= 1;
+            ``memory://`` with ``num_workers > 0``; a rank of the job gets no window.
     """
     from knonik_torchrl.samplers import KnonikWindowSampler
     from knonik_torchrl.storages import KnonikStorage
 
     _check_sizes("make_dataloader", batch_size=batch_size, seq_len=seq_len,
                  num_batches=num_batches)  # fmt: skip
+    _check_process_local(path.path if isinstance(path, KnonikStorage) else path, num_workers)
     if isinstance(path, KnonikStorage):
         storage = path
     else:
-        storage = KnonikStorage(
-            path,
-            cache=cache,
-            max_active_episodes=max_active_episodes,
-            cache_dir=cache_dir,
-            keys=keys,
-            episodes=episodes,
-            **storage_kwargs,
-        )
+        storage = KnonikStorage(path, cache=cache, max_active_episodes=max_active_episodes,
+                                cache_dir=cache_dir, keys=keys, episodes=episodes,
+                                **storage_kwargs)  # fmt: skip
     dataset = KnonikDataset(storage, seq_len=seq_len, frame_stack=frame_stack, pad=pad)
     sampler = KnonikWindowSampler(
         seq_len,

@@ -142,7 +142,9 @@ class KnonikWindowSampler(Sampler):
         seq_len: steps from the anchor on (robomimic's ``seq_length``).
 
     Keyword Args:
-        seed: seeds every random choice; ``None`` draws one (kept in ``state_dict``).
+        seed: seeds every random choice; ``None`` draws one (kept in ``state_dict``), or,
+            with ``world_size > 1``, is 0 on every rank, as ``DistributedSampler``'s default
+            (the ranks must agree on the seed: their shards come from it).
         pad: robomimic padding on both ends (``pad_seq_length`` and ``pad_frame_stack``).
         shuffle: False samples windows (and pool episodes) in order.
         frame_stack: robomimic's ``frame_stack``; the window starts ``frame_stack - 1``
@@ -219,7 +221,9 @@ class KnonikWindowSampler(Sampler):
         self.world_size = int(world_size)
         self.warmup = bool(warmup)
         self.warmup_episodes = int(warmup_episodes)
-        self.seed = int(seed) if seed is not None else int(np.random.default_rng().integers(2**63))
+        if seed is None:  # ranks must agree without talking: one fixed seed for them all
+            seed = 0 if self.world_size > 1 else int(np.random.default_rng().integers(2**63))
+        self.seed = int(seed)
         # set by load_state_dict, checked (once) when the next storage is seen
         self._expected_geometry: tuple[int, ...] | None = None
         self._reset()

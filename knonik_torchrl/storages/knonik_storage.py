@@ -21,7 +21,7 @@ from tensordict import TensorDict
 from torchrl.data.replay_buffers.checkpointers import StorageCheckpointerBase
 from torchrl.data.replay_buffers.storages import Storage
 
-from knonik_torchrl.errors import ReadOnlyDatasetError, SchemaMismatchError
+from knonik_torchrl.errors import ReadOnlyDatasetError, SchemaMismatchError, StorageURLError
 from knonik_torchrl.format.encode import check_key_layout
 from knonik_torchrl.format.io import is_url
 from knonik_torchrl.storages.backends import cache_limits, warn_unbounded_mapping
@@ -218,6 +218,23 @@ class KnonikStorageCheckpointer(StorageCheckpointerBase):
                 f"{file}: no KnonikStorage state here; pass the directory given to dumps()."
             )
         storage.load_state_dict(json.loads(file.read_text()))
+
+
+def _open_unpickled(storage: KnonikStorage) -> None:
+    """Reopen an unpickled storage; a ``memory://`` dataset another process cannot see
+    is named as such, not as a missing manifest."""
+    try:
+        storage._open()
+    except FileNotFoundError:
+        if not storage.path.lower().startswith("memory://"):
+            raise
+        raise StorageURLError(
+            f"{storage.path}: a memory:// dataset lives only in the memory of the process "
+            f"that wrote it, so a KnonikStorage unpickled in another process (pid "
+            f"{os.getpid()}: a DataLoader worker, a spawned job) cannot open it; load in "
+            "the writing process (num_workers=0), or write the dataset to a local path "
+            "or an object store (s3://...)"
+        ) from None
 
 
 class KnonikStorage(WritePath, StepStorage):
@@ -646,7 +663,7 @@ class KnonikStorage(WritePath, StepStorage):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         Storage.__setstate__(self, state)
-        self._open()
+        _open_unpickled(self)
 
     def close(self) -> None:
         """Commit what ended (and, with ``on_close="commit"``, what is open), stop the

@@ -35,6 +35,86 @@ def _parse_range(text: str) -> list[int]:
     return sorted(out)
 
 
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``low`` (a usage error naming the value otherwise).
+
+    Examples:
+        >>> _int_at_least(1)("3")
+        3
+        >>> _int_at_least(1)("0")
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentTypeError: 0 is not an integer >= 1
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value} is not an integer >= {low}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+_POSITIVE = _int_at_least(1)
+_NON_NEGATIVE = _int_at_least(0)
+
+
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0.
+
+    Examples:
+        >>> _positive_float("1e-4")
+        0.0001
+    """
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number > 0")
+    return value
+
+
+def _key_list(text: str) -> tuple[str, ...]:
+    """``--image-keys``/``--proprio-keys``: comma-separated keys, as stored (``obs/x``) or not.
+
+    Examples:
+        >>> _key_list("obs/front_rgb, wrist_rgb")
+        ('front_rgb', 'wrist_rgb')
+    """
+    keys = tuple(k.strip().removeprefix("obs/") for k in text.split(","))
+    if not keys or not all(keys):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated keys, e.g. K1,K2")
+    return keys
+
+
+def _proprio_list(text: str) -> tuple[str | tuple[str, int], ...]:
+    """``--proprio-keys``: ``KEY`` (its dim taken from the data) or ``KEY:DIM`` items.
+
+    Examples:
+        >>> _proprio_list("obs/eef_pos,joint_pos:6")
+        ('eef_pos', ('joint_pos', 6))
+    """
+    out: list[str | tuple[str, int]] = []
+    for item in _key_list(text):
+        key, sep, dim = item.partition(":")
+        if not sep:
+            out.append(key)
+            continue
+        try:
+            out.append((key.strip(), _POSITIVE(dim)))
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f"{item!r}: the dim {exc}") from None
+    return tuple(out)
+
+
 def _byte_size(option: str) -> Callable[[str], int]:
     """An argparse type for a byte size such as ``20GB`` or ``512MiB`` (``option`` names it)."""
 
@@ -347,7 +427,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
     c.add_argument("dst", help="Knonik dataset directory (created or resumed)")
     c.add_argument("--preset", default="lossless",
                    help="codec preset: lossless (bit-exact), lossy or ultra (default lossless)")
-    c.add_argument("--workers", type=int, default=1,
+    c.add_argument("--workers", type=_POSITIVE, default=1,
                    help="encoding processes, or the CPUs of the local Ray instance that "
                    "--engine ray starts without --ray-address (default 1)")
     c.add_argument("--engine", default="local", choices=["local", "ray"],
@@ -366,7 +446,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    "(the smallest per episode, several times slower); or a JSON object or "
                    "file mapping keys to codec chains, e.g. "
                    "'{\"obs/eye_in_hand_rgb\": [\"ffv1\"]}'")
-    c.add_argument("--plan-episodes", type=int, default=3, metavar="N",
+    c.add_argument("--plan-episodes", type=_POSITIVE, default=3, metavar="N",
                    help="sample episodes --codec-plan auto searches (default 3)")
     _add_storage_options(c)
     c.set_defaults(func=_cmd_convert)
@@ -422,13 +502,14 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--tasks", type=_parse_range, default=_parse_range("0-9"),
                    help="task ids, e.g. '0-9' or '0,3' (default 0-9)")
-    p.add_argument("--demos", type=int, default=50, help="demonstrations per task (default 50)")
+    p.add_argument("--demos", type=_POSITIVE, default=50,
+                   help="demonstrations per task (default 50)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--workers", type=int, default=1, help="simulator processes (default 1)")
+    p.add_argument("--workers", type=_POSITIVE, default=1, help="simulator processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="base seed; output is a function of it")
-    p.add_argument("--camera-size", type=int, default=128, help="camera height=width (128)")
+    p.add_argument("--camera-size", type=_POSITIVE, default=128, help="camera height=width (128)")
     p.add_argument("--suite", default="libero_object", help="LIBERO suite (libero_object)")
-    p.add_argument("--max-attempts", type=int, default=5,
+    p.add_argument("--max-attempts", type=_POSITIVE, default=5,
                    help="attempts per demonstration before giving it up (default 5)")
     p.set_defaults(func=_cmd_collect_libero)
 
@@ -453,8 +534,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     storage_options = _parse_storage_options(args.storage_options)
     if storage_options is not None:
         loader_kwargs["storage_options"] = storage_options
+    overrides = _policy_overrides(args.policy_set)
+    if args.image_keys is not None:
+        overrides["image_keys"] = args.image_keys
+    if args.proprio_keys is not None:
+        overrides["proprio_keys"] = args.proprio_keys
     config = TrainConfig(
-        policy_overrides=_policy_overrides(args.policy_set),
+        policy_overrides=overrides,
         data=args.data,
         task=args.task,
         out=args.out,
@@ -551,7 +637,8 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="dataset: a Knonik dataset directory, or a "
                    "LIBERO/robomimic HDF5 file or folder for --loader robomimic-hdf5/memmap")
-    p.add_argument("--task", type=int, default=0, help="LIBERO task id to train on (default 0)")
+    p.add_argument("--task", type=_NON_NEGATIVE, default=0,
+                   help="LIBERO task id to train on (default 0)")
     p.add_argument("--config", default="cpu-small", choices=["paper", "cpu-small"],
                    help="policy size: 'paper' (LIBERO exact) or 'cpu-small' (default)")
     p.add_argument("--language", default="learned", choices=["learned", "minilm"],
@@ -560,12 +647,12 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of model, sampler and augmentation")
     p.add_argument("--loader", default="knonik", choices=list(LOADER_KINDS),
                    help="data path; all three yield identical batches with the same sampler")
-    p.add_argument("--num-workers", type=int, default=None,
+    p.add_argument("--num-workers", type=_NON_NEGATIVE, default=None,
                    help="loader workers (robomimic-hdf5: DataLoader processes, default 2; "
                    "knonik: decode threads)")
     p.add_argument("--cache", default=None, choices=["ram", "mmap"],
                    help="Knonik decoded-episode cache (loader default when omitted)")
-    p.add_argument("--max-active-episodes", type=int, default=None,
+    p.add_argument("--max-active-episodes", type=_POSITIVE, default=None,
                    help="cap on decoded episodes resident at once (Knonik loader)")
     p.add_argument("--cache-limit", type=_byte_size("--cache-limit"), default=None,
                    metavar="BYTES", help="disk budget of the mmap cache directory, e.g. 20GB "
@@ -579,26 +666,37 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
                    help="draw each window once per pass, in a seeded order, as robomimic's "
                    "loader does (Knonik loader; default: uniform with replacement)")
     _add_storage_options(p)
-    p.add_argument("--epochs", type=int, default=50, help="epochs (LIBERO: 50)")
-    p.add_argument("--batch-size", type=int, default=32, help="windows per batch (LIBERO: 32)")
-    p.add_argument("--seq-len", type=int, default=10, help="window length (LIBERO: 10)")
-    p.add_argument("--steps-per-epoch", type=int, default=None,
+    p.add_argument("--epochs", type=_POSITIVE, default=50, help="epochs (LIBERO: 50)")
+    p.add_argument("--batch-size", type=_POSITIVE, default=32,
+                   help="windows per batch (LIBERO: 32)")
+    p.add_argument("--seq-len", type=_POSITIVE, default=10, help="window length (LIBERO: 10)")
+    p.add_argument("--steps-per-epoch", type=_POSITIVE, default=None,
                    help="batches per epoch (default: one pass over the loader)")
-    p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (LIBERO: 1e-4)")
+    p.add_argument("--lr", type=_positive_float, default=1e-4,
+                   help="AdamW learning rate (LIBERO: 1e-4)")
     p.add_argument("--policy-set", action="append", metavar="KEY=VALUE",
                    help="override one PolicyConfig field of --config, e.g. action_noise=0.05 "
                    "(repeatable)")
-    p.add_argument("--eval-every", type=int, default=0,
+    p.add_argument("--image-keys", type=_key_list, default=None, metavar="K1,K2",
+                   help="camera keys the policy reads, as stored (obs/front_rgb or front_rgb; "
+                   "default: LIBERO's agentview_rgb,eye_in_hand_rgb)")
+    p.add_argument("--proprio-keys", type=_proprio_list, default=None, metavar="K3,K4",
+                   help="proprio (vector) keys the policy reads, each KEY (its dim taken from "
+                   "the data) or KEY:DIM (default: LIBERO's joint_states,gripper_states). "
+                   "action_dim follows the data's actions unless --policy-set sets it")
+    p.add_argument("--eval-every", type=_NON_NEGATIVE, default=0,
                    help="evaluate every N epochs and keep the best checkpoint (0: never)")
-    p.add_argument("--eval-rollouts", type=int, default=20, help="rollouts per online evaluation")
-    p.add_argument("--eval-workers", type=int, default=1, help="simulator processes for evaluation")
-    p.add_argument("--max-steps", type=int, default=280,
+    p.add_argument("--eval-rollouts", type=_POSITIVE, default=20,
+                   help="rollouts per online evaluation")
+    p.add_argument("--eval-workers", type=_POSITIVE, default=1,
+                   help="simulator processes for evaluation")
+    p.add_argument("--max-steps", type=_POSITIVE, default=280,
                    help="steps per rollout (LIBERO-Object: 280)")
     p.add_argument("--suite", default="libero_object", help="LIBERO suite of the task")
-    p.add_argument("--max-train-minutes", type=float, default=None,
+    p.add_argument("--max-train-minutes", type=_positive_float, default=None,
                    help="stop after the epoch in which this much training time has passed")
     p.add_argument("--device", default="auto", help="'auto' (CUDA if present), 'cpu', 'cuda:0'...")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=_POSITIVE, default=None, help="torch CPU threads")
     p.add_argument("--hourly-rate", type=float, default=2.0,
                    help="machine price per hour for the cost estimate (default 2.0)")
     p.add_argument("--resume", default=None, help="continue from a checkpoint (RUN_DIR/latest.pt)")
@@ -613,14 +711,17 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
         "the task's fixed init state k mod 50 after 10 no-op settle steps (LIBERO's protocol).",
     )
     p.add_argument("--checkpoint", required=True, help="best.pt or latest.pt of `knonik train`")
-    p.add_argument("--task", type=int, required=True, help="LIBERO task id")
-    p.add_argument("--rollouts", type=int, default=200, help="number of rollouts (default 200)")
-    p.add_argument("--workers", type=int, default=1, help="parallel simulator processes")
+    p.add_argument("--task", type=_NON_NEGATIVE, required=True, help="LIBERO task id")
+    p.add_argument("--rollouts", type=_POSITIVE, default=200,
+                   help="number of rollouts (default 200)")
+    p.add_argument("--workers", type=_POSITIVE, default=1, help="parallel simulator processes")
     p.add_argument("--seed", type=int, default=0, help="simulator and action-sampling seed")
-    p.add_argument("--max-steps", type=int, default=280, help="steps per rollout (default 280)")
+    p.add_argument("--max-steps", type=_POSITIVE, default=280,
+                   help="steps per rollout (default 280)")
     p.add_argument("--suite", default="libero_object", help="LIBERO suite")
-    p.add_argument("--camera-size", type=int, default=128, help="camera side in pixels")
-    p.add_argument("--videos", type=int, default=0, help="record the first N rollouts as mp4")
+    p.add_argument("--camera-size", type=_POSITIVE, default=128, help="camera side in pixels")
+    p.add_argument("--videos", type=_NON_NEGATIVE, default=0,
+                   help="record the first N rollouts as mp4")
     p.add_argument("--video-dir", default=None,
                    help="folder for the mp4s (default: videos/ next to the checkpoint)")
     p.add_argument("--out", default=None, help="write the result (per-rollout too) as JSON here")
@@ -637,14 +738,17 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--tasks", type=_parse_range, default=[0, 1], help="task ids (default 0,1)")
-    p.add_argument("--demos", type=int, default=3, help="scripted demos per task (default 3)")
-    p.add_argument("--epochs", type=int, default=2, help="training epochs per loader (default 2)")
-    p.add_argument("--steps-per-epoch", type=int, default=12, help="batches per epoch (default 12)")
-    p.add_argument("--rollouts", type=int, default=2,
+    p.add_argument("--demos", type=_POSITIVE, default=3,
+                   help="scripted demos per task (default 3)")
+    p.add_argument("--epochs", type=_POSITIVE, default=2,
+                   help="training epochs per loader (default 2)")
+    p.add_argument("--steps-per-epoch", type=_POSITIVE, default=12,
+                   help="batches per epoch (default 12)")
+    p.add_argument("--rollouts", type=_POSITIVE, default=2,
                    help="evaluation rollouts per run (default 2)")
-    p.add_argument("--max-steps", type=int, default=150,
+    p.add_argument("--max-steps", type=_POSITIVE, default=150,
                    help="steps per evaluation rollout (default 150; LIBERO's protocol is 280)")
-    p.add_argument("--workers", type=int, default=2, help="collector / evaluation processes")
+    p.add_argument("--workers", type=_POSITIVE, default=2, help="collector / evaluation processes")
     p.add_argument("--seed", type=int, default=0, help="seed of everything")
     p.add_argument("--loaders", default=",".join(LOADER_KINDS),
                    help="comma-separated loaders to compare (default: all three)")
@@ -671,7 +775,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
         "quarantined episodes in the manifest's quarantine list, which KnonikStorage("
         "exclude_quarantined=True) never samples",
     )
-    score.add_argument("--workers", type=int, default=1, metavar="N",
+    score.add_argument("--workers", type=_POSITIVE, default=1, metavar="N",
                        help="processes decoding and checking episodes (default 1)")
     score.add_argument("--json", metavar="PATH", help="also write the full report as JSON")
     score.add_argument("--all", action="store_true",
@@ -681,9 +785,9 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
     score.add_argument("--max-action-roughness", type=float, metavar="X",
                        help="median |2nd difference| of arm actions above which an episode "
                        "is jerky_actions (default 0.02 action units)")
-    score.add_argument("--max-idle-steps", type=int, metavar="N",
+    score.add_argument("--max-idle-steps", type=_POSITIVE, metavar="N",
                        help="longest motionless stretch before 'idle' (default 60 steps)")
-    score.add_argument("--frozen-min-steps", type=int, metavar="N",
+    score.add_argument("--frozen-min-steps", type=_POSITIVE, metavar="N",
                        help="unchanged frames while the arm moves that make a camera "
                        "frozen (default 6)")
     score.add_argument("--near-duplicate-path", type=float, metavar="M",
@@ -695,7 +799,7 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
         help="any other threshold of knonik_torchrl.curation.ScoreThresholds, e.g. "
         "--set max_path_jerk=0.01 --set jump_factor=8 (repeatable)",
     )
-    score.add_argument("--quarantine", metavar="FLAGS",
+    score.add_argument("--quarantine", metavar="FLAGS", type=_quarantine_flags,
                        help="comma-separated flags that quarantine an episode (default: "
                        "every flag), e.g. task_failed,nan_values,exact_duplicate")
     score.add_argument("--episodes", type=_parse_range, metavar="RANGE",
@@ -733,6 +837,28 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
     ann.set_defaults(func=_cmd_annotate)
 
 
+def _quarantine_flags(text: str) -> frozenset[str]:
+    """``--quarantine``: comma-separated flag names of ``curation.report.FLAGS``.
+
+    Examples:
+        >>> sorted(_quarantine_flags("nan_values, idle"))
+        ['idle', 'nan_values']
+        >>> _quarantine_flags("bogus_flag")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentTypeError: unknown flag 'bogus_flag'; the flags are task_failed, ...
+    """
+    from knonik_torchrl.curation.report import FLAGS
+
+    known = [f for group in FLAGS.values() for f in group]
+    flags = frozenset(f.strip() for f in text.split(",") if f.strip())
+    unknown = sorted(flags - set(known))
+    if unknown or not flags:
+        what = f"unknown flag {unknown[0]!r}" if unknown else f"no flag in {text!r}"
+        raise argparse.ArgumentTypeError(f"{what}; the flags are {', '.join(known)}")
+    return flags
+
+
 def _progress(desc: str) -> Any:
     from tqdm import tqdm
 
@@ -756,7 +882,7 @@ def _cmd_score(args: argparse.Namespace) -> int:
     defaults = ScoreThresholds()
     changes.update(_parse_key_values("--set", args.set, ScoreThresholds))
     if args.quarantine:
-        changes["quarantine"] = frozenset(f.strip() for f in args.quarantine.split(",") if f)
+        changes["quarantine"] = args.quarantine
     th = defaults.replace(**changes)
     scores = score_dataset(args.dataset, thresholds=th, write=args.write,
                            workers=args.workers, episodes=args.episodes,
@@ -774,16 +900,38 @@ def _cmd_score(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_bddl(path: str) -> str:
+    """The text of ``--bddl FILE``, when it is a BDDL problem.
+
+    Raises:
+        EpisodeNotFoundError: the file cannot be read.
+        SchemaMismatchError: it holds no ``(define (problem ...) ...)``.
+    """
+    from knonik_torchrl.curation.bddl import parse_bddl
+    from knonik_torchrl.errors import EpisodeNotFoundError, SchemaMismatchError
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+        raise EpisodeNotFoundError(
+            f"--bddl {path!r}: cannot read it ({why}); pass a LIBERO BDDL problem file"
+        ) from None
+    if not parse_bddl(text).problem:
+        raise SchemaMismatchError(
+            f"--bddl {path!r} is not a BDDL problem (no '(define (problem NAME) ...)'); pass "
+            "a LIBERO .bddl file, e.g. the task's bddl_file"
+        )
+    return text
+
+
 def _cmd_annotate(args: argparse.Namespace) -> int:
     import json
 
     from knonik_torchrl.curation import annotate_dataset, load_describer
 
     describer = load_describer(args.vlm)
-    bddl = None
-    if args.bddl:
-        with open(args.bddl, encoding="utf-8") as f:
-            bddl = f.read()
+    bddl = None if args.bddl is None else _read_bddl(args.bddl)
     anns = annotate_dataset(args.dataset, describer=describer, bddl=bddl,
                             write=not args.dry_run, episodes=args.episodes,
                             progress=_progress("annotate"),

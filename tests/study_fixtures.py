@@ -15,6 +15,7 @@ Import into a test module: ``from study_fixtures import tiny_study``.
 from __future__ import annotations
 
 import importlib.util
+import warnings
 import zlib
 from pathlib import Path
 
@@ -84,7 +85,13 @@ def build_tiny_study(base: Path) -> Path:
         out=str(out), stages=("prepare", "ablations", "train", "eval", "tables"),
         command="tests/study_fixtures.py", evaluate_fn=stand_in_evaluate,
     )
-    run_study(cfg)
+    from knonik_torchrl.trainers import InstructionWarning
+
+    # the synthetic files carry their own instruction, not LIBERO's for the task id (the
+    # trainer says so where LIBERO is installed; tests/test_trainers_checks.py checks it)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InstructionWarning)
+        run_study(cfg)
     res_work = base / "resolution"
     for size in protocol.resolutions:
         write_task_file(res_work / f"res_{size}" / "hdf5" / "task.hdf5", 0, demos=1, size=size)

@@ -18,6 +18,7 @@ from knonik_torchrl.curation._signals import sample_indices
 from knonik_torchrl.curation.bddl import bddl_text_from_metadata, parse_bddl
 from knonik_torchrl.curation.completion import episode_success
 from knonik_torchrl.curation.phases import boundary_agreement, segment_phases
+from knonik_torchrl.curation.report import selected_episodes
 from knonik_torchrl.curation.vlm import Describer, TemplateDescriber
 
 __all__ = ["ANNOTATION_KEY", "NEEDED_KEYS", "annotate_episode", "annotate_dataset"]
@@ -127,7 +128,7 @@ def annotate_dataset(
     keys = [k for k in (*NEEDED_KEYS, PHASE_LOG_KEY) if k in ds.schema]
     if not isinstance(desc, TemplateDescriber) and DESCRIBE_CAMERA in ds.schema:
         keys.append(DESCRIBE_CAMERA)
-    idx = list(range(len(ds))) if episodes is None else sorted(set(int(i) for i in episodes))
+    idx = selected_episodes(episodes, len(ds), repr(os.fspath(path)))
     wrap = progress or (lambda it, n: it)
     # knonik convert keeps a source file's attributes (BDDL included) on its first episode
     by_source: dict[str, str] = {}

@@ -3,10 +3,12 @@ per episode, and the flag names every check can raise."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
+    "selected_episodes",
     "SubScore",
     "EpisodeScore",
     "FLAGS",
@@ -61,6 +63,37 @@ FLAGS: dict[str, tuple[str, ...]] = {
     "uniqueness": (EXACT_DUPLICATE, NEAR_DUPLICATE),
 }
 
+
+
+def selected_episodes(episodes: Iterable[int] | None, count: int, where: str) -> list[int]:
+    """The sorted episode ids of ``episodes`` (all ``count`` when ``None``), all in range.
+
+    Raises:
+        EpisodeNotFoundError: an id outside ``0..count-1`` (names the dataset, the ids and
+            its range).
+
+    Examples:
+        >>> selected_episodes([2, 0, 2], 3, "ds"), selected_episodes(None, 2, "ds")
+        ([0, 2], [0, 1])
+        >>> selected_episodes([0, 5, 7], 3, "ds")
+        Traceback (most recent call last):
+        ...
+        knonik_torchrl.errors.EpisodeNotFoundError: ds holds episodes 0..2; episodes [5, 7] are not in it: pass --episodes within 0-2
+    """  # noqa: E501
+    from knonik_torchrl.errors import EpisodeNotFoundError
+
+    if episodes is None:
+        return list(range(count))
+    idx = sorted({int(i) for i in episodes})
+    bad = [i for i in idx if not 0 <= i < count]
+    if bad:
+        have = f"episodes 0..{count - 1}" if count else "no episodes"
+        within = f"within 0-{count - 1}" if count else "only for a dataset with episodes"
+        raise EpisodeNotFoundError(
+            f"{where} holds {have}; episodes {bad[:10]}{'...' if len(bad) > 10 else ''} "
+            f"are not in it: pass --episodes {within}"
+        )
+    return idx
 
 @dataclass
 class SubScore:

@@ -18,7 +18,7 @@ import numpy as np
 
 from knonik_torchrl.curation.completion import completion_score
 from knonik_torchrl.curation.duplicates import Fingerprint, fingerprint, uniqueness_scores
-from knonik_torchrl.curation.report import EpisodeScore, SubScore
+from knonik_torchrl.curation.report import EpisodeScore, SubScore, selected_episodes
 from knonik_torchrl.curation.sensors import camera_stats, sensor_score
 from knonik_torchrl.curation.smoothness import smoothness_score
 from knonik_torchrl.curation.thresholds import ScoreThresholds
@@ -140,7 +140,7 @@ def score_dataset(
     th = thresholds or ScoreThresholds()
     root = os.fspath(path)
     ds = Dataset(root, storage_options=storage_options)
-    idx = list(range(len(ds))) if episodes is None else sorted(set(int(i) for i in episodes))
+    idx = selected_episodes(episodes, len(ds), repr(root))
     jobs = [(root, i, th, storage_options) for i in idx]
     wrap = progress or (lambda it, n: it)
     if workers > 1 and len(jobs) > 1:

@@ -268,6 +268,25 @@ def _merge_task(
     return path, len(demos), attempts
 
 
+def check_tasks(tasks: Sequence[int], suite: str) -> None:
+    """Check every id of ``tasks`` against ``suite``'s task count, before any simulator starts.
+
+    Raises:
+        SimulatorUnavailableError: LIBERO is not installed.
+        KnonikError: no task, an unknown suite or a task id outside it (names the range).
+    """
+    from knonik_torchrl.envs.libero import task_info
+    from knonik_torchrl.errors import KnonikError
+
+    if not tasks:
+        raise KnonikError(f"no task to collect; pass task ids of {suite!r}, e.g. 0-9")
+    for task in sorted({int(t) for t in tasks}, reverse=True):  # the largest fails first
+        try:
+            task_info(task, suite=suite)
+        except ValueError as exc:
+            raise KnonikError(f"--tasks {task}: {exc}; nothing was collected") from None
+
+
 def collect_libero(
     tasks: Sequence[int],
     demos: int,
@@ -302,6 +321,11 @@ def collect_libero(
     """
     from tqdm import tqdm
 
+    check_tasks(tasks, suite)
+    if isinstance(demos, bool) or not isinstance(demos, int) or demos < 1:
+        from knonik_torchrl.errors import KnonikError
+
+        raise KnonikError(f"collect_libero: demos must be an int >= 1, got {demos!r}")
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
     jobs = [

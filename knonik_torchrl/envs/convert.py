@@ -373,13 +373,17 @@ class ConvertReport:
 
     def summary(self) -> str:
         ratio = self.raw_bytes / self.encoded_bytes if self.encoded_bytes else 0.0
+        if not self.encoded_bytes or ratio >= 1:
+            size = f"{ratio:.1f}x smaller than raw"
+        else:
+            size = f"{1 / ratio:.2f}x larger than raw"
         return (
             f"converted {self.episodes} episodes ({self.skipped} already present) in "
             f"{self.seconds:.1f} s ({self.engine}): {self.episodes_per_second:.2f} episodes/s, "
             f"{self.mb_per_second:.1f} MB/s raw\n"
             f"bytes: source on disk {self.source_bytes / 1e6:.1f} MB, raw arrays "
             f"{self.raw_bytes / 1e6:.1f} MB -> encoded {self.encoded_bytes / 1e6:.1f} MB "
-            f"({ratio:.1f}x smaller than raw)"
+            f"({size})"
         ) + _differing_summary(self.differing) + _plan_summary(self.codec_plan)
 
 
@@ -696,14 +700,17 @@ def _plan_export(metas: list[Mapping[str, Any]]) -> list[_ExportFile]:
 def _demo_names(metas: list[tuple[int, Mapping[str, Any]]]) -> tuple[list[str], list[str]]:
     """The ``data/demo_<n>`` group of each episode of one file, and why it was changed.
 
-    ``hdf5_demo`` (the group name recorded at conversion), else ``demo_<demo_id>``,
-    else ``demo_<episode index>``; a name that is not ``demo_<digits>`` falls through
-    to the next, and a name taken by an earlier episode moves past the largest one.
+    ``hdf5_demo`` (the group name recorded at conversion), else ``demo_<demo_id>`` (a
+    ``demo_id`` that is itself ``"demo_<digits>"`` is the name), else ``demo_<episode
+    index>``; a name that is not ``demo_<digits>`` falls through to the next, and a name
+    taken by an earlier episode moves past the largest one.
     """
     wanted, notes = [], []
     for i, meta in metas:
-        original = str(meta.get(_DEMO_NAME, f"demo_{meta.get('demo_id', i)}"))
-        for name in (original, f"demo_{meta.get('demo_id', i)}", f"demo_{i}"):
+        demo_id = str(meta.get("demo_id", i))
+        by_id = demo_id if _DEMO_GROUP.fullmatch(demo_id) else f"demo_{demo_id}"
+        original = str(meta.get(_DEMO_NAME, by_id))
+        for name in (original, by_id, f"demo_{i}"):
             if _DEMO_GROUP.fullmatch(name):
                 break
         wanted.append(name)

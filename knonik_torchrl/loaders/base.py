@@ -22,6 +22,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 from tensordict import TensorDict, TensorDictBase
 
+from knonik_torchrl.errors import InvalidArgumentError
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS
 
 __all__ = [
@@ -50,7 +51,8 @@ def check_positive_int(value: Any, name: str, *, where: str, unit: str) -> int:
         unit: what one of ``value`` counts (``"windows per batch"``).
 
     Raises:
-        ValueError: ``value`` is a bool, not an integer, or < 1.
+        InvalidArgumentError: ``value`` is a bool, not an integer, or < 1 (a
+            ``ValueError``: no ``[batch_size, seq_len]`` batch has that shape).
 
     Examples:
         >>> check_positive_int(4, "batch_size", where="make_loader", unit="windows per batch")
@@ -58,11 +60,11 @@ def check_positive_int(value: Any, name: str, *, where: str, unit: str) -> int:
         >>> check_positive_int(0, "batch_size", where="make_loader", unit="windows per batch")
         Traceback (most recent call last):
         ...
-        ValueError: make_loader: batch_size must be an int >= 1 (windows per batch), got 0.
-    """
+        knonik_torchrl.errors.InvalidArgumentError: make_loader: batch_size must be an int >= 1 (windows per batch), got 0.
+    """  # noqa: E501
     if isinstance(value, numbers.Integral) and not isinstance(value, bool) and int(value) >= 1:
         return int(value)
-    raise ValueError(f"{where}: {name} must be an int >= 1 ({unit}), got {value!r}.")
+    raise InvalidArgumentError(f"{where}: {name} must be an int >= 1 ({unit}), got {value!r}.")
 
 
 @runtime_checkable

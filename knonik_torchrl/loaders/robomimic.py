@@ -20,8 +20,8 @@ import torch.utils.data
 from tensordict import TensorDict
 
 from knonik_torchrl.loaders.base import LoaderBase, LoaderOptions, stop_dataloader_workers
-from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, IMAGE_KEYS
-from knonik_torchrl.loaders.sources import Source, hdf5_files
+from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, IMAGE_KEYS, stored_keys
+from knonik_torchrl.loaders.sources import Source, check_demo_keys, hdf5_files
 
 __all__ = ["RobomimicLoader", "ResumableRandomSampler", "robomimic_dataset"]
 
@@ -33,7 +33,14 @@ def robomimic_dataset(
 
     Raises:
         ImportError: robomimic is not installed.
+        KeyError: a demo of ``file`` lacks one of ``obs_keys`` or ``actions`` (names the
+            file and key; robomimic's own error names neither).
     """
+    import h5py
+
+    with h5py.File(file, "r") as f:
+        for demo in f["data"]:
+            check_demo_keys(file, f[f"data/{demo}"], stored_keys(obs_keys))
     try:
         import robomimic.utils.obs_utils as ObsUtils
         from robomimic.utils.dataset import SequenceDataset

@@ -8,12 +8,14 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from knonik_torchrl.errors import EpisodeNotFoundError
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, stored_keys
 
-__all__ = ["hdf5_files", "read_source_episodes"]
+__all__ = ["check_demo_keys", "hdf5_files", "read_source_episodes"]
 
 Source = str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
 
@@ -22,17 +24,48 @@ def hdf5_files(source: Source) -> list[str]:
     """The HDF5 files of ``source``: a list of files, one file, or a folder's ``.hdf5``/``.h5``.
 
     Raises:
-        FileNotFoundError: ``source`` is a folder without HDF5 files.
+        EpisodeNotFoundError: ``source`` is a Knonik dataset, or a folder without HDF5
+            files (a ``FileNotFoundError``).
     """
+    from knonik_torchrl.format import is_dataset
+
     if isinstance(source, (list, tuple)):
         return [os.fspath(s) for s in source]
     path = Path(os.fspath(source))  # type: ignore[arg-type]
     if path.is_dir():
+        if is_dataset(path):
+            raise EpisodeNotFoundError(
+                f"{path}: a Knonik dataset, not LIBERO HDF5 files; read it with the knonik "
+                "(or memmap) loader, or export it first: knonik export-hdf5 DS DST."
+            )
         files = sorted(str(p) for p in path.iterdir() if p.suffix in (".hdf5", ".h5"))
         if not files:
-            raise FileNotFoundError(f"{path}: no .hdf5 files here (LIBERO layout expected).")
+            raise EpisodeNotFoundError(
+                f"{path}: no .hdf5 files here (LIBERO layout expected)."
+            )
         return files
     return [str(path)]
+
+
+def check_demo_keys(file: str, group: Any, keys: Sequence[str]) -> None:
+    """Check that the HDF5 demo ``group`` of ``file`` holds every stored path of ``keys``.
+
+    Raises:
+        KeyError: a key is missing; the message names the file, demo, key and the keys
+            the demo holds.
+    """
+    import h5py
+
+    missing = [k for k in keys if k not in group]
+    if missing:
+        held: list[str] = []
+        group.visititems(
+            lambda name, obj: held.append(name) if isinstance(obj, h5py.Dataset) else None
+        )
+        raise KeyError(
+            f"{file}: {group.name} has no key {missing[0]!r}; it holds {sorted(held)}; name "
+            "the keys the policy reads (knonik train --image-keys/--proprio-keys)."
+        )
 
 
 def read_source_episodes(
@@ -41,15 +74,21 @@ def read_source_episodes(
     """Episodes (``{"obs/<k>": ..., "actions": ...}``) of HDF5 files or a Knonik dataset.
 
     HDF5 demos come in file order, then ``demo_<i>`` order (the order ``knonik convert``
-    writes them in); a Knonik dataset's episodes in index order.
+    writes them in); a Knonik dataset's episodes in index order, without its quarantined
+    ones (as ``KnonikStorage`` samples it).
+
+    Raises:
+        KeyError: an HDF5 demo lacks a key (the message names the file and key).
     """
     from knonik_torchrl.format import Dataset, is_dataset
 
     keys = stored_keys(obs_keys)
     if isinstance(source, (str, os.PathLike)) and is_dataset(source):
         ds = Dataset(source)
+        quarantined = ds.quarantined
         for i in range(len(ds)):
-            yield ds.read_episode(i, keys=keys)
+            if i not in quarantined:
+                yield ds.read_episode(i, keys=keys)
         return
     import h5py
 
@@ -57,4 +96,5 @@ def read_source_episodes(
         with h5py.File(file, "r") as f:
             demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[-1]))
             for demo in demos:
+                check_demo_keys(file, f[f"data/{demo}"], keys)
                 yield {k: f[f"data/{demo}/{k}"][()] for k in keys}

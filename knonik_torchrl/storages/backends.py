@@ -396,7 +396,8 @@ def cache_limits(
     (:func:`~knonik_torchrl.storages.sizes.parse_size`).
 
     Raises:
-        ValueError: an unknown mode, a size that is not one, or a limit of the other mode.
+        ValueError: an unknown mode, or a size that is not one.
+        InvalidArgumentError: a limit of the other mode (a ``ValueError``).
 
     Examples:
         >>> cache_limits("mmap", "2GiB", None), cache_limits("ram", None, 10**9)
@@ -406,14 +407,16 @@ def cache_limits(
         raise ValueError(f"cache={mode!r} is not a cache mode; use one of {CACHE_MODES}.")
     disk = parse_size(cache_limit, name="cache_limit")
     tier = parse_size(tier_limit, name="tier_limit")
+    from knonik_torchrl.errors import InvalidArgumentError  # a ValueError
+
     if disk is not None and mode == "ram":
-        raise ValueError(
+        raise InvalidArgumentError(
             f"cache_limit={cache_limit!r} bounds the files of an mmap cache, and cache='ram' "
             "writes none: bound a ram cache with max_active_episodes (and its compressed "
             "tier with tier_limit), or use cache='mmap'."
         )
     if tier is not None and mode == "mmap":
-        raise ValueError(
+        raise InvalidArgumentError(
             f"tier_limit={tier_limit!r} sizes the compressed tier of a ram cache; an mmap "
             "cache maps evicted episodes from its files instead (bound them with "
             "cache_limit): use cache='ram' with tier_limit, or drop tier_limit."

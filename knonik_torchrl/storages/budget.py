@@ -108,7 +108,8 @@ class ResidencyBudget:
             (:meth:`mean_sized`; ``None`` when the byte cap was given directly).
 
     Raises:
-        ValueError: ``capacity < 1``, or a byte cap below 1 or without ``nbytes``.
+        InvalidArgumentError: ``capacity < 1``, or a byte cap below 1 or without ``nbytes``
+            (a ``ValueError``).
 
     Examples:
         >>> budget = ResidencyBudget(capacity=2)
@@ -127,10 +128,14 @@ class ResidencyBudget:
     mean_steps: float | None = None
 
     def __post_init__(self) -> None:
+        from knonik_torchrl.errors import InvalidArgumentError  # a ValueError
+
         if self.capacity is not None and self.capacity < 1:
-            raise ValueError(f"max_active_episodes must be >= 1 or None, got {self.capacity}.")
+            raise InvalidArgumentError(
+                f"max_active_episodes must be >= 1 or None, got {self.capacity}."
+            )
         if self.capacity_bytes is not None and (self.capacity_bytes < 1 or self.nbytes is None):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"capacity_bytes={self.capacity_bytes} needs to be >= 1 and an nbytes(episode) "
                 f"function (got nbytes={self.nbytes!r})."
             )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,19 @@ from knonik_torchrl.format.io import is_url
 from knonik_torchrl.loaders import TRAINING_LOADER_KINDS, make_loader
 from knonik_torchrl.policies import PolicyConfig
 
-__all__ = ["TrainData", "LOADER_KINDS", "open_training_data", "policy_keys", "footprint"]
+__all__ = [
+    "InstructionWarning",
+    "TrainData",
+    "LOADER_KINDS",
+    "open_training_data",
+    "policy_keys",
+    "footprint",
+]
+
+
+class InstructionWarning(UserWarning):
+    """The data's language instruction and the task's LIBERO one differ (the data's is
+    used), or the data's episodes carry several."""
 
 #: The loader kinds a training run takes: the registry's ``TRAINING_LOADER_KINDS``
 #: (every kind of :data:`knonik_torchrl.loaders.LOADER_KINDS` but the benchmark-only
@@ -174,24 +187,62 @@ def _hdf5_steps(file: Path) -> tuple[int, str | None]:
 
 def _knonik_selection(
     path: Path | str, task: int | None, storage_options: Any = None
-) -> tuple[list[int] | None, Any]:
+) -> tuple[list[int] | None, list[int], Any]:
+    """``(task's episodes or None for all, the episodes sampled, dataset)``.
+
+    The sampled ones leave out the dataset's quarantined episodes, as ``KnonikStorage``
+    (``exclude_quarantined=True``, what every training loader builds) and the memmap
+    loader's reader do.
+    """
+    from knonik_torchrl.errors import EpisodeNotFoundError
     from knonik_torchrl.format import Dataset
 
     ds = Dataset(path, storage_options=storage_options)
-    if task is None:
-        return None, ds
     metas = [ds.episode(i).metadata for i in range(len(ds))]
-    if not any("task_id" in m for m in metas):
-        return None, ds  # no task metadata: a single-task dataset
-    ids = [i for i, m in enumerate(metas) if "task_id" in m and int(m["task_id"]) == task]
-    if not ids:
-        from knonik_torchrl.errors import EpisodeNotFoundError
-
-        found = sorted({int(m["task_id"]) for m in metas if "task_id" in m})
+    ids: list[int] | None = None
+    if task is not None and any("task_id" in m for m in metas):  # else a single-task dataset
+        ids = [i for i, m in enumerate(metas) if "task_id" in m and int(m["task_id"]) == task]
+        if not ids:
+            found = sorted({int(m["task_id"]) for m in metas if "task_id" in m})
+            raise EpisodeNotFoundError(
+                f"dataset {str(path)!r} has no episode of task {task}; it holds tasks {found}"
+            )
+    quarantined = ds.quarantined
+    chosen = list(range(len(ds))) if ids is None else ids
+    visible = [i for i in chosen if i not in quarantined]
+    if chosen and not visible:
+        what = "every episode" if ids is None else f"every episode of task {task}"
         raise EpisodeNotFoundError(
-            f"dataset {str(path)!r} has no episode of task {task}; it holds tasks {found}"
+            f"dataset {str(path)!r}: {what} is quarantined ({chosen[:10]}"
+            f"{'...' if len(chosen) > 10 else ''}), so there is nothing to train on; clear "
+            "the quarantine (Dataset.set_quarantine([]), or knonik score --write with other "
+            "--quarantine flags)"
         )
-    return ids, ds
+    return ids, visible, ds
+
+
+def _data_instruction(ds: Any, episodes: list[int], path: Any) -> str | None:
+    """The ``language_instruction`` the episodes carry, when they all carry the same one.
+
+    Episodes that disagree (or where only some carry one) give ``None`` and a warning:
+    the run then falls back to the task's LIBERO instruction.
+    """
+    found = [ds.episode(i).metadata.get("language_instruction") or None for i in episodes]
+    distinct = sorted({f for f in found if f is not None})
+    if not distinct:
+        return None
+    if len(distinct) == 1 and None not in found:
+        return str(distinct[0])
+    carried = sum(f is not None for f in found)
+    warnings.warn(
+        f"dataset {str(path)!r}: {carried} of the {len(found)} training episodes carry a "
+        f"language_instruction, with {len(distinct)} different values ({distinct[:3]}); "
+        "using none of them (the task's LIBERO instruction, when it has one); give every "
+        "episode of the task the same language_instruction to train on it",
+        InstructionWarning,
+        stacklevel=3,
+    )
+    return None
 
 
 def open_training_data(
@@ -242,15 +293,11 @@ def open_training_data(
     }
     instruction: str | None = None
     if is_dataset(p, storage_options=remote):
-        ids, ds = _knonik_selection(p, task, remote)
-        sel = list(range(len(ds))) if ids is None else ids
+        ids, sel, ds = _knonik_selection(p, task, remote)  # sel: without the quarantined
         windows = int(sum(int(ds.episode_lengths[i]) for i in sel))
         nbytes: int | None = int(sum(ds.episode(i).nbytes for i in sel))
         raw: int | None = int(sum(ds.episode(i).raw_nbytes for i in sel))
-        for i in sel:
-            instruction = ds.episode(i).metadata.get("language_instruction") or instruction
-            if instruction:
-                break
+        instruction = _data_instruction(ds, sel, p)
         if kind == "knonik":
             loader = make_loader("knonik", p, episodes=ids, **common)
         elif ids is None or len(ids) == len(ds):

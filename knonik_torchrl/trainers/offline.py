@@ -16,7 +16,8 @@ import json
 import math
 import random
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,12 @@ from knonik_torchrl.trainers.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from knonik_torchrl.trainers.data import TrainData, open_training_data, policy_keys
+from knonik_torchrl.trainers.data import (
+    InstructionWarning,
+    TrainData,
+    open_training_data,
+    policy_keys,
+)
 from knonik_torchrl.trainers.distributed import (
     DistributedContext,
     distributed_metrics,
@@ -49,6 +55,7 @@ from knonik_torchrl.trainers.distributed import (
     wrap_loss,
 )
 from knonik_torchrl.trainers.report import build_metrics
+from knonik_torchrl.trainers.schema import fit_policy_config, source_schema
 from knonik_torchrl.trainers.state import TrainState
 
 __all__ = ["TrainConfig", "Trainer", "TrainState", "cosine_lr", "train"]
@@ -137,9 +144,29 @@ def cosine_lr(epoch: int, epochs: int, base: float, eta_min: float) -> float:
 
 
 def _device(name: str) -> torch.device:
+    """The device ``name`` names, when this machine has it.
+
+    Raises:
+        KnonikError: not a device name, or a device this build or machine lacks.
+    """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as exc:
+        raise KnonikError(f"device {name!r} is not a torch device ({exc}); use 'auto', "
+                          "'cpu', 'cuda' or 'cuda:N'") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (device.index or 0) >= count:
+            have = "no CUDA device" if count == 0 else f"CUDA devices 0..{count - 1}"
+            raise KnonikError(
+                f"device {name!r} is not available: this machine (torch {torch.__version__}) "
+                f"has {have}; pass --device cpu or --device auto"
+            )
+    elif device.type not in ("cpu", "meta") and not hasattr(torch, device.type):
+        raise KnonikError(f"device {name!r} is not available here; pass --device cpu or auto")
+    return device
 
 
 def _task_instruction(task: int, suite: str) -> str | None:
@@ -149,6 +176,51 @@ def _task_instruction(task: int, suite: str) -> str | None:
         return str(task_info(task, suite=suite)["language_instruction"])
     except Exception:
         return None
+
+
+def _refuse_changed(
+    saved: PolicyConfig, asked: PolicyConfig, fields: Mapping[str, Any], *, where: str
+) -> None:
+    """Refuse a resume whose policy fields ``fields`` differ from the checkpoint's.
+
+    Raises:
+        KnonikError: names each differing field with the checkpoint's and the run's value.
+    """
+    have, want = saved.to_dict(), PolicyConfig.from_dict(asked.to_dict()).to_dict()
+    changed = [k for k in fields if k in have and have[k] != want.get(k)]
+    if changed:
+        diffs = "; ".join(f"{k}: checkpoint {have[k]!r}, this run {want.get(k)!r}" for k in changed)
+        raise KnonikError(
+            f"--resume {where!r}: the checkpoint's policy differs from this run's in "
+            f"{changed} ({diffs}); resume with the checkpoint's values, or start a new run "
+            "(another --out) to train the changed policy"
+        )
+
+
+def _check_task(config: TrainConfig, pcfg: PolicyConfig) -> None:
+    """The task id indexes the policy's task table (and the suite, when evaluating).
+
+    Raises:
+        KnonikError: ``task`` is outside ``0..num_tasks-1`` or the suite's tasks.
+    """
+    task = config.task
+    if not 0 <= task < pcfg.num_tasks:
+        raise KnonikError(
+            f"--task {task} is not a task of the policy, whose task table holds tasks "
+            f"0..{pcfg.num_tasks - 1}; pass --task 0..{pcfg.num_tasks - 1} (or a larger "
+            f"--policy-set num_tasks=N)"
+        )
+    if config.eval_every > 0 and config.eval_rollouts > 0:  # evaluation needs the suite's
+        from knonik_torchrl.errors import SimulatorUnavailableError
+
+        try:
+            from knonik_torchrl.envs import task_info
+
+            task_info(task, suite=config.suite)
+        except SimulatorUnavailableError:
+            return  # evaluation says so itself
+        except ValueError as exc:
+            raise KnonikError(f"--task {task}: {exc}; evaluation rolls the task out") from None
 
 
 def _seed_all(seed: int) -> None:
@@ -179,9 +251,29 @@ class _Batches:
 
 
 def _write_json(path: Path, obj: Any) -> None:
+    """Write ``obj`` as strict JSON: NaN and infinities (empty statistics) become null."""
     from knonik_torchrl.format.io import write_atomic
 
-    write_atomic(str(path), json.dumps(obj, indent=2, default=_json_default).encode())
+    text = json.dumps(_finite(obj), indent=2, default=_json_default, allow_nan=False)
+    write_atomic(str(path), text.encode())
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float (numpy's too) replaced by ``None``.
+
+    Examples:
+        >>> _finite({"mean": float("nan"), "n": [1.0, float("inf")], "x": np.float64(2)})
+        {'mean': None, 'n': [1.0, None], 'x': 2.0}
+    """
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
 
 
 def _json_default(o: Any) -> Any:
@@ -354,12 +446,26 @@ class Trainer:
         return got if self.dist.is_main else sent["checkpoint"]
 
     def _policy_config(self, ckpt: dict[str, Any] | None) -> PolicyConfig:
-        """The config's policy (its overrides checked even on resume), else the checkpoint's."""
+        """The config's policy (its overrides checked even on resume), else the checkpoint's.
+
+        Either is checked against the data's schema (:func:`fit_policy_config`: keys
+        present, dims equal; proprio dims without a value and an ``action_dim`` the run
+        does not set come from the data), and the task id against the policy's task table.
+        """
         cfg = self.config
-        pcfg = get_policy_config(cfg.policy).replace(
-            **{"language": cfg.language, "seq_len": cfg.seq_len, **cfg.policy_overrides}
-        )
-        return pcfg if ckpt is None else PolicyConfig.from_dict(ckpt["policy_config"])
+        asked = {"language": cfg.language, "seq_len": cfg.seq_len, **cfg.policy_overrides}
+        schema = None
+        if self._given_data is None and cfg.data is not None:
+            schema = source_schema(cfg.loader, cfg.data, task=cfg.task, suite=cfg.suite,
+                                   storage_options=cfg.loader_kwargs.get("storage_options"))
+        pcfg = fit_policy_config(get_policy_config(cfg.policy).replace(**asked), schema,
+                                 given=set(cfg.policy_overrides))
+        if ckpt is not None:
+            saved = PolicyConfig.from_dict(ckpt["policy_config"])
+            _refuse_changed(saved, pcfg, asked, where=str(cfg.resume))
+            pcfg = fit_policy_config(saved, schema, given=set(saved.to_dict()))
+        _check_task(cfg, pcfg)
+        return pcfg
 
     def _build_policy(self) -> BCTransformerPolicy:
         cfg, pcfg = self.config, self.policy_config
@@ -388,14 +494,28 @@ class Trainer:
         )
 
     def _use_data_instruction(self) -> None:
-        """Without a known task instruction, take the data's (e.g. from its metadata)."""
-        task = self.config.task
-        if self._known_instruction or not self.data.instruction:
+        """Prefer the data's instruction (its episodes' metadata) to the task's LIBERO one.
+
+        Without one in the data the LIBERO lookup stands; where both exist and differ an
+        :class:`InstructionWarning` names them.
+        """
+        task, found = self.config.task, self.data.instruction
+        if not found or not 0 <= task < self.policy_config.num_tasks:
             return
-        if 0 <= task < self.policy_config.num_tasks:
-            self._instructions[task] = self.data.instruction
-            self.policy.instructions = self._instructions
-            self.policy.task_embedding.set_instructions(self._instructions)
+        known = self._instructions[task] if self._known_instruction else None
+        if known == found:
+            return
+        if known:
+            warnings.warn(
+                f"task {task} of {self.config.suite!r} is {known!r} in LIBERO, but the "
+                f"episodes of {self.data.path!r} carry language_instruction {found!r}; "
+                "training on the data's",
+                InstructionWarning,
+                stacklevel=2,
+            )
+        self._instructions[task] = found
+        self.policy.instructions = self._instructions
+        self.policy.task_embedding.set_instructions(self._instructions)
 
     def _epoch_length(self) -> int:
         cfg, data = self.config, self.data

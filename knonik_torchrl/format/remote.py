@@ -310,10 +310,8 @@ class FsspecFileSystem:
             if isinstance(got, FileNotFoundError):
                 raise self._not_found(path, "object") from None
             if isinstance(got, BaseException):
-                error = store_error(got, path, self.storage_options)
-                if error is None:
+                with self._errors(path):
                     raise got
-                raise error from got
         return [bytes(b) for b in out]
 
     def exists(self, path: str) -> bool:

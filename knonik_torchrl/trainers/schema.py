@@ -95,9 +95,7 @@ def _missing(schema: SourceSchema, key: str, field: str, option: str) -> SchemaM
     )
 
 
-def _proprio(
-    pcfg: PolicyConfig, schema: SourceSchema, given: Collection[str]
-) -> tuple[tuple[str, int], ...]:
+def _proprio(pcfg: PolicyConfig, schema: SourceSchema) -> tuple[tuple[str, int], ...]:
     out = []
     for entry in pcfg.proprio_keys:
         key, dim = (entry, None) if isinstance(entry, str) else (entry[0], entry[1])
@@ -191,5 +189,5 @@ def fit_policy_config(
             f"--policy-set action_dim={actions[0]}"
         )
     return pcfg.replace(
-        image_keys=images, proprio_keys=_proprio(pcfg, schema, given), action_dim=action_dim
+        image_keys=images, proprio_keys=_proprio(pcfg, schema), action_dim=action_dim
     )

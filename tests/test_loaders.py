@@ -267,3 +267,32 @@ def test_knonik_loader_without_replacement_draws_each_window_once_per_pass(sourc
     assert len(counts[True]) == n and set(counts[True].tolist()) == {3}
     assert counts[False].max() > 3
 
+
+def test_robomimic_loader_finds_cameras_by_their_data_not_libero_names(tmp_path):
+    """A camera not named like LIBERO's is robomimic's ``rgb`` modality and stays uint8."""
+    if not HAS_ROBOMIMIC:
+        pytest.skip("robomimic is not installed")
+    import h5py
+
+    from knonik_torchrl.loaders.robomimic import RobomimicLoader, camera_obs_keys
+
+    rng = np.random.default_rng(0)
+    with h5py.File(tmp_path / "task.hdf5", "w") as f:
+        for i, t in enumerate((12, 9)):
+            group = f.create_group(f"data/demo_{i}")
+            group.attrs["num_samples"] = t
+            group["obs/frontview_image"] = rng.integers(0, 256, (t, 16, 16, 3), dtype=np.uint8)
+            group["obs/ee_pos"] = rng.normal(size=(t, 3))
+            group["obs/gripper_raw"] = rng.integers(0, 2, (t, 2), dtype=np.uint8)
+            group["actions"] = rng.normal(size=(t, 7))
+        keys = ["frontview_image", "ee_pos", "gripper_raw"]
+        assert camera_obs_keys(f["data"], keys) == {"frontview_image"}
+    loader = RobomimicLoader(tmp_path, batch_size=3, seq_len=4, obs_keys=keys, num_workers=0)
+    try:
+        batch = next(iter(loader))
+    finally:
+        loader.close()
+    frames = batch["obs", "frontview_image"]
+    assert frames.dtype == torch.uint8 and tuple(frames.shape) == (3, 4, 16, 16, 3)
+    assert batch["obs", "ee_pos"].dtype == torch.float32
+    assert batch["obs", "gripper_raw"].dtype == torch.float32  # uint8 low-dim: proprio

@@ -10,7 +10,8 @@ from collections.abc import Sequence
 
 __all__ = ["IMAGE_KEYS", "DEFAULT_OBS_KEYS", "stored_keys"]
 
-#: Camera keys: uint8 ``[H, W, 3]`` per step, passed through as stored (never cast).
+#: LIBERO's camera keys: uint8 ``[H, W, 3]`` per step, passed through as stored (never
+#: cast). Loaders tell cameras by their data (uint8 frames), not by these names.
 IMAGE_KEYS: tuple[str, ...] = ("agentview_rgb", "eye_in_hand_rgb")
 #: LIBERO's BC config: both cameras + gripper and joint states.
 DEFAULT_OBS_KEYS: tuple[str, ...] = (

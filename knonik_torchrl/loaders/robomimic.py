@@ -19,11 +19,17 @@ import torch
 import torch.utils.data
 from tensordict import TensorDict
 
+from knonik_torchrl.format.spec import ArraySpec, stream_kind
 from knonik_torchrl.loaders.base import LoaderBase, LoaderOptions, stop_dataloader_workers
-from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, IMAGE_KEYS, stored_keys
+from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, stored_keys
 from knonik_torchrl.loaders.sources import Source, check_demo_keys, hdf5_files
 
-__all__ = ["RobomimicLoader", "ResumableRandomSampler", "robomimic_dataset"]
+__all__ = ["RobomimicLoader", "ResumableRandomSampler", "camera_obs_keys", "robomimic_dataset"]
+
+
+def _is_frames(batch: torch.Tensor) -> bool:
+    """A collated camera batch: uint8 ``[B, T, H, W, C]``."""
+    return batch.dtype == torch.uint8 and batch.ndim == 5
 
 
 def robomimic_dataset(
@@ -41,6 +47,7 @@ def robomimic_dataset(
     with h5py.File(file, "r") as f:
         for demo in f["data"]:
             check_demo_keys(file, f[f"data/{demo}"], stored_keys(obs_keys))
+        cameras = camera_obs_keys(f["data"], obs_keys)
     try:
         import robomimic.utils.obs_utils as ObsUtils
         from robomimic.utils.dataset import SequenceDataset
@@ -50,8 +57,8 @@ def robomimic_dataset(
             "robomimic==0.3.0 termcolor (without --no-deps it pulls torchvision and a CUDA torch)"
         ) from e
     modality = {
-        "rgb": [k for k in obs_keys if k in IMAGE_KEYS],
-        "low_dim": [k for k in obs_keys if k not in IMAGE_KEYS],
+        "rgb": [k for k in obs_keys if k in cameras],
+        "low_dim": [k for k in obs_keys if k not in cameras],
     }
     ObsUtils.initialize_obs_utils_with_obs_specs({"obs": modality})
     return SequenceDataset(
@@ -70,6 +77,22 @@ def robomimic_dataset(
         hdf5_normalize_obs=None,
         filter_by_attribute=None,
     )
+
+
+def camera_obs_keys(data: Any, obs_keys: Sequence[str]) -> set[str]:
+    """The keys of ``obs_keys`` that hold RGB frames in the HDF5 ``data`` group's demos.
+
+    Decided by the data, as the format classifies streams (uint8 ``(T, H, W, 3)``, see
+    :func:`~knonik_torchrl.format.spec.stream_kind`), not by LIBERO's camera names: a
+    ``frontview_image`` camera is robomimic's ``rgb`` modality (read per window, never
+    cached in RAM as ``low_dim`` keys are) and stays uint8 in the batch.
+    """
+    demos = list(data)
+    if not demos:
+        return set()
+    first = data[demos[0]]
+    specs = {k: ArraySpec(str(first[f"obs/{k}"].dtype), first[f"obs/{k}"].shape) for k in obs_keys}
+    return {k for k, spec in specs.items() if stream_kind(spec) == "rgb"}
 
 
 class ResumableRandomSampler(torch.utils.data.RandomSampler):
@@ -171,13 +194,14 @@ class RobomimicLoader(LoaderBase):
     ) -> TensorDict:
         """A collated robomimic batch (``{"obs": {...}, "actions": ...}``) as a TensorDict.
 
-        Cameras stay as robomimic returns them, proprio and actions become float32, and
-        robomimic's ``obs["pad_mask"]`` ``[B, T, 1]`` becomes the bool ``"mask"``.
+        Cameras (uint8 ``[B, T, H, W, C]``) stay as robomimic returns them, proprio and
+        actions become float32, and robomimic's ``obs["pad_mask"]`` ``[B, T, 1]`` becomes
+        the bool ``"mask"``.
         """
         obs = batch["obs"]
         return TensorDict(
             {
-                "obs": {k: obs[k] if k in IMAGE_KEYS else obs[k].float() for k in obs_keys},
+                "obs": {k: obs[k] if _is_frames(obs[k]) else obs[k].float() for k in obs_keys},
                 "actions": batch["actions"].float(),
                 "mask": obs["pad_mask"].reshape(obs["pad_mask"].shape[:2]).bool(),
             },

@@ -242,6 +242,25 @@ def test_episode_subset_quarantine_and_selection(tmp_path, episode_factory):
         KnonikStorage(path, episodes=[9])
 
 
+def test_a_pickled_copy_keeps_the_view_when_the_quarantine_changes(tmp_path, episode_factory):
+    """A DataLoader worker unpickles the storage later: it must show the parent's
+    episodes, not the quarantine list of that moment (the sampler's step indices would
+    then name other episodes, or none)."""
+    path = tmp_path / "q"
+    with DatasetWriter(path) as w:
+        for i in range(3):
+            w.add_episode(episode_factory(10 + 5 * i, size=8, seed=i))
+    storage = KnonikStorage(path, cache="ram")
+    payload = pickle.dumps(storage)
+    Dataset(path).set_quarantine([0])  # e.g. `knonik score --write` meanwhile
+    clone = pickle.loads(payload)
+    assert clone.episode_ids.tolist() == [0, 1, 2] and len(clone) == len(storage) == 45
+    assert clone[[0, 12, 44]]["episode"].tolist() == [0, 1, 2]
+    assert KnonikStorage(path, cache="ram").episode_ids.tolist() == [1, 2]  # a new one hides 0
+    with DatasetWriter(path, append=True) as w:  # appended later: not in the copy's view
+        w.add_episode(episode_factory(7, size=8, seed=9))
+    assert len(pickle.loads(payload)) == 45
+
 def test_read_only_storage_refuses_writes(storage):
     rb = TensorDictReplayBuffer(storage=storage, batch_size=2)
     data = TensorDict({"actions": torch.zeros(3, 7)}, [3])

@@ -296,3 +296,27 @@ def test_robomimic_loader_finds_cameras_by_their_data_not_libero_names(tmp_path)
     assert frames.dtype == torch.uint8 and tuple(frames.shape) == (3, 4, 16, 16, 3)
     assert batch["obs", "ee_pos"].dtype == torch.float32
     assert batch["obs", "gripper_raw"].dtype == torch.float32  # uint8 low-dim: proprio
+
+
+@pytest.mark.parametrize("kind", ["memmap", "compressed"])
+def test_slice_loaders_keep_dataset_ids_and_refuse_an_all_quarantined_dataset(
+    kind, tmp_path, episode_factory
+):
+    from knonik_torchrl.errors import EpisodeNotFoundError
+    from knonik_torchrl.format import Dataset
+
+    path = tmp_path / "knk"
+    with DatasetWriter(path) as w:
+        for i in range(3):
+            w.add_episode(episode_factory(8, size=16, seed=i))
+    Dataset(path).set_quarantine([1])
+    loader = make_loader(kind, path, batch_size=2, seq_len=4, num_workers=0)
+    try:  # the episode ids are the dataset's (as KnonikStorage's), not 0..n-1
+        stored = loader.storage
+        assert sorted({int(stored[i]["episode"]) for i in range(len(stored))}) == [0, 2]
+    finally:
+        loader.close()
+    Dataset(path).set_quarantine([0, 1, 2])
+    with pytest.raises(EpisodeNotFoundError, match=re.escape(
+            "holds no episode to load (every episode is quarantined, or the source is empty)")):
+        make_loader(kind, path, batch_size=2, seq_len=4, num_workers=0)

@@ -20,9 +20,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from knonik_torchrl.errors import EpisodeNotFoundError
 from knonik_torchrl.loaders.base import LoaderBase, LoaderOptions
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS
-from knonik_torchrl.loaders.sources import Source, read_source_episodes
+from knonik_torchrl.loaders.sources import Source, iter_source_episodes
 
 __all__ = ["SliceLoader", "MemmapLoader", "CompressedLoader", "episode_tensordict"]
 
@@ -67,10 +68,13 @@ class SliceLoader(LoaderBase):
         from torchrl.data.replay_buffers.samplers import SliceSampler
 
         super().__init__(batch_size=batch_size, seq_len=seq_len, obs_keys=obs_keys)
-        episodes = [
-            episode_tensordict(arrays, i)
-            for i, arrays in enumerate(read_source_episodes(source, obs_keys))
-        ]
+        episodes = [episode_tensordict(a, i) for i, a in iter_source_episodes(source, obs_keys)]
+        if not episodes:
+            raise EpisodeNotFoundError(
+                f"{type(self).__name__}: {source} holds no episode to load (every episode "
+                "is quarantined, or the source is empty); release episodes with "
+                "Dataset(path).set_quarantine([...]) or pass another source"
+            )
         self.storage: Any = self._make_storage(sum(e.shape[0] for e in episodes))
         filler = TensorDictReplayBuffer(storage=self.storage)
         for td in episodes:

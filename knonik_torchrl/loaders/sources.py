@@ -15,7 +15,7 @@ import numpy as np
 from knonik_torchrl.errors import EpisodeNotFoundError
 from knonik_torchrl.loaders.keys import DEFAULT_OBS_KEYS, stored_keys
 
-__all__ = ["check_demo_keys", "hdf5_files", "read_source_episodes"]
+__all__ = ["check_demo_keys", "hdf5_files", "iter_source_episodes", "read_source_episodes"]
 
 Source = str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
 
@@ -68,14 +68,16 @@ def check_demo_keys(file: str, group: Any, keys: Sequence[str]) -> None:
         )
 
 
-def read_source_episodes(
+def iter_source_episodes(
     source: Source, obs_keys: Sequence[str] = DEFAULT_OBS_KEYS
-) -> Iterator[dict[str, np.ndarray]]:
-    """Episodes (``{"obs/<k>": ..., "actions": ...}``) of HDF5 files or a Knonik dataset.
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """``(episode id, arrays)`` of HDF5 files or a Knonik dataset.
 
-    HDF5 demos come in file order, then ``demo_<i>`` order (the order ``knonik convert``
-    writes them in); a Knonik dataset's episodes in index order, without its quarantined
-    ones (as ``KnonikStorage`` samples it).
+    A Knonik dataset's episodes come in index order, without its quarantined ones (as
+    ``KnonikStorage`` samples it), each with its index in the dataset (so ids skip the
+    quarantined ones, as ``KnonikStorage``'s ``"episode"`` does). HDF5 demos come in file
+    order, then ``demo_<i>`` order (the order ``knonik convert`` writes them in),
+    numbered from 0 across the files.
 
     Raises:
         KeyError: an HDF5 demo lacks a key (the message names the file and key).
@@ -88,13 +90,27 @@ def read_source_episodes(
         quarantined = ds.quarantined
         for i in range(len(ds)):
             if i not in quarantined:
-                yield ds.read_episode(i, keys=keys)
+                yield i, ds.read_episode(i, keys=keys)
         return
     import h5py
 
+    count = 0
     for file in hdf5_files(source):
         with h5py.File(file, "r") as f:
             demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[-1]))
             for demo in demos:
                 check_demo_keys(file, f[f"data/{demo}"], keys)
-                yield {k: f[f"data/{demo}/{k}"][()] for k in keys}
+                yield count, {k: f[f"data/{demo}/{k}"][()] for k in keys}
+                count += 1
+
+
+def read_source_episodes(
+    source: Source, obs_keys: Sequence[str] = DEFAULT_OBS_KEYS
+) -> Iterator[dict[str, np.ndarray]]:
+    """The arrays (``{"obs/<k>": ..., "actions": ...}``) of :func:`iter_source_episodes`.
+
+    Raises:
+        KeyError: an HDF5 demo lacks a key (the message names the file and key).
+    """
+    for _, arrays in iter_source_episodes(source, obs_keys):
+        yield arrays

@@ -659,11 +659,27 @@ class KnonikStorage(WritePath, StepStorage):
         state.pop("_budget", None)  # holds this storage's methods: rebuilt on unpickling
         state["_ingest"] = None  # a copy reads; only the original writes
         state["writable"] = False
+        # A copy (a DataLoader worker) shows exactly this view: the same episodes, not
+        # the dataset's quarantine list or episode count at the time it is unpickled
+        # (a parent sampler's step indices would then name other episodes).
+        state["episodes_requested"] = self._ids.tolist()
+        state["exclude_quarantined"] = False
+        dataset = self._dataset
+        state["_pickled_view"] = {
+            "episodes": state["episodes_requested"],
+            "checksums": [] if dataset is None else [
+                str(dataset.episode(int(i)).checksum) for i in self._ids
+            ],
+            "num_steps": self._num_steps,
+        }  # fmt: skip
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        view = state.pop("_pickled_view", None)
         Storage.__setstate__(self, state)
         _open_unpickled(self)
+        if view is not None:
+            _check_restored(self, view)
 
     def close(self) -> None:
         """Commit what ended (and, with ``on_close="commit"``, what is open), stop the

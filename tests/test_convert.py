@@ -21,7 +21,7 @@ from knonik_torchrl.envs.convert import (
     convert,
     export_hdf5,
 )
-from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError
+from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError, SchemaMismatchError
 from knonik_torchrl.format import Dataset
 
 TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
@@ -89,15 +89,20 @@ def test_lossless_roundtrip_is_bit_exact(libero_dir, tmp_path):
         _assert_files_equal(libero_dir / f.name, f)
 
 
-def test_resume_skips_present_episodes(libero_dir, tmp_path):
+def test_resume_skips_present_episodes(libero_dir, tmp_path, capsys):
     one = libero_dir / f"{TASK}_demo.hdf5"
     convert(one, tmp_path / "knk", preset="lossless", progress=False)
     assert len(Dataset(tmp_path / "knk")) == 2
     again = convert(libero_dir, tmp_path / "knk", preset="lossless", progress=False)
     assert (again.episodes, again.skipped) == (2, 2)
     assert len(Dataset(tmp_path / "knk")) == 4
-    with pytest.raises(ValueError, match=re.escape("written with preset 'lossless', not 'lossy'")):
+    with pytest.raises(SchemaMismatchError,
+                       match=re.escape("written with preset 'lossless', not 'lossy'")):
         convert(libero_dir, tmp_path / "knk", preset="lossy", progress=False)
+    from knonik_torchrl.cli import main  # the command line reports it as one line, rc 2
+
+    assert main(["convert", str(libero_dir), str(tmp_path / "knk"), "--preset", "lossy"]) == 2
+    assert "written with preset 'lossless', not 'lossy'" in capsys.readouterr().err
 
 
 def test_lossy_keeps_layout_and_non_image_arrays(libero_dir, tmp_path):

@@ -68,8 +68,10 @@ from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
+    InvalidArgumentError,
     InvalidEpisodeError,
     KnonikError,
+    SchemaMismatchError,
 )
 from knonik_torchrl.format.io import is_url
 from knonik_torchrl.format.presets import CodecPlan
@@ -477,14 +479,17 @@ def convert(
             "a Knonik dataset"
         )
     if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
-        raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
+        raise InvalidArgumentError(
+            f"source and destination are the same directory {str(srcp)!r}; convert into "
+            "another directory"
+        )
     if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
         check_destination(dstp)
     existing, writer = None, None
     if is_dataset(dstp, **remote):
         existing = Dataset(dstp, **remote)
         if existing.preset != preset:
-            raise ValueError(
+            raise SchemaMismatchError(
                 f"{str(dstp)!r} holds a dataset written with preset {existing.preset!r}, "
                 f"not {preset!r}; convert into a new directory or pass --preset "
                 f"{existing.preset}"

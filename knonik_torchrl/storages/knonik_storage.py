@@ -220,6 +220,39 @@ class KnonikStorageCheckpointer(StorageCheckpointerBase):
         storage.load_state_dict(json.loads(file.read_text()))
 
 
+def _view_record(storage: KnonikStorage) -> dict[str, Any]:
+    """What :func:`_check_restored` checks a reopened view against: its episodes, their
+    checksums and its step count."""
+    dataset = storage.dataset
+    return {
+        "episodes": storage.episode_ids.tolist(),
+        "checksums": [] if dataset is None else [
+            str(dataset.episode(int(i)).checksum) for i in storage.episode_ids
+        ],
+        "num_steps": storage._num_steps,  # not len(): no sync with the writer here
+    }  # fmt: skip
+
+
+#: per-process parts of a storage, rebuilt on unpickling (the budget holds its methods)
+_UNPICKLED = ("_dataset", "_cache_obj", "_buffers_obj", "_deferred_obj", "_workspace_memo",
+              "_budget")  # fmt: skip
+
+
+def _pickled_state(storage: KnonikStorage, state: dict[str, Any]) -> dict[str, Any]:
+    """A storage's pickled state: a reader (a copy reads; only the original writes) of
+    exactly this view, the same episodes, not the dataset's quarantine list or episode
+    count when a DataLoader worker unpickles it (a parent sampler's step indices would
+    then name other episodes); :func:`_check_restored` checks the copy against it."""
+    for name in _UNPICKLED:
+        state.pop(name, None)
+    state["_ingest"] = None
+    state["writable"] = False
+    state["episodes_requested"] = storage.episode_ids.tolist()
+    state["exclude_quarantined"] = False
+    state["_pickled_view"] = _view_record(storage)
+    return state
+
+
 def _open_unpickled(storage: KnonikStorage) -> None:
     """Reopen an unpickled storage; a ``memory://`` dataset another process cannot see
     is named as such, not as a missing manifest."""
@@ -650,29 +683,7 @@ class KnonikStorage(WritePath, StepStorage):
         self._bump_mutation_revision()
 
     def __getstate__(self) -> dict[str, Any]:
-        state = Storage.__getstate__(self)
-        state.pop("_dataset", None)
-        state.pop("_cache_obj", None)
-        state.pop("_buffers_obj", None)
-        state.pop("_deferred_obj", None)
-        state.pop("_workspace_memo", None)
-        state.pop("_budget", None)  # holds this storage's methods: rebuilt on unpickling
-        state["_ingest"] = None  # a copy reads; only the original writes
-        state["writable"] = False
-        # A copy (a DataLoader worker) shows exactly this view: the same episodes, not
-        # the dataset's quarantine list or episode count at the time it is unpickled
-        # (a parent sampler's step indices would then name other episodes).
-        state["episodes_requested"] = self._ids.tolist()
-        state["exclude_quarantined"] = False
-        dataset = self._dataset
-        state["_pickled_view"] = {
-            "episodes": state["episodes_requested"],
-            "checksums": [] if dataset is None else [
-                str(dataset.episode(int(i)).checksum) for i in self._ids
-            ],
-            "num_steps": self._num_steps,
-        }  # fmt: skip
-        return state
+        return _pickled_state(self, Storage.__getstate__(self))
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         view = state.pop("_pickled_view", None)

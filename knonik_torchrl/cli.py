@@ -8,6 +8,7 @@ imports happen inside the command functions so ``knonik --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,18 +19,50 @@ from knonik_torchrl.errors import KnonikError
 Command = Callable[[argparse.Namespace], int]
 
 
-def _parse_range(text: str) -> list[int]:
-    """Parse ``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` into a sorted list of ints."""
-    out: set[int] = set()
+def _parse_range(text: str, *, limit: int = 1_000_000) -> list[int]:
+    """Parse ``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` into a sorted list of ints.
+
+    At most ``limit`` ids: the size of each range is checked before it is built.
+
+    Examples:
+        >>> _parse_range("0-2,7")
+        [0, 1, 2, 7]
+        >>> _parse_range("0-x")
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentTypeError: '0-x' in '0-x' is not a number or a range of numbers; expected e.g. '0-9' or '0,3,5'
+        >>> _parse_range("0-99999999999")
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentTypeError: '0-99999999999' names 100000000000 ids, more than 1000000; give a smaller range
+    """  # noqa: E501
+    parts: list[tuple[int, int]] = []
+    count = 0
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out.update(range(int(lo), int(hi) + 1))
-        else:
-            out.add(int(part))
+        lo_text, dash, hi_text = part.partition("-")
+        try:
+            lo, hi = int(lo_text), int(hi_text if dash else lo_text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{part!r} in {text!r} is not a number or a range of numbers; expected e.g. "
+                "'0-9' or '0,3,5'"
+            ) from None
+        if hi < lo:
+            raise argparse.ArgumentTypeError(
+                f"{part!r} in {text!r} runs backwards; write LOW-HIGH, e.g. '{hi}-{lo}'"
+            )
+        count += hi - lo + 1
+        if count > limit:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} names {count} ids, more than {limit}; give a smaller range"
+            )
+        parts.append((lo, hi))
+    out: set[int] = set()
+    for lo, hi in parts:
+        out.update(range(lo, hi + 1))
     if not out:
         raise argparse.ArgumentTypeError(f"empty range {text!r}; expected e.g. '0-9' or '0,3,5'")
     return sorted(out)
@@ -485,7 +518,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
     x.add_argument("--crf", type=int, default=None,
                    help="constant rate factor; lower is better quality (default: LeRobot's 30, "
                    "or 20 for a dataset imported from LeRobot, whose frames are already "
-                   "lossy: re-exporting them kept 38.6 dB at 30 and 40.9 dB at 20 on LIBERO)")
+                   "lossy: re-exporting them kept 38.5 dB at 30 and 40.7 dB at 20 on LIBERO)")
     x.add_argument("--keys", nargs="+", default=None, metavar="KEY",
                    help="export only these keys (default: all)")
     x.add_argument("--overwrite", action="store_true",
@@ -777,7 +810,8 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
     )
     score.add_argument("--workers", type=_POSITIVE, default=1, metavar="N",
                        help="processes decoding and checking episodes (default 1)")
-    score.add_argument("--json", metavar="PATH", help="also write the full report as JSON")
+    score.add_argument("--json", metavar="PATH",
+                       help="also write the full report as JSON (its folder must exist)")
     score.add_argument("--all", action="store_true",
                        help="list every episode, not only the flagged ones")
     score.add_argument("--allow-failed", action="store_true",
@@ -797,7 +831,10 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
     score.add_argument(
         "--set", action="append", default=[], metavar="NAME=VALUE",
         help="any other threshold of knonik_torchrl.curation.ScoreThresholds, e.g. "
-        "--set max_path_jerk=0.01 --set jump_factor=8 (repeatable)",
+        "--set max_path_jerk=0.01 --set jump_factor=8 (repeatable); "
+        "--set value_ranges.KEY=LO,HI checks KEY's values against [LO, HI] whatever its "
+        "shape, and replaces the default ranges (LIBERO's units, checked only on keys of "
+        "LIBERO's per-step shape): name every key to check",
     )
     score.add_argument("--quarantine", metavar="FLAGS", type=_quarantine_flags,
                        help="comma-separated flags that quarantine an episode (default: "
@@ -830,7 +867,8 @@ def _register_curation(sub: argparse._SubParsersAction) -> None:
                      help="BDDL problem file for every episode whose metadata has none")
     ann.add_argument("--dry-run", action="store_true",
                      help="print the annotations' summary without storing them")
-    ann.add_argument("--json", metavar="PATH", help="also write every annotation as JSON")
+    ann.add_argument("--json", metavar="PATH",
+                     help="also write every annotation as JSON (its folder must exist)")
     ann.add_argument("--episodes", type=_parse_range, metavar="RANGE",
                      help="annotate only these episodes, e.g. '0-9'")
     _add_storage_options(ann)
@@ -859,6 +897,59 @@ def _quarantine_flags(text: str) -> frozenset[str]:
     return flags
 
 
+def _check_report_path(path: str | None) -> None:
+    """``--json PATH``: refuse, before any work, a report file that could not be written.
+
+    Raises:
+        InvalidArgumentError: PATH is a directory, its folder does not exist or is not
+            writable (names the path and the fix).
+    """
+    import os
+
+    from knonik_torchrl.errors import InvalidArgumentError
+
+    if path is None:
+        return
+    target = Path(path)
+    folder = target.parent
+    if target.is_dir():
+        raise InvalidArgumentError(f"--json {path!r} is a directory; name a file, e.g. "
+                                   f"{str(target / 'report.json')!r}")
+    if not folder.is_dir():
+        raise InvalidArgumentError(f"--json {path!r}: the folder {str(folder)!r} does not "
+                                   "exist; create it first or name a file in an existing one")
+    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        where = target if target.exists() else folder
+        raise InvalidArgumentError(f"--json {path!r}: {str(where)!r} is not writable by this "
+                                   "user; name a file in a writable folder")
+
+
+def _split_value_ranges(items: Sequence[str]) -> tuple[list[str], dict[str, tuple[float, float]]]:
+    """Take the ``value_ranges.KEY=LO,HI`` items out of ``--set`` items.
+
+    Examples:
+        >>> _split_value_ranges(["jump_factor=8", "value_ranges.obs/force=-50,50"])
+        (['jump_factor=8'], {'obs/force': (-50.0, 50.0)})
+    """
+    rest: list[str] = []
+    ranges: dict[str, tuple[float, float]] = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        prefix, dot, key = name.strip().partition(".")
+        if not dot or prefix.replace("-", "_") != "value_ranges":
+            rest.append(item)
+            continue
+        try:
+            lo, hi = (float(v) for v in value.split(","))
+        except ValueError:
+            lo = hi = float("nan")
+        if not key or not lo <= hi:
+            raise KnonikError(f"--set {item!r}: expected value_ranges.KEY=LO,HI with two "
+                              "numbers LO <= HI, e.g. value_ranges.actions=-3,3")
+        ranges[key] = (lo, hi)
+    return rest, ranges
+
+
 def _progress(desc: str) -> Any:
     from tqdm import tqdm
 
@@ -867,9 +958,10 @@ def _progress(desc: str) -> Any:
 
 def _cmd_score(args: argparse.Namespace) -> int:
     import json
+    import warnings
 
-    from knonik_torchrl.curation import ScoreThresholds, score_dataset
-    from knonik_torchrl.curation.report import format_table, summarize
+    from knonik_torchrl.curation import ScoreThresholds, ScoreThresholdWarning, score_dataset
+    from knonik_torchrl.curation.report import format_table, summarize, unchecked_summary
 
     changes: dict[str, object] = {
         "max_action_roughness": args.max_action_roughness,
@@ -880,15 +972,29 @@ def _cmd_score(args: argparse.Namespace) -> int:
     if args.allow_failed:
         changes["require_success"] = False
     defaults = ScoreThresholds()
-    changes.update(_parse_key_values("--set", args.set, ScoreThresholds))
+    items, ranges = _split_value_ranges(args.set)
+    changes.update(_parse_key_values("--set", items, ScoreThresholds))
+    if ranges:
+        changes["value_ranges"] = ranges
     if args.quarantine:
         changes["quarantine"] = args.quarantine
     th = defaults.replace(**changes)
-    scores = score_dataset(args.dataset, thresholds=th, write=args.write,
-                           workers=args.workers, episodes=args.episodes,
-                           progress=_progress("score"),
-                           storage_options=_parse_storage_options(args.storage_options))
+    _check_report_path(args.json)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ScoreThresholdWarning)
+        scores = score_dataset(args.dataset, thresholds=th, write=args.write,
+                               workers=args.workers, episodes=args.episodes,
+                               progress=_progress("score"),
+                               storage_options=_parse_storage_options(args.storage_options))
     print(format_table(scores, show_all=args.all))
+    for w in caught:
+        if issubclass(w.category, ScoreThresholdWarning):
+            print(f"knonik score: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    unchecked = unchecked_summary(scores)
+    if unchecked:
+        print(unchecked)
     print("stored in the dataset" if args.write else "dry run: nothing stored (use --write)")
     if args.json:
         report = {"dataset": args.dataset, "thresholds": th.to_dict(),
@@ -930,6 +1036,7 @@ def _cmd_annotate(args: argparse.Namespace) -> int:
 
     from knonik_torchrl.curation import annotate_dataset, load_describer
 
+    _check_report_path(args.json)
     describer = load_describer(args.vlm)
     bddl = None if args.bddl is None else _read_bddl(args.bddl)
     anns = annotate_dataset(args.dataset, describer=describer, bddl=bddl,
@@ -1032,6 +1139,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KnonikError as exc:
         print(f"knonik {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `knonik info DS | head`: the reader left, nothing to report
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,23 @@ def test_parse_range():
     assert _parse_range("0-2,7") == [0, 1, 2, 7]
     with pytest.raises(Exception, match=re.escape("empty range ''")):
         _parse_range("")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [("0-x", "'0-x' in '0-x' is not a number or a range of numbers; expected e.g. '0-9' or "
+      "'0,3,5'"),
+     ("1,-3", "'-3' in '1,-3' is not a number or a range of numbers"),
+     ("5-2", "'5-2' in '5-2' runs backwards; write LOW-HIGH, e.g. '2-5'"),
+     ("0-10,0-2000000000000", "'0-10,0-2000000000000' names 2000000000012 ids, more than "
+      "1000000; give a smaller range")],
+    ids=["not-a-number", "negative", "backwards", "too-large"],
+)
+def test_parse_range_errors_are_usage_errors(text, message):
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(message)):
+        _parse_range(text)
 
 
 @pytest.mark.parametrize("text", ["true", "TRUE", "Yes", "1", " yes "])
@@ -108,3 +127,23 @@ def test_bench_scripts_exist_for_every_name():
     for name in _BENCHMARKS:
         script = "study.py" if name == "study" else f"bench_{name}.py"
         assert (REPO / "benchmarks" / script).is_file(), script
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly():
+    """`knonik info DS | head`: a closed pipe is not an error worth a traceback."""
+    script = (
+        "import sys\n"
+        "from knonik_torchrl import cli\n"
+        "def flood(args):\n"
+        "    for _ in range(200000):\n"
+        "        print('x' * 80)\n"
+        "    return 0\n"
+        "cli._cmd_info = flood\n"
+        "sys.exit(cli.main(['info', 'unused']))\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.read(100)
+    proc.stdout.close()  # the reader leaves
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1 and "Traceback" not in err and "BrokenPipe" not in err

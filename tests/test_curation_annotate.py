@@ -102,3 +102,25 @@ def test_bddl_from_the_first_episode_of_the_same_source_file(tmp_path):
     other = TEXT.replace("alphabet_soup", "ketchup").replace("alphabet soup", "ketchup")
     anns = annotate_dataset(path, write=False, bddl=other)
     assert [a["target_object"] for a in anns] == ["alphabet soup", "alphabet soup", "ketchup"]
+
+
+def test_a_dataset_without_the_known_keys(tmp_path):
+    import numpy as np
+
+    T = 30
+    ep = {"action": np.zeros((T, 4)), "obs/state": np.zeros((T, 5))}  # none of NEEDED_KEYS
+    path = write_dataset(tmp_path / "ds", [ep])
+    (ann,) = annotate_dataset(path, write=False)
+    assert ann["phases"] == [{"phase": "approach", "start": 0, "end": T}]
+    assert ann["tags"] == []  # no gripper signal: nothing says it never grasped
+
+
+def test_a_describer_sees_the_first_camera_without_agentview(tmp_path):
+    ep = cached_episode(0)
+    ep["obs/front_image"] = ep.pop("obs/agentview_rgb")
+    del ep["obs/eye_in_hand_rgb"]
+    d = _Echo()
+    assert annotate_episode(ep, describer=d, key_frames=2)["description"].startswith("2 frames")
+    path = write_dataset(tmp_path / "ds", [ep])
+    (ann,) = annotate_dataset(path, describer=d, write=False)
+    assert ann["description"].startswith("4 frames")

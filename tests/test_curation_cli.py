@@ -76,3 +76,50 @@ def test_help_says_the_built_in_annotator_runs_without_a_model():
     assert "built-in annotator needs no model" in text
     assert "nothing is downloaded" in text
     assert "--write" in sub["score"].format_help()
+
+
+@pytest.mark.parametrize("command", ["score", "annotate"])
+def test_a_json_report_that_cannot_be_written_fails_before_any_work(dataset, capsys, tmp_path,
+                                                                     command):
+    report = tmp_path / "missing" / "r.json"
+    args = [command, dataset, "--json", str(report)] + (["--write"] if command == "score" else [])
+    assert main(args) == 2
+    assert capsys.readouterr().err == (
+        f"knonik {command}: error: --json {str(report)!r}: the folder "
+        f"{str(report.parent)!r} does not exist; create it first or name a file in an "
+        "existing one\n")
+    ds = Dataset(dataset)
+    assert ds.quarantined == frozenset()
+    assert not any({"curation", "annotation"} & set(ds.episode(i).metadata)
+                   for i in range(len(ds)))
+    assert main([command, dataset, "--json", str(tmp_path)]) == 2
+    assert "is a directory; name a file" in capsys.readouterr().err
+
+
+def test_score_names_the_checks_it_could_not_run(dataset, capsys):
+    assert main(["score", dataset]) == 0
+    out = capsys.readouterr().out
+    assert ("checks not run for lack of keys: cameras on 5/5 episodes (needs a uint8 image "
+            "key (T, H, W[, C]))") in out
+
+
+def test_score_warns_when_a_flag_hits_every_episode(tmp_path, capsys):
+    eps = [fail_episode(_lowdim(cached_episode(s))) for s in range(3)]
+    path = write_dataset(tmp_path / "failed", eps)
+    assert main(["score", path]) == 0
+    err = capsys.readouterr().err
+    assert "knonik score: warning: 'task_failed' flagged all 3 scored episodes" in err
+    assert main(["score", path, "--allow-failed"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_score_value_ranges_from_the_command_line(dataset, capsys):
+    assert main(["score", dataset, "--set", "value_ranges.actions=-0.01,0.01",
+                 "--quarantine", "out_of_range", "--write"]) == 0
+    out = capsys.readouterr().out
+    assert "outside value_ranges['actions']=(-0.01, 0.01)" in out
+    assert Dataset(dataset).quarantined == set(range(5))
+    assert main(["score", dataset, "--set", "value_ranges.actions=1"]) == 2
+    assert capsys.readouterr().err == (
+        "knonik score: error: --set 'value_ranges.actions=1': expected value_ranges.KEY=LO,HI "
+        "with two numbers LO <= HI, e.g. value_ranges.actions=-3,3\n")

@@ -74,3 +74,32 @@ def test_thresholds_control_near_duplicates():
     assert 1 in find_duplicates(prints)[0]
     strict = ScoreThresholds(near_duplicate_action=0.002)
     assert 1 not in find_duplicates(prints, strict)[0]
+
+
+def test_fingerprints_of_other_layouts_are_not_compared():
+    ep = cached_episode(0)
+    lowdim = {k: v for k, v in ep.items() if not k.endswith("_rgb")}
+    no_path = {k: v for k, v in lowdim.items() if k != "obs/ee_pos"}
+    prints = [fingerprint(e) for e in (lowdim, no_path, near_duplicate(no_path), lowdim)]
+    assert [fp.layout for fp in prints] == [("path", 3), ("actions", 7), ("actions", 7),
+                                            ("path", 3)]
+    matches, _ = find_duplicates(prints)
+    assert sorted((i, m.of, m.exact) for i, m in matches.items()) == [
+        (2, 1, False), (3, 0, True)]
+
+
+def test_infinite_values_never_match_and_raise_no_numpy_warning():
+    import warnings
+
+    ep = {k: v for k, v in cached_episode(1).items() if not k.endswith("_rgb")}
+    a = {k: v.copy() for k, v in ep.items()}
+    a["obs/ee_pos"][20:23] = np.inf
+    b = {k: v.copy() for k, v in ep.items()}
+    b["obs/ee_pos"][20:23] = -np.inf
+    b["actions"][5] = np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        matches, nearest = find_duplicates([fingerprint(ep), fingerprint(a), fingerprint(b)])
+        scores = uniqueness_scores([fingerprint(ep), fingerprint(a), fingerprint(b)])
+    assert 2 not in matches
+    assert all(np.isfinite(v) for s in scores for v in s.measures.values())

@@ -66,3 +66,10 @@ def test_boundaries_need_the_same_target_phase():
     assert boundary_agreement(np.array([0, 0, 2, 2]), np.array([0, 0, 1, 1])) == (0, 1)
     assert phase_boundaries(np.array([0, 1, 1, 3])) == [(1, 0, 1), (3, 1, 3)]
     assert phase_segments(np.array([1, 1])) == [{"phase": "grasp", "start": 0, "end": 2}]
+
+
+def test_empty_episode_and_no_gripper_signal():
+    empty = segment_phases({"actions": np.zeros((0, 7)), "obs/ee_pos": np.zeros((0, 3))})
+    assert empty.labels.shape == (0,) and empty.starts["approach"] is None
+    other = segment_phases({}, length=25)  # none of the keys it reads: all approach
+    assert other.labels.tolist() == [0] * 25 and other.starts["approach"] == 0

@@ -11,6 +11,7 @@ from curation_episodes import cached_episode, write_dataset
 
 from knonik_torchrl.curation import ScoreThresholds, read_scores, score_dataset, score_episodes
 from knonik_torchrl.curation.faults import FAULTS
+from knonik_torchrl.errors import InvalidArgumentError
 from knonik_torchrl.format import Dataset
 
 CLEAN = 12
@@ -158,3 +159,179 @@ def test_degenerate_episodes():
     dead = {"actions": np.full((12, 7), np.nan), "obs/ee_pos": np.full((12, 3), np.nan),
             "rewards": np.ones(12)}
     assert score_episodes([dead])[0].flags == {"nan_values"}
+
+
+def test_full_rescore_keeps_a_manual_quarantine(tmp_path, clean):
+    eps = [_no_cameras(e) for e in clean[:3]] + [FAULTS["failed_episode"][0](clean[3])]
+    path = write_dataset(tmp_path / "ds", [_no_cameras(e) for e in eps])
+    score_dataset(path, write=True)
+    ds = Dataset(path)
+    assert ds.quarantined == {3}
+    ds.set_quarantine(sorted(ds.quarantined | {1}))  # by hand: episode 1 is bad somehow
+    score_dataset(path, write=True)
+    assert Dataset(path).quarantined == {1, 3}
+    # the scorer's own verdict is released when the thresholds change, the manual one kept
+    score_dataset(path, write=True, thresholds=ScoreThresholds(require_success=False))
+    assert Dataset(path).quarantined == {1}
+    assert read_scores(path)[1]["quarantined"] is False
+
+
+def test_rescoring_a_duplicate_alone_keeps_its_verdict(tmp_path, clean):
+    eps = [clean[0], clean[1], FAULTS["exact_duplicate"][0](clean[0])]  # with cameras
+    path = write_dataset(tmp_path / "ds", eps)
+    score_dataset(path, write=True)
+    assert Dataset(path).quarantined == {2}
+    (again,) = score_dataset(path, write=True, episodes=[2])
+    assert again.flags == {"exact_duplicate"} and again.duplicate_of == 0
+    assert again.reasons["exact_duplicate"] == "identical content to episode 0"
+    assert Dataset(path).quarantined == {2}
+    # positions in a subset are not episode ids: the reason names the dataset's episode
+    (_, dup) = score_dataset(path, episodes=[1, 2])
+    assert dup.duplicate_of == 0
+
+
+def test_a_flag_on_every_episode_warns():
+    from knonik_torchrl.curation import ScoreThresholdWarning
+
+    failed = [{"actions": np.full((20, 7), 0.1 * k), "rewards": np.zeros(20)} for k in range(3)]
+    with pytest.warns(ScoreThresholdWarning, match=re.escape(
+            "'task_failed' flagged all 3 scored episodes (e.g. episode 0: the task was not "
+            "completed (rewards never positive)): the thresholds most likely do not fit this "
+            "dataset (other units, robot or task) rather than every episode being bad; adjust "
+            "require_success (ScoreThresholds; knonik score --set NAME=VALUE), or leave "
+            "task_failed out of ScoreThresholds.quarantine")):
+        score_episodes(failed)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ScoreThresholdWarning)
+        score_episodes(failed[:2])  # two episodes are too few to tell
+
+
+def test_default_ranges_apply_only_to_libero_shapes():
+    T = 20
+    r = np.r_[np.zeros(T - 1), 1.0]
+    wide = {"actions": np.full((T, 4), 2.5), "rewards": r}  # another robot, other units
+    libero = {"actions": np.full((T, 7), 2.5), "rewards": r}
+    assert "out_of_range" not in score_episodes([wide])[0].flags
+    assert "out_of_range" in score_episodes([libero])[0].flags
+    th = ScoreThresholds(value_ranges={"actions": (-2.0, 2.0)})  # explicit: any shape
+    assert "out_of_range" in score_episodes([wide], thresholds=th)[0].flags
+
+
+def test_scores_record_the_checks_that_ran(tmp_path, clean):
+    from knonik_torchrl.curation import CHECKS
+
+    full = score_episodes([clean[0]])[0]
+    assert full.checked == sorted(set(CHECKS) - {"timestamps"})
+    bare = score_episodes([{"action": np.zeros((20, 4)), "reward": np.ones(20)}])[0]
+    assert "idle" not in bare.checked and "success" not in bare.checked
+    assert bare.checked == ["exact_duplicates", "finite_values", "length"]
+    path = write_dataset(tmp_path / "ds", [_no_cameras(clean[0])])
+    score_dataset(path, write=True)
+    assert "cameras" not in read_scores(path)[0]["checked"]
+    assert "idle" in read_scores(path)[0]["checked"]
+
+
+def test_empty_episodes_and_mixed_layouts_do_not_crash():
+    empty = {"actions": np.zeros((0, 7)), "obs/ee_pos": np.zeros((0, 3)), "rewards": np.zeros(0)}
+    assert score_episodes([empty])[0].flags == {"too_short", "task_failed"}
+    with_path = {"actions": np.zeros((30, 7)), "obs/ee_pos": np.zeros((30, 3)),
+                 "rewards": np.ones(30)}
+    no_path = {"actions": np.zeros((30, 7)), "rewards": np.ones(30)}
+    scores = score_episodes([with_path, no_path, {k: v.copy() for k, v in no_path.items()}])
+    assert [s.flags for s in scores] == [set(), set(), {"exact_duplicate"}]
+    assert scores[2].duplicate_of == 1
+
+
+def test_repeated_flag_keeps_every_reason():
+    ep = {"actions": np.zeros((20, 7)), "obs/ee_pos": np.zeros((20, 3)), "rewards": np.ones(20)}
+    ep["actions"][3] = np.nan
+    ep["obs/ee_pos"][5:7] = np.inf
+    (s,) = score_episodes([ep])
+    assert s.reasons["nan_values"] == (
+        "actions: 1 steps with NaN/inf values (longest run steps 3-4); "
+        "obs/ee_pos: 2 steps with NaN/inf values (longest run steps 5-7)")
+
+
+@pytest.mark.parametrize(
+    "field, value, error, message",
+    [("max_idle_steps", -1, InvalidArgumentError,
+      "ScoreThresholds.max_idle_steps=-1: expected a finite number >= 0"),
+     ("jump_factor", float("nan"), InvalidArgumentError,
+      "ScoreThresholds.jump_factor=nan: expected a finite number >= 0"),
+     ("max_path_jerk", float("inf"), InvalidArgumentError,
+      "ScoreThresholds.max_path_jerk=inf: expected a finite number >= 0"),
+     ("min_length", "10", TypeError, "ScoreThresholds.min_length='10': expected int, got str"),
+     ("value_ranges", {"actions": (1.0, -1.0)}, InvalidArgumentError,
+      "ScoreThresholds.value_ranges['actions']=(1.0, -1.0): expected (low, high) with "
+      "low <= high")],
+    ids=["negative", "nan", "inf", "not-a-number", "reversed-range"],
+)
+def test_thresholds_refuse_bad_values(field, value, error, message):
+    with pytest.raises(error, match=re.escape(message)):
+        ScoreThresholds(**{field: value})
+
+
+def test_hash_frames_is_gone():
+    with pytest.raises(TypeError, match="hash_frames"):
+        ScoreThresholds(hash_frames=16)  # documented but never used: removed
+
+
+def test_a_read_only_dataset_fails_before_scoring(tmp_path, clean, monkeypatch):
+    import errno
+    import os
+
+    from knonik_torchrl.curation import scores as scores_mod
+    from knonik_torchrl.errors import ReadOnlyDatasetError
+
+    path = write_dataset(tmp_path / "ds", [_no_cameras(clean[0])])
+    real_open = os.open
+
+    def refuse(file, flags, *args, **kwargs):  # what a read-only mount or another owner does
+        if str(file).endswith(".manifest.lock"):
+            raise PermissionError(errno.EROFS, "Read-only file system", str(file))
+        return real_open(file, flags, *args, **kwargs)
+
+    def never(*args):
+        raise AssertionError("scored before the write check")
+
+    monkeypatch.setattr(os, "open", refuse)
+    monkeypatch.setattr(scores_mod, "_analyze_stored", never)
+    lock = os.path.join(path, ".manifest.lock")
+    with pytest.raises(ReadOnlyDatasetError, match=re.escape(
+            f"{lock}: cannot open the manifest lock for writing (Read-only file system), so "
+            f"the dataset {path} cannot be changed")):
+        score_dataset(path, write=True)
+    with pytest.raises(ReadOnlyDatasetError):
+        Dataset(path).set_quarantine([0])
+    monkeypatch.undo()
+    assert len(score_dataset(path)) == 1  # a dry run needs no write access
+
+
+@pytest.mark.parametrize(
+    "ids, error, message",
+    [([1.5], TypeError, "quarantine id 1.5 is a float, not an int; pass integer episode "
+      "indices"),
+     ([True], TypeError, "quarantine id True is a bool, not an int"),
+     ([-1], IndexError, "quarantine id -1 out of range; the dataset has 2 episodes (ids 0..1)"),
+     ([2], IndexError, "quarantine id 2 out of range")],
+    ids=["float", "bool", "negative", "too-large"],
+)
+def test_set_quarantine_refuses_what_is_not_an_episode_id(tmp_path, clean, ids, error, message):
+    path = write_dataset(tmp_path / "ds", [_no_cameras(clean[0])] * 2)
+    ds = Dataset(path)
+    ds.set_quarantine([np.int64(1)])
+    with pytest.raises(error, match=re.escape(f"{path}: {message}")):
+        ds.set_quarantine(ids)
+    assert Dataset(path).quarantined == {1}
+    with pytest.raises(TypeError, match=re.escape(f"{path}: episode 0.5 is a float, not an int")):
+        ds.update_metadata(0.5, {"x": 1})  # type: ignore[arg-type]
+
+
+def test_read_scores_of_a_url(clean):
+    pytest.importorskip("fsspec")
+    url = "memory://curation-read-scores/ds"
+    write_dataset(url, [_no_cameras(clean[0]), _no_cameras(clean[1])])
+    score_dataset(url, write=True, storage_options={})
+    assert sorted(read_scores(url, storage_options={})) == [0, 1]

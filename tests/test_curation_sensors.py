@@ -87,3 +87,40 @@ def test_timestamp_gap(ep):
     assert "timestamp_gap" not in sensor_score(dict(ep, timestamps=t)).reasons
     t[40:] += 0.5
     assert "timestamp_gap" in sensor_score(dict(ep, timestamps=t)).reasons
+
+
+def _moving_gray(T=30, level=10.0, channels=None):
+    t = np.arange(T)[:, None, None]
+    xx = np.arange(32)[None, None, :]
+    frames = np.clip(level + 8 * np.sin(0.3 * xx + 0.5 * t), 0, 255).astype(np.uint8)
+    frames = np.broadcast_to(frames, (T, 32, 32)).copy()
+    return frames if channels is None else np.repeat(frames[..., None], channels, axis=-1)
+
+
+@pytest.mark.parametrize("channels", [None, 1, 3, 4], ids=["HW", "HW1", "RGB", "RGBA"])
+def test_grey_and_rgba_cameras_read_as_their_grey_level(channels):
+    from knonik_torchrl.curation._signals import to_gray
+
+    frames = _moving_gray(channels=channels)
+    assert np.allclose(to_gray(frames), _moving_gray().astype(np.float32), atol=0.01)
+    # a dim (mean ~10 grey levels) camera is not black, whatever its channel count
+    s = sensor_score({"obs/cam": frames, "actions": np.zeros((30, 7))})
+    assert "black_frames" not in s.reasons, s.reasons
+
+
+def test_zeros_of_a_still_arm_are_no_dropout():
+    T = 40
+    actions = np.zeros((T, 7))
+    force = np.zeros((T, 3))
+    force[25:] = 1.5  # a contact sensor: 0 until the gripper touches something
+    assert "sensor_dropout" not in sensor_score({"actions": actions, "obs/force": force}).reasons
+    actions[:, 0] = 0.8  # the same zeros while the arm is commanded to move: a dropout
+    s = sensor_score({"actions": actions, "obs/force": force})
+    assert s.reasons["sensor_dropout"] == (
+        "obs/force: all zeros for 25 steps (0-25) while the arm was commanded to move")
+
+
+def test_default_ranges_only_on_libero_shapes(ep):
+    wide = np.full((len(ep["actions"]), 4), 3.0)  # 4-d actions in other units
+    assert "out_of_range" not in sensor_score(dict(ep, actions=wide)).reasons
+    assert "value_ranges" not in sensor_score({"actions": wide}).checked

@@ -23,27 +23,31 @@ from knonik_torchrl.curation.phases import (
     phase_boundaries,
     segment_phases,
 )
-from knonik_torchrl.curation.report import FLAGS, EpisodeScore, SubScore
+from knonik_torchrl.curation.report import CHECKS, FLAGS, EpisodeScore, SubScore
 from knonik_torchrl.curation.scores import (
     analyze_episode,
+    check_writable,
     read_scores,
     score_dataset,
     score_episodes,
     write_scores,
 )
-from knonik_torchrl.curation.thresholds import ScoreThresholds
+from knonik_torchrl.curation.thresholds import ScoreThresholds, ScoreThresholdWarning
 from knonik_torchrl.curation.vlm import Describer, TemplateDescriber, load_describer
 
 __all__ = [
     "EpisodeScore",
     "SubScore",
     "FLAGS",
+    "CHECKS",
     "ScoreThresholds",
+    "ScoreThresholdWarning",
     "analyze_episode",
     "score_episodes",
     "score_dataset",
     "write_scores",
     "read_scores",
+    "check_writable",
     "dhash",
     "Fingerprint",
     "fingerprint",

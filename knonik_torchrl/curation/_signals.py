@@ -10,6 +10,7 @@ import numpy as np
 __all__ = [
     "true_runs",
     "longest_run",
+    "flat2d",
     "to_gray",
     "frame_deltas",
     "step_speed",
@@ -46,15 +47,40 @@ def longest_run(mask: np.ndarray) -> tuple[int, int]:
     return max(runs, key=lambda r: (r[1] - r[0], -r[0]))
 
 
+#: ITU-R BT.601 luma weights of R, G, B
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def flat2d(x: np.ndarray) -> np.ndarray:
+    """A (T, ...) array as (T, D) with ``D`` the product of the per-step shape.
+
+    Unlike ``reshape(len(x), -1)`` this works for a 0-step episode too.
+
+    Examples:
+        >>> flat2d(np.zeros((0, 2, 3))).shape, flat2d(np.zeros(4)).shape
+        ((0, 6), (4, 1))
+    """
+    a = np.asarray(x)
+    return a.reshape(a.shape[0], int(np.prod(a.shape[1:], dtype=np.int64)))
+
+
 def to_gray(frames: np.ndarray, *, size: int | None = None) -> np.ndarray:
     """(T, H, W[, C]) uint8 frames -> (T, h, w) float32 luma, block-averaged to ``size``.
 
-    ``size`` (when given) is the side of the output; H and W are cropped to a multiple
-    of the block so the averaging is exact.
+    One or two channels (grey, grey + alpha): the first channel is the grey level;
+    three or more (RGB, RGBA): the BT.601 luma of the first three. ``size`` (when
+    given) is the side of the output; H and W are cropped to a multiple of the block
+    so the averaging is exact.
+
+    Examples:
+        >>> g = np.full((1, 2, 2, 1), 200, np.uint8)
+        >>> float(to_gray(g)[0, 0, 0]), float(to_gray(np.repeat(g, 4, axis=-1))[0, 0, 0])
+        (200.0, 200.0)
     """
     f = np.asarray(frames)
     if f.ndim == 4:
-        f = f.astype(np.float32) @ np.array([0.299, 0.587, 0.114], dtype=np.float32)[: f.shape[-1]]
+        f = f[..., 0].astype(np.float32) if f.shape[-1] < 3 else (
+            f[..., :3].astype(np.float32) @ LUMA)
     else:
         f = f.astype(np.float32)
     if size is None:
@@ -78,7 +104,8 @@ def step_speed(pos: np.ndarray) -> np.ndarray:
     p = np.asarray(pos, dtype=np.float64)
     if p.shape[0] < 2:
         return np.zeros(0)
-    d = np.linalg.norm(np.diff(p, axis=0).reshape(p.shape[0] - 1, -1), axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: NaN, set to 0 below
+        d = np.linalg.norm(flat2d(np.diff(p, axis=0)), axis=1)
     return np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
 
 
@@ -96,7 +123,7 @@ def sample_indices(length: int, count: int) -> np.ndarray:
 
 def resample(x: np.ndarray, count: int) -> np.ndarray:
     """Linearly resample a (T, D) series to (count, D) over normalised time."""
-    a = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
+    a = flat2d(np.asarray(x, dtype=np.float64))
     if a.shape[0] == 1:
         return np.repeat(a, count, axis=0)
     src = np.linspace(0.0, 1.0, a.shape[0])

@@ -54,10 +54,13 @@ def completion_score(
     out = SubScore("completion")
     length = len(next(iter(arrays.values()))) if arrays else 0
     out.measure("length", length)
+    out.ran("length")
     if length < th.min_length:
         out.flag(TOO_SHORT, f"{length} steps, fewer than min_length={th.min_length}")
     ok = episode_success(arrays, metadata)
     out.measure("success", -1 if ok is None else float(ok))
+    if ok is not None:
+        out.ran("success")
     if ok is False and th.require_success:
         src = "metadata success=False" if metadata and "success" in metadata else (
             "rewards never positive" if "rewards" in arrays else "dones never set")

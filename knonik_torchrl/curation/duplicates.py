@@ -4,18 +4,22 @@ end-effector paths, action sequences and perceptual frame hashes all within a th
 Each episode is reduced once to a small :class:`Fingerprint` (a digest, 64-bit
 difference hashes of its frames, its path and actions as float32); the comparison of
 all pairs then touches only fingerprints, so a 500-episode dataset compares in seconds.
-Of two duplicates the later episode is flagged and the earlier one is kept.
+Of two duplicates the later episode is flagged and the earlier one is kept. Episodes
+are compared only with episodes of the same key layout (the same series, end-effector
+path or actions, of the same width): a dataset mixing layouts compares each group
+within itself. NaN/inf values (flagged ``nan_values`` by the sensor check) never match.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from knonik_torchrl.curation._signals import resample, to_gray
+from knonik_torchrl.curation._signals import flat2d, resample, to_gray
 from knonik_torchrl.curation.report import EXACT_DUPLICATE, NEAR_DUPLICATE, SubScore
 from knonik_torchrl.curation.thresholds import ScoreThresholds, soft_score
 
@@ -72,9 +76,20 @@ class Fingerprint:
         """The path (the actions without one) resampled to a fixed number of points, for
         the cheap first pass."""
         series = self.path if self.path is not None else self.actions
-        if series is None or self.length == 0:
+        if series is None or self.length == 0 or series.shape[1] == 0:
             return None
-        return resample(np.nan_to_num(series), _COARSE_POINTS).astype(np.float32).ravel()
+        with np.errstate(over="ignore", invalid="ignore"):  # inf: a huge, finite distance
+            return resample(np.nan_to_num(series), _COARSE_POINTS).astype(np.float32).ravel()
+
+    @property
+    def layout(self) -> tuple[str, int]:
+        """What :attr:`coarse` is made of: ``("path" | "actions" | "", width)``; only
+        fingerprints of one layout are compared."""
+        if self.path is not None:
+            return ("path", int(self.path.shape[1]))
+        if self.actions is not None:
+            return ("actions", int(self.actions.shape[1]))
+        return ("", 0)
 
 
 def fingerprint(
@@ -106,8 +121,8 @@ def fingerprint(
         length=length,
         digest=h.hexdigest(),
         hashes=hashes,
-        path=None if path is None else np.asarray(path, np.float32).reshape(length, -1),
-        actions=None if act is None else np.asarray(act, np.float32).reshape(length, -1),
+        path=None if path is None else flat2d(np.asarray(path, np.float32)),
+        actions=None if act is None else flat2d(np.asarray(act, np.float32)),
     )
 
 
@@ -131,8 +146,17 @@ class DuplicateMatch:
 
 
 def _rms(a: np.ndarray, b: np.ndarray) -> float:
-    d = np.nan_to_num(a.astype(np.float64) - b.astype(np.float64))
-    return float(np.sqrt((d**2).sum(axis=1).mean())) if d.size else 0.0
+    # inf - inf is NaN (set to 0), inf - x overflows to a huge distance: both handled
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.nan_to_num(a.astype(np.float64) - b.astype(np.float64))
+        return float(np.sqrt((d**2).sum(axis=1).mean())) if d.size else 0.0
+
+
+def _ratio(value: float, limit: float) -> float:
+    """``value / limit``; a limit of 0 matches only a distance of exactly 0."""
+    if limit > 0:
+        return value / limit
+    return 0.0 if value <= 0 else math.inf
 
 
 def _compare(a: Fingerprint, b: Fingerprint, th: ScoreThresholds) -> DuplicateMatch | None:
@@ -167,8 +191,8 @@ def _compare(a: Fingerprint, b: Fingerprint, th: ScoreThresholds) -> DuplicateMa
             _popcount(a.hashes[k][sa : sa + n] ^ b.hashes[k][sb : sb + n]).mean() / 64.0
             for k in common
         ]))
-    dist = max(path / th.near_duplicate_path, act / th.near_duplicate_action,
-               frame / th.near_duplicate_frame)
+    dist = max(_ratio(path, th.near_duplicate_path), _ratio(act, th.near_duplicate_action),
+               _ratio(frame, th.near_duplicate_frame))
     return DuplicateMatch(-1, -1, False, off, path, act, frame, dist)
 
 
@@ -195,20 +219,30 @@ def find_duplicates(
                 matches[i] = DuplicateMatch(i, j, True, frame_distance=m.frame_distance)
                 nearest[i] = 0.0
     coarse = [fp.coarse for fp in prints]
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i, c in enumerate(coarse):
+        if c is not None:
+            groups.setdefault(prints[i].layout, []).append(i)
+    for (kind, _), have in groups.items():
+        _near_pass(prints, [coarse[i] for i in have], have, kind == "path", th, matches, nearest)
+    return matches, nearest
+
+
+def _near_pass(prints: Sequence[Fingerprint], coarse: Sequence[np.ndarray | None],
+               have: list[int], with_path: bool, th: ScoreThresholds,
+               matches: dict[int, DuplicateMatch], nearest: dict[int, float]) -> None:
+    """The near-duplicate search among fingerprints ``have`` of one layout (in place)."""
     lengths = np.array([fp.length for fp in prints])
-    have = [i for i, c in enumerate(coarse) if c is not None]
-    if not have:
-        return matches, nearest
     mat = np.stack([c for c in coarse if c is not None]).reshape(len(have), _COARSE_POINTS, -1)
     # cheap pass: paths resampled to a fixed length within 5 cm (what a shift of
     # duplicate_shift steps can add at a few cm per step), or actions within 10x threshold
-    with_path = prints[have[0]].path is not None  # a dataset has one schema
     loose = max(0.05, 10 * th.near_duplicate_path) if with_path else max(
         0.5, 10 * th.near_duplicate_action)
     for row, i in enumerate(have):
         if i in matches or row == 0:
             continue
-        d = np.sqrt(((mat[:row] - mat[row]) ** 2).sum(axis=2).mean(axis=1))
+        with np.errstate(over="ignore", invalid="ignore"):  # inf/NaN: never below loose
+            d = np.sqrt(((mat[:row] - mat[row]) ** 2).sum(axis=2).mean(axis=1))
         cand = [have[c] for c in np.flatnonzero(d < loose)
                 if abs(int(lengths[have[c]]) - int(lengths[i])) <= 2 * th.duplicate_shift]
         for j in cand:
@@ -219,28 +253,36 @@ def find_duplicates(
             if m.distance < 1.0 and (i not in matches or m.distance < matches[i].distance):
                 matches[i] = DuplicateMatch(i, j, False, m.offset, m.path_rms, m.action_rms,
                                             m.frame_distance, m.distance)
-    return matches, nearest
 
 
 def uniqueness_scores(
-    prints: Sequence[Fingerprint], thresholds: ScoreThresholds | None = None
+    prints: Sequence[Fingerprint], thresholds: ScoreThresholds | None = None,
+    *, episodes: Sequence[int] | None = None,
 ) -> list[SubScore]:
     """Sub-score ``uniqueness`` per episode: 0 for an exact copy, below 0.5 (with
-    ``near_duplicate``) for a near one, 1 for an episode far from every earlier one."""
+    ``near_duplicate``) for a near one, 1 for an episode far from every earlier one.
+
+    ``episodes`` (increasing) are the episode ids of ``prints``, used in the reasons and
+    in ``measures["duplicate_of"]`` (default: the positions)."""
+    ids = list(range(len(prints))) if episodes is None else [int(e) for e in episodes]
     matches, nearest = find_duplicates(prints, thresholds)
     out = []
     for i in range(len(prints)):
         s = SubScore("uniqueness")
-        if i in nearest:
+        s.ran("exact_duplicates")
+        if prints[i].coarse is not None:
+            s.ran("near_duplicates")
+        if i in nearest and math.isfinite(nearest[i]):
             s.measure("nearest_distance", nearest[i])
             s.value = 1.0 - soft_score(nearest[i], 1.0) if nearest[i] > 0 else 0.0
         m = matches.get(i)
         if m is not None:
-            s.measure("duplicate_of", m.of)
+            of = ids[m.of]
+            s.measure("duplicate_of", of)
             if m.exact:
-                s.flag(EXACT_DUPLICATE, f"identical content to episode {m.of}")
+                s.flag(EXACT_DUPLICATE, f"identical content to episode {of}")
             else:
-                s.flag(NEAR_DUPLICATE, f"near duplicate of episode {m.of} (offset {m.offset} "
+                s.flag(NEAR_DUPLICATE, f"near duplicate of episode {of} (offset {m.offset} "
                        f"steps: path RMS {m.path_rms * 1000:.2f} mm, action RMS "
                        f"{m.action_rms:.4f}, frame hashes {m.frame_distance:.3f} of bits)",
                        value=s.value)

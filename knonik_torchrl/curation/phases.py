@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from knonik_torchrl.curation._signals import true_runs
+from knonik_torchrl.curation._signals import flat2d, true_runs
 
 __all__ = [
     "PHASE_NAMES",
@@ -47,13 +47,18 @@ def _finger_width(arrays: Mapping[str, np.ndarray]) -> np.ndarray | None:
     if "obs/gripper_states" not in arrays:
         return None
     g = np.nan_to_num(np.asarray(arrays["obs/gripper_states"], dtype=np.float64))
-    return np.abs(g.reshape(len(g), -1)).sum(axis=1)
+    return np.abs(flat2d(g)).sum(axis=1)
+
+
+def has_gripper_signal(arrays: Mapping[str, np.ndarray]) -> bool:
+    """Whether the episode says when the gripper closes (``actions`` or the finger width)."""
+    return "actions" in arrays or "obs/gripper_states" in arrays
 
 
 def _closed_command(arrays: Mapping[str, np.ndarray]) -> np.ndarray | None:
     if "actions" in arrays:
-        a = np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64))
-        return a.reshape(len(a), -1)[:, -1] > 0
+        a = flat2d(np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64)))
+        return a[:, -1] > 0 if a.shape[1] else np.zeros(len(a), dtype=bool)
     width = _finger_width(arrays)
     if width is not None:  # closing fingers: width below the midpoint
         lo, hi = float(width.min()), float(width.max())
@@ -77,8 +82,7 @@ def _onset(arrays: Mapping[str, np.ndarray], start: int, stop: int, *, lift: boo
     if stop <= start:
         return None
     if "actions" in arrays:
-        a = np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64))
-        a = a.reshape(len(a), -1)
+        a = flat2d(np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64)))
         arm = a[start:stop, : max(1, a.shape[1] - 1)]
         moving = arm[:, 2] > command if (lift and arm.shape[1] >= 3) else (
             np.abs(arm).max(axis=1) > command)
@@ -90,8 +94,8 @@ def _onset(arrays: Mapping[str, np.ndarray], start: int, stop: int, *, lift: boo
         if moving.size and moving[-1]:
             return stop - 1
         return None
-    if "obs/ee_pos" in arrays:
-        z = np.asarray(arrays["obs/ee_pos"], dtype=np.float64)[:, 2]
+    if "obs/ee_pos" in arrays and flat2d(arrays["obs/ee_pos"]).shape[1] >= 3:
+        z = flat2d(np.asarray(arrays["obs/ee_pos"], dtype=np.float64))[:, 2]
         if not np.isfinite(z).any():
             return None
         z = np.nan_to_num(z, nan=float(np.nanmedian(z)))
@@ -110,6 +114,7 @@ def segment_phases(
     min_closed_steps: int = 3,
     command: float = 0.3,
     rise: float = 0.004,
+    length: int | None = None,
 ) -> PhaseSegmentation:
     """Label every step of a pick-and-place episode with its phase.
 
@@ -122,6 +127,8 @@ def segment_phases(
         command: arm command magnitude (action units) that counts as moving.
         rise: without actions, a lift is a rise faster than ``rise / 4`` metres per step
             (and than a third of the fastest rise of the stretch).
+        length: the episode's steps (default: the length of its first array); needed
+            when ``arrays`` holds none of the keys above (then it is all approach).
 
     Returns:
         A :class:`PhaseSegmentation`; an episode whose gripper never closes is all
@@ -134,7 +141,8 @@ def segment_phases(
         [0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3, 3, 4, 4, 4]
     """
     closed = _closed_command(arrays)
-    length = len(next(iter(arrays.values()))) if arrays else 0
+    if length is None:
+        length = len(next(iter(arrays.values()))) if arrays else 0
     labels = np.zeros(length, dtype=np.int8)
     starts: dict[str, int | None] = dict.fromkeys(PHASE_NAMES)
     starts["approach"] = 0 if length else None

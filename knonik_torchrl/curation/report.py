@@ -12,6 +12,7 @@ __all__ = [
     "SubScore",
     "EpisodeScore",
     "FLAGS",
+    "CHECKS",
     "TASK_FAILED",
     "TOO_SHORT",
     "JERKY_ACTIONS",
@@ -29,6 +30,7 @@ __all__ = [
     "NEAR_DUPLICATE",
     "summarize",
     "format_table",
+    "unchecked_summary",
 ]
 
 TASK_FAILED = "task_failed"
@@ -63,6 +65,22 @@ FLAGS: dict[str, tuple[str, ...]] = {
     "uniqueness": (EXACT_DUPLICATE, NEAR_DUPLICATE),
 }
 
+#: every check, with the data it needs: a check whose keys an episode lacks does not
+#: run (and raises nothing); :attr:`EpisodeScore.checked` lists those that ran
+CHECKS: dict[str, str] = {
+    "length": "any array",
+    "success": "rewards, dones or metadata['success']",
+    "action_smoothness": "actions",
+    "path_smoothness": "obs/ee_pos",
+    "idle": "obs/ee_pos",
+    "cameras": "a uint8 image key (T, H, W[, C])",
+    "finite_values": "a float key",
+    "value_ranges": "a key of value_ranges (the LIBERO defaults: LIBERO's per-step shape)",
+    "sensor_dropout": "actions and a float obs/ key",
+    "timestamps": "timestamps, timestamp, obs/timestamps or obs/timestamp",
+    "exact_duplicates": "any array",
+    "near_duplicates": "obs/ee_pos or actions",
+}
 
 
 def selected_episodes(episodes: Iterable[int] | None, count: int, where: str) -> list[int]:
@@ -104,11 +122,29 @@ class SubScore:
     value: float = 1.0
     reasons: dict[str, str] = field(default_factory=dict)
     measures: dict[str, float] = field(default_factory=dict)
+    checked: list[str] = field(default_factory=list)
 
     def flag(self, flag: str, reason: str, *, value: float = 0.0) -> None:
-        """Raise ``flag`` and lower the sub-score to at most ``value`` (< 0.5)."""
-        self.reasons.setdefault(flag, reason)
+        """Raise ``flag`` and lower the sub-score to at most ``value`` (< 0.5); a flag
+        raised again (another key, another camera) adds its reason after a ``"; "``.
+
+        Examples:
+            >>> s = SubScore("sensors")
+            >>> s.flag("nan_values", "actions: 1 step"); s.flag("nan_values", "states: 2 steps")
+            >>> s.reasons
+            {'nan_values': 'actions: 1 step; states: 2 steps'}
+        """
+        old = self.reasons.get(flag)
+        if old is None:
+            self.reasons[flag] = reason
+        elif reason not in old.split("; "):
+            self.reasons[flag] = f"{old}; {reason}"
         self.value = min(self.value, value)
+
+    def ran(self, check: str) -> None:
+        """Record that the check ``check`` (a name of :data:`CHECKS`) ran."""
+        if check not in self.checked:
+            self.checked.append(check)
 
     def measure(self, name: str, value: float) -> None:
         self.measures[name] = float(value)
@@ -137,6 +173,7 @@ class EpisodeScore:
         reasons: one sentence per flag saying what was measured where.
         measures: raw measurements (roughness, idle steps, distances, ...).
         duplicate_of: the earlier episode this one duplicates, if any.
+        checked: the checks of :data:`CHECKS` that ran (the others lacked their keys).
     """
 
     episode: int
@@ -147,6 +184,7 @@ class EpisodeScore:
     reasons: dict[str, str] = field(default_factory=dict)
     measures: dict[str, float] = field(default_factory=dict)
     duplicate_of: int | None = None
+    checked: list[str] = field(default_factory=list)
 
     @property
     def completion(self) -> float:
@@ -174,6 +212,7 @@ class EpisodeScore:
             "subscores": {k: round(v, 6) for k, v in self.subscores.items()},
             "reasons": dict(sorted(self.reasons.items())),
             "duplicate_of": self.duplicate_of,
+            "checked": sorted(self.checked),
         }
 
     @classmethod
@@ -181,9 +220,12 @@ class EpisodeScore:
                 duplicate_of: int | None = None) -> EpisodeScore:
         reasons: dict[str, str] = {}
         measures: dict[str, float] = {}
+        checked: set[str] = set()
         for p in parts:
-            reasons.update(p.reasons)
+            for flag, why in p.reasons.items():
+                reasons[flag] = f"{reasons[flag]}; {why}" if flag in reasons else why
             measures.update({f"{p.name}.{k}": v for k, v in p.measures.items()})
+            checked.update(p.checked)
         subscores = {p.name: float(p.value) for p in parts}
         flags = set(reasons)
         score = min(subscores.values()) if subscores else 1.0
@@ -197,6 +239,7 @@ class EpisodeScore:
             reasons=reasons,
             measures=measures,
             duplicate_of=duplicate_of,
+            checked=sorted(checked),
         )
 
 
@@ -238,3 +281,17 @@ def format_table(scores: list[EpisodeScore], *, show_all: bool = False) -> str:
     rows.append(f"{summ['episodes']} episodes, {summ['flagged']} flagged, "
                 f"{len(summ['quarantined'])} quarantined" + (f" ({per})" if per else ""))
     return "\n".join(rows)
+
+
+def unchecked_summary(scores: list[EpisodeScore]) -> str | None:
+    """One line naming the checks that did not run for lack of keys (``None`` if all ran).
+
+    Examples:
+        >>> s = EpisodeScore(0, 1.0, set(), False, {}, checked=sorted(set(CHECKS) - {"idle"}))
+        >>> print(unchecked_summary([s, s]))
+        checks not run for lack of keys: idle on 2/2 episodes (needs obs/ee_pos)
+    """
+    missing = {c: sum(c not in s.checked for s in scores) for c in CHECKS}
+    parts = [f"{c} on {k}/{len(scores)} episodes (needs {CHECKS[c]})"
+             for c, k in missing.items() if k]
+    return f"checks not run for lack of keys: {'; '.join(parts)}" if parts else None

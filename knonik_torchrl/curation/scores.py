@@ -10,6 +10,7 @@ exclude_quarantined=True)`` honours.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -21,9 +22,14 @@ from knonik_torchrl.curation.duplicates import Fingerprint, fingerprint, uniquen
 from knonik_torchrl.curation.report import EpisodeScore, SubScore, selected_episodes
 from knonik_torchrl.curation.sensors import camera_stats, sensor_score
 from knonik_torchrl.curation.smoothness import smoothness_score
-from knonik_torchrl.curation.thresholds import ScoreThresholds
+from knonik_torchrl.curation.thresholds import (
+    FLAG_THRESHOLDS,
+    ScoreThresholds,
+    ScoreThresholdWarning,
+)
 
-__all__ = ["analyze_episode", "score_episodes", "score_dataset", "write_scores", "read_scores"]
+__all__ = ["analyze_episode", "score_episodes", "score_dataset", "write_scores", "read_scores",
+           "check_writable"]
 
 METADATA_KEY = "curation"
 
@@ -44,22 +50,60 @@ def analyze_episode(
         smoothness_score(arrays, th),
         sensor_score(arrays, th, stats=stats),
     ]
-    return parts, fingerprint(arrays, gray={k: s.gray for k, s in stats.items()})
+    return parts, _fingerprint(arrays, stats)
+
+
+def _fingerprint(arrays: Mapping[str, np.ndarray],
+                 stats: Mapping[str, Any] | None = None) -> Fingerprint:
+    """The fingerprint of ``arrays`` made from the checks' grey thumbnails, as every
+    fingerprint compared in one search must be."""
+    stats = camera_stats(arrays) if stats is None else stats
+    return fingerprint(arrays, gray={k: s.gray for k, s in stats.items()})
+
+
+#: a flag on every one of at least this many scored episodes raises ScoreThresholdWarning
+UNIFORM_FLAG_EPISODES = 3
 
 
 def _combine(
     analyses: Sequence[tuple[list[SubScore], Fingerprint]], th: ScoreThresholds,
-    indices: Sequence[int] | None = None,
+    indices: Sequence[int] | None = None, *, others: Mapping[int, Fingerprint] | None = None,
 ) -> list[EpisodeScore]:
-    uniq = uniqueness_scores([fp for _, fp in analyses], th)
+    """Add the uniqueness sub-score and combine. ``others``: fingerprints of episodes not
+    scored here that the scored ones are compared with too (they get no score)."""
+    idx = list(range(len(analyses))) if indices is None else [int(i) for i in indices]
+    prints = {i: fp for i, (_, fp) in zip(idx, analyses, strict=True)}
+    prints.update({i: fp for i, fp in (others or {}).items() if i not in prints})
+    order = sorted(prints)
+    uniq = dict(zip(order, uniqueness_scores([prints[i] for i in order], th, episodes=order),
+                    strict=True))
     out = []
-    for n, ((parts, _), u) in enumerate(zip(analyses, uniq, strict=True)):
+    for i, (parts, _) in zip(idx, analyses, strict=True):
+        u = uniq[i]
         dup = u.measures.get("duplicate_of")
-        idx = n if indices is None else indices[n]
-        of = None if dup is None else (int(dup) if indices is None else indices[int(dup)])
-        out.append(EpisodeScore.combine(idx, [*parts, u], quarantine=th.quarantine,
-                                        duplicate_of=of))
+        out.append(EpisodeScore.combine(i, [*parts, u], quarantine=th.quarantine,
+                                        duplicate_of=None if dup is None else int(dup)))
     return out
+
+
+def _warn_uniform_flags(scores: Sequence[EpisodeScore], *, stacklevel: int) -> None:
+    """:class:`ScoreThresholdWarning` for each flag raised on every scored episode."""
+    if len(scores) < UNIFORM_FLAG_EPISODES:
+        return
+    for flag in sorted(set.intersection(*(s.flags for s in scores))):
+        fields = FLAG_THRESHOLDS.get(flag, ())
+        setting = "--set value_ranges.KEY=LO,HI" if fields == ("value_ranges",) else (
+            "--set NAME=VALUE")
+        fix = (f"adjust {' or '.join(fields)} (ScoreThresholds; knonik score {setting}), or "
+               if fields else "no threshold decides it: ")
+        warnings.warn(
+            f"{flag!r} flagged all {len(scores)} scored episodes (e.g. episode "
+            f"{scores[0].episode}: {scores[0].reasons.get(flag, '')}): the thresholds most "
+            "likely do not fit this dataset (other units, robot or task) rather than every "
+            f"episode being bad; {fix}leave {flag} out of ScoreThresholds.quarantine "
+            "(knonik score --quarantine FLAGS)",
+            ScoreThresholdWarning, stacklevel=stacklevel + 1,
+        )
 
 
 def score_episodes(
@@ -70,6 +114,9 @@ def score_episodes(
 ) -> list[EpisodeScore]:
     """Score in-memory episodes (each a dict of arrays keyed like a stored episode).
 
+    Warns:
+        ScoreThresholdWarning: one flag hit every episode (of at least three).
+
     Examples:
         >>> ep = {"actions": np.zeros((30, 7)), "rewards": np.r_[np.zeros(29), 1]}
         >>> [s.flags for s in score_episodes([ep, {k: v.copy() for k, v in ep.items()}])]
@@ -78,7 +125,9 @@ def score_episodes(
     th = thresholds or ScoreThresholds()
     eps = list(episodes)
     metas = list(metadata) if metadata is not None else [None] * len(eps)
-    return _combine([analyze_episode(e, m, th) for e, m in zip(eps, metas, strict=True)], th)
+    scores = _combine([analyze_episode(e, m, th) for e, m in zip(eps, metas, strict=True)], th)
+    _warn_uniform_flags(scores, stacklevel=2)
+    return scores
 
 
 def _analyze_stored(
@@ -121,10 +170,17 @@ def score_dataset(
 
     Keyword Args:
         thresholds: the checks' thresholds (defaults: :class:`ScoreThresholds`).
-        write: store ``metadata["curation"]`` per episode and replace the manifest's
-            quarantine list with the quarantined episodes.
+        write: store ``metadata["curation"]`` per episode and update the manifest's
+            quarantine list (see :func:`write_scores`: entries set by hand are kept).
+            Checked before anything is scored: a dataset that cannot be written raises
+            at once.
         workers: processes decoding and checking episodes in parallel (1 = in process).
-        episodes: score only these indices (duplicates are then searched among them only).
+        episodes: score only these indices. Duplicates are searched among them and,
+            for an episode whose stored score names an earlier ``duplicate_of`` not
+            among them, that episode too (re-read and compared with the current
+            thresholds), so a partial re-score keeps a duplicate's verdict; duplicates
+            of episodes outside ``episodes`` are not searched for otherwise (that would
+            read every episode).
         progress: wraps the per-episode iterator, e.g. ``lambda it, n: tqdm(it, total=n)``.
         storage_options: options of the filesystem of a dataset URL (``s3://``...).
 
@@ -134,6 +190,9 @@ def score_dataset(
     Raises:
         EpisodeNotFoundError: ``path`` is not a dataset.
         ReadOnlyDatasetError: ``write=True`` on a dataset that cannot be written.
+
+    Warns:
+        ScoreThresholdWarning: one flag hit every scored episode (of at least three).
     """
     from knonik_torchrl.format import Dataset
 
@@ -141,6 +200,8 @@ def score_dataset(
     root = os.fspath(path)
     ds = Dataset(root, storage_options=storage_options)
     idx = selected_episodes(episodes, len(ds), repr(root))
+    if write:
+        check_writable(root, storage_options)
     jobs = [(root, i, th, storage_options) for i in idx]
     wrap = progress or (lambda it, n: it)
     if workers > 1 and len(jobs) > 1:
@@ -152,28 +213,92 @@ def score_dataset(
             analyses = [_analyze_stored(j) for j in wrap(jobs, len(jobs))]
         finally:
             _OPEN.pop(root, None)
-    scores = _combine(analyses, th, idx)
+    others = {j: _fingerprint(ds.read_episode(j)) for j in _unscored_originals(ds, idx)}
+    scores = _combine(analyses, th, idx, others=others)
+    _warn_uniform_flags(scores, stacklevel=2)
     if write:
         write_scores(ds, scores)
     return scores
 
 
+def _stored(ds: Any, i: int) -> Mapping[str, Any]:
+    meta = ds.episode(i).metadata.get(METADATA_KEY)
+    return meta if isinstance(meta, Mapping) else {}
+
+
+def _unscored_originals(ds: Any, idx: Sequence[int]) -> list[int]:
+    """Earlier episodes that the stored scores of ``idx`` name as ``duplicate_of``, and
+    that are not among ``idx``."""
+    chosen = set(idx)
+    out = set()
+    for i in idx:
+        of = _stored(ds, i).get("duplicate_of")
+        if isinstance(of, int) and not isinstance(of, bool) and 0 <= of < i and of not in chosen:
+            out.add(of)
+    return sorted(out)
+
+
+def check_writable(path: str | os.PathLike[str],
+                   storage_options: Mapping[str, Any] | None = None) -> None:
+    """Fail early when a commit to the local dataset ``path`` could not be written.
+
+    Takes the manifest lock as every commit does, and checks that the directories a
+    commit writes (the dataset's and its ``segments/``) are writable. On an object store
+    nothing is probed: a refused write there names the URL (``ObjectStoreAccessError``).
+
+    Raises:
+        ReadOnlyDatasetError: the lock file cannot be opened for writing, or a directory
+            is not writable (names the path and the fix).
+    """
+    from knonik_torchrl.errors import ReadOnlyDatasetError
+    from knonik_torchrl.format.dataset import _manifest_lock
+    from knonik_torchrl.format.io import get_filesystem
+    from knonik_torchrl.format.manifest import SEGMENTS_DIR
+
+    fs, root = get_filesystem(path, storage_options)
+    local = fs.local_path(root)
+    if local is None:
+        return
+    with _manifest_lock(fs, root):
+        for d in (local, os.path.join(local, SEGMENTS_DIR)):
+            if os.path.isdir(d) and not os.access(d, os.W_OK):
+                raise ReadOnlyDatasetError(
+                    f"{d}: not writable by this user, so the dataset {local} cannot be "
+                    "changed (scores, annotations and the quarantine list are commits to it): "
+                    "make it writable, or copy the dataset somewhere writable and use the copy"
+                )
+
+
 def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
     """Store scores in episode metadata and the quarantine list in the manifest of ``ds``.
 
-    Episodes not in ``scores`` keep their metadata and quarantine state.
+    Episodes not in ``scores`` keep their metadata and quarantine state. The new list
+    holds every episode the scores quarantine, plus each listed episode the scores do
+    not quarantine whose entry did not come from the scorer: its stored
+    ``metadata["curation"]["quarantined"]`` is not ``True`` (never scored, or added by
+    hand with ``Dataset.set_quarantine`` after a score). Only the scorer's own earlier
+    verdicts are released; take a manual entry out with ``Dataset.set_quarantine``.
+
+    Two commits (the metadata, then the list): the Dataset API has no single commit
+    of both.
     """
-    ds.update_metadata_many({s.episode: {METADATA_KEY: s.to_metadata()} for s in scores})
     scored = {s.episode for s in scores}
-    keep = {i for i in ds.quarantined if i not in scored}
+    keep = {i for i in ds.quarantined
+            if i not in scored or _stored(ds, i).get("quarantined") is not True}
+    ds.update_metadata_many({s.episode: {METADATA_KEY: s.to_metadata()} for s in scores})
     ds.set_quarantine(sorted(keep | {s.episode for s in scores if s.quarantined}))
 
 
-def read_scores(path: str | os.PathLike[str]) -> dict[int, dict[str, Any]]:
-    """The stored ``metadata["curation"]`` of every scored episode of a dataset."""
+def read_scores(
+    path: str | os.PathLike[str], *, storage_options: Mapping[str, Any] | None = None
+) -> dict[int, dict[str, Any]]:
+    """The stored ``metadata["curation"]`` of every scored episode of a dataset.
+
+    ``storage_options`` configure the filesystem of a dataset URL (``s3://``...).
+    """
     from knonik_torchrl.format import Dataset
 
-    ds = Dataset(os.fspath(path))
+    ds = Dataset(os.fspath(path), storage_options=storage_options)
     out = {}
     for i in range(len(ds)):
         meta = ds.episode(i).metadata.get(METADATA_KEY)

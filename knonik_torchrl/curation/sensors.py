@@ -4,10 +4,11 @@ values, stuck (dropped) proprioceptive sensors, and timestamp gaps."""
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
-from knonik_torchrl.curation._signals import frame_deltas, step_speed, to_gray, true_runs
+from knonik_torchrl.curation._signals import flat2d, frame_deltas, step_speed, to_gray, true_runs
 from knonik_torchrl.curation.report import (
     BLACK_FRAMES,
     FRAME_JUMP,
@@ -20,7 +21,7 @@ from knonik_torchrl.curation.report import (
 )
 from knonik_torchrl.curation.thresholds import ScoreThresholds
 
-__all__ = ["camera_keys", "camera_stats", "CameraStats", "sensor_score"]
+__all__ = ["camera_keys", "schema_camera_keys", "camera_stats", "CameraStats", "sensor_score"]
 
 #: float sensors whose exact repetition while the arm is commanded to move means a dropout
 STUCK_KEYS = ("obs/ee_pos", "obs/joint_states")
@@ -31,16 +32,21 @@ CHECK_SIZE = 64
 CHANGE_LEVEL = 10.0
 
 
+def _is_image(dtype: Any, step: tuple[int, ...]) -> bool:
+    """uint8 with a per-step shape (H, W) or (H, W, 1|3|4), H and W at least 8."""
+    if np.dtype(dtype) != np.uint8 or len(step) not in (2, 3) or min(step[:2]) < 8:
+        return False
+    return len(step) == 2 or step[-1] in (1, 3, 4)
+
+
 def camera_keys(arrays: Mapping[str, np.ndarray]) -> list[str]:
     """Keys holding images: uint8 (T, H, W) or (T, H, W, 1|3|4) with H, W >= 8."""
-    out = []
-    for k, v in arrays.items():
-        if v.dtype != np.uint8 or v.ndim not in (3, 4) or min(v.shape[1:3]) < 8:
-            continue
-        if v.ndim == 4 and v.shape[-1] not in (1, 3, 4):
-            continue
-        out.append(k)
-    return sorted(out)
+    return sorted(k for k, v in arrays.items() if _is_image(v.dtype, tuple(v.shape[1:])))
+
+
+def schema_camera_keys(schema: Mapping[str, Any]) -> list[str]:
+    """:func:`camera_keys` of a dataset's schema (``{key: ArraySpec}``, per-step shapes)."""
+    return sorted(k for k, spec in schema.items() if _is_image(spec.dtype, tuple(spec.shape)))
 
 
 class CameraStats:
@@ -73,6 +79,8 @@ def _motion(arrays: Mapping[str, np.ndarray]) -> np.ndarray | None:
 
 def _check_cameras(arrays, stats, th: ScoreThresholds, out: SubScore) -> None:
     motion = _motion(arrays)
+    if stats:
+        out.ran("cameras")
     for key, st in stats.items():
         d = st.deltas
         if d.size == 0:
@@ -112,15 +120,15 @@ def _check_cameras(arrays, stats, th: ScoreThresholds, out: SubScore) -> None:
 
 def _check_values(arrays: Mapping[str, np.ndarray], th: ScoreThresholds, out: SubScore) -> None:
     arm = None
-    if "actions" in arrays:
-        a = np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64))
-        a = a.reshape(len(a), -1)
+    if "actions" in arrays and flat2d(arrays["actions"]).shape[1]:
+        a = flat2d(np.nan_to_num(np.asarray(arrays["actions"], dtype=np.float64)))
         arm = np.abs(a[:, :-1] if a.shape[1] > 1 else a).max(axis=1)
     for key in sorted(arrays):
         v = arrays[key]
         if v.dtype.kind != "f":
             continue
-        flat = v.reshape(len(v), -1)
+        out.ran("finite_values")
+        flat = flat2d(v)
         bad = ~np.isfinite(flat).all(axis=1)
         if bad.any():
             runs = true_runs(bad)
@@ -128,21 +136,30 @@ def _check_values(arrays: Mapping[str, np.ndarray], th: ScoreThresholds, out: Su
             out.measure(f"nan_steps.{key}", int(bad.sum()))
             out.flag(NAN_VALUES, f"{key}: {int(bad.sum())} steps with NaN/inf values "
                      f"(longest run steps {s}-{e})")
-        if key in th.value_ranges:
-            lo, hi = th.value_ranges[key]
+        bounds = th.range_for(key, tuple(v.shape[1:]))
+        if bounds is not None:
+            out.ran("value_ranges")
+            lo, hi = bounds
             fin = flat[np.isfinite(flat)]
             if fin.size and (fin.min() < lo - 1e-6 or fin.max() > hi + 1e-6):
                 out.flag(OUT_OF_RANGE, f"{key}: values in [{fin.min():.4g}, {fin.max():.4g}] "
                          f"outside value_ranges[{key!r}]=({lo}, {hi})")
-        if not key.startswith("obs/") or len(flat) < th.stuck_min_steps:
+        if not key.startswith("obs/") or arm is None:
             continue
+        out.ran("sensor_dropout")
+        if len(flat) < th.stuck_min_steps:
+            continue
+        # all zeros is a dropout only while the arm is commanded to move: force
+        # sensors, contact flags and the like read 0 for long stretches legitimately
         zero = (flat == 0).all(axis=1)
-        zero_runs = [r for r in true_runs(zero) if r[1] - r[0] >= th.stuck_min_steps]
-        if zero_runs and not zero.all():
-            s, e = zero_runs[0]
-            out.flag(SENSOR_DROPOUT, f"{key}: all zeros for {e - s} steps ({s}-{e})")
-        if key in STUCK_KEYS and arm is not None:
-            same = (np.diff(flat, axis=0) == 0).all(axis=1)
+        for s, e in true_runs(zero):
+            if e - s >= th.stuck_min_steps and not zero.all() and arm[s:e].mean() > 0.3:
+                out.flag(SENSOR_DROPOUT, f"{key}: all zeros for {e - s} steps ({s}-{e}) "
+                         "while the arm was commanded to move")
+                break
+        if key in STUCK_KEYS:
+            with np.errstate(invalid="ignore"):  # inf - inf is NaN: not "the same value"
+                same = (np.diff(flat, axis=0) == 0).all(axis=1)
             for s, e in true_runs(same):
                 if e - s + 1 >= th.stuck_min_steps and arm[s : e + 1].mean() > 0.3:
                     out.flag(SENSOR_DROPOUT, f"{key}: the same value for {e - s + 1} steps "
@@ -152,9 +169,10 @@ def _check_values(arrays: Mapping[str, np.ndarray], th: ScoreThresholds, out: Su
 
 def _check_timestamps(arrays: Mapping[str, np.ndarray], th: ScoreThresholds, out: SubScore) -> None:
     for key in TIMESTAMP_KEYS:
-        if key not in arrays or len(arrays[key]) < 3:
+        if key not in arrays or len(arrays[key]) < 3 or not flat2d(arrays[key]).shape[1]:
             continue
-        t = np.asarray(arrays[key], dtype=np.float64).reshape(len(arrays[key]), -1)[:, 0]
+        out.ran("timestamps")
+        t = flat2d(np.asarray(arrays[key], dtype=np.float64))[:, 0]
         dt = np.diff(t)
         med = float(np.median(dt))
         if med <= 0 or (dt <= 0).any() or (dt > th.max_timestamp_gap * med).any():

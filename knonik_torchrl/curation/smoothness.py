@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from knonik_torchrl.curation._signals import longest_run, step_speed
+from knonik_torchrl.curation._signals import flat2d, longest_run, step_speed
 from knonik_torchrl.curation.report import (
     GRIPPER_CHATTER,
     IDLE,
@@ -36,7 +36,7 @@ def action_roughness(actions: np.ndarray) -> float:
         >>> round(action_roughness(np.hstack([np.sin(t * 3)] * 7)), 4)
         0.0028
     """
-    a = _finite(actions).reshape(len(actions), -1)
+    a = flat2d(_finite(actions))
     arm = a[:, :-1] if a.shape[1] > 1 else a
     if arm.shape[0] < 3:
         return 0.0
@@ -45,7 +45,7 @@ def action_roughness(actions: np.ndarray) -> float:
 
 def path_jerk(pos: np.ndarray) -> float:
     """Median norm of the third difference of a (T, 3) end-effector path, metres."""
-    p = _finite(pos).reshape(len(pos), -1)
+    p = flat2d(_finite(pos))
     if p.shape[0] < 4:
         return 0.0
     return float(np.median(np.linalg.norm(np.diff(p, n=3, axis=0), axis=1)))
@@ -58,7 +58,10 @@ def gripper_switches(actions: np.ndarray) -> int:
         >>> gripper_switches(np.array([[-1.0], [-1], [1], [1], [-1]]))
         2
     """
-    g = np.sign(_finite(actions).reshape(len(actions), -1)[:, -1])
+    a = flat2d(_finite(actions))
+    if a.shape[1] == 0:
+        return 0
+    g = np.sign(a[:, -1])
     g = g[g != 0]
     return int(np.count_nonzero(g[1:] != g[:-1])) if g.size > 1 else 0
 
@@ -80,6 +83,7 @@ def smoothness_score(
     th = thresholds or ScoreThresholds()
     out = SubScore("smoothness")
     if "actions" in arrays:
+        out.ran("action_smoothness")
         rough = action_roughness(arrays["actions"])
         out.limit("action_roughness", rough, th.max_action_roughness, JERKY_ACTIONS,
                   f"actions: median second difference {rough:.4f} > "
@@ -90,12 +94,14 @@ def smoothness_score(
             out.flag(GRIPPER_CHATTER, f"actions: the gripper command switched {switches} times "
                      f"> max_gripper_switches={th.max_gripper_switches}")
     if "obs/ee_pos" in arrays:
+        out.ran("path_smoothness")
         jerk = path_jerk(arrays["obs/ee_pos"])
         out.limit("path_jerk", jerk, th.max_path_jerk, JERKY_MOTION,
                   f"obs/ee_pos: median third difference {jerk:.5f} m > "
                   f"max_path_jerk={th.max_path_jerk}")
     idle = idle_mask(arrays, idle_speed=th.idle_speed)
     if idle is not None:
+        out.ran("idle")
         s, e = longest_run(idle)
         out.limit("idle_steps", e - s, th.max_idle_steps, IDLE,
                   f"obs/ee_pos: idle for {e - s} steps ({s}-{e}) > "

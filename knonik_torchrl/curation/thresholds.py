@@ -8,18 +8,46 @@ threshold gives a sub-score of 0.5 and raises the check's flag, so "flagged" and
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+import math
+import numbers
+from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ScoreThresholds", "soft_score"]
+__all__ = ["ScoreThresholds", "ScoreThresholdWarning", "LIBERO_RANGES", "FLAG_THRESHOLDS",
+           "soft_score"]
+
+#: the default value ranges, in LIBERO's units: each applies only to a key of LIBERO's
+#: per-step shape (7-d delta actions in [-1, 1], 2 finger joints, a 3-d position in metres)
+LIBERO_RANGES: dict[str, tuple[tuple[int, ...], tuple[float, float]]] = {
+    "actions": ((7,), (-1.0, 1.0)),
+    "obs/gripper_states": ((2,), (-0.2, 0.2)),
+    "obs/ee_pos": ((3,), (-5.0, 5.0)),
+}
+
+#: the thresholds that decide each flag (what to adjust when a flag hits every episode)
+FLAG_THRESHOLDS: dict[str, tuple[str, ...]] = {
+    "task_failed": ("require_success",),
+    "too_short": ("min_length",),
+    "jerky_actions": ("max_action_roughness",),
+    "jerky_motion": ("max_path_jerk",),
+    "gripper_chatter": ("max_gripper_switches",),
+    "idle": ("max_idle_steps", "idle_speed"),
+    "frozen_camera": ("frozen_min_steps", "frozen_max_changed", "frozen_min_motion"),
+    "black_frames": ("black_max_mean", "black_min_steps"),
+    "frame_jump": ("jump_factor", "jump_min_delta"),
+    "nan_values": (),
+    "out_of_range": ("value_ranges",),
+    "sensor_dropout": ("stuck_min_steps",),
+    "timestamp_gap": ("max_timestamp_gap",),
+    "exact_duplicate": (),
+    "near_duplicate": ("near_duplicate_path", "near_duplicate_action", "near_duplicate_frame"),
+}
 
 
-def _default_ranges() -> dict[str, tuple[float, float]]:
-    return {
-        "actions": (-1.0, 1.0),
-        "obs/gripper_states": (-0.2, 0.2),
-        "obs/ee_pos": (-5.0, 5.0),
-    }
+class ScoreThresholdWarning(UserWarning):
+    """One flag hit every scored episode (of at least three): the thresholds most likely
+    do not fit the dataset (other units, robot or task) rather than every episode being
+    bad. The message names the flag, the count and the threshold to adjust."""
 
 
 @dataclass(frozen=True)
@@ -50,8 +78,11 @@ class ScoreThresholds:
             percentile change, and above ``jump_min_delta`` grey levels, is a ``frame_jump``.
         jump_min_delta: see above.
         stuck_min_steps: a float sensor repeating the exact same vector (or all zeros) this
-            many steps while the arm moves is a ``sensor_dropout``.
-        value_ranges: inclusive ``(low, high)`` per key; values outside flag ``out_of_range``.
+            many steps while the arm is commanded to move is a ``sensor_dropout``.
+        value_ranges: inclusive ``(low, high)`` per key, whatever its shape; values outside
+            flag ``out_of_range``. ``None`` (the default): :data:`LIBERO_RANGES`, each only
+            on a key of LIBERO's per-step shape, so a dataset in other units (or of
+            another robot) is not flagged by ranges meant for LIBERO.
         max_timestamp_gap: a step of a ``timestamps`` key longer than this many median steps
             flags ``timestamp_gap``.
         min_length: episodes shorter than this are ``too_short``.
@@ -64,7 +95,6 @@ class ScoreThresholds:
             LIBERO-Object demos of one task came as close as 1.4 mm, 0.008 and 0.039 (so
             the path decides); a re-recorded copy with 0.1 mm sensor noise measured 0.17 mm,
             0.005 and 0.034.
-        hash_frames: frames per camera sampled for the perceptual hashes.
         quarantine: flag names that quarantine an episode (default: every flag).
     """
 
@@ -83,15 +113,60 @@ class ScoreThresholds:
     jump_factor: float = 6.0
     jump_min_delta: float = 40.0
     stuck_min_steps: int = 5
-    value_ranges: dict[str, tuple[float, float]] = field(default_factory=_default_ranges)
+    value_ranges: dict[str, tuple[float, float]] | None = None
     max_timestamp_gap: float = 2.5
     min_length: int = 10
     duplicate_shift: int = 6
     near_duplicate_path: float = 0.0005
     near_duplicate_action: float = 0.015
     near_duplicate_frame: float = 0.06
-    hash_frames: int = 16
     quarantine: frozenset[str] | None = None
+
+    def __post_init__(self) -> None:
+        """Refuse thresholds no check could use: negative, NaN or infinite numbers, bad ranges.
+
+        Raises:
+            TypeError: a numeric threshold that is not a number (names the field).
+            InvalidArgumentError: a negative or non-finite one, or a range that is not
+                ``(low, high)`` with ``low <= high`` (names the field and the value).
+        """
+        from knonik_torchrl.errors import InvalidArgumentError
+
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.type not in ("int", "float"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise TypeError(f"ScoreThresholds.{f.name}={value!r}: expected {f.type}, got "
+                                f"{type(value).__name__}")
+            if not math.isfinite(value) or value < 0:
+                raise InvalidArgumentError(
+                    f"ScoreThresholds.{f.name}={value!r}: expected a finite number >= 0; every "
+                    "threshold is a count, a distance or a factor: pass a value >= 0"
+                )
+        for key, bounds in (self.value_ranges or {}).items():
+            ok = isinstance(bounds, tuple | list) and len(bounds) == 2 and all(
+                isinstance(b, numbers.Real) and not isinstance(b, bool) for b in bounds)
+            if not ok or not bounds[0] <= bounds[1]:  # also refuses NaN
+                raise InvalidArgumentError(
+                    f"ScoreThresholds.value_ranges[{key!r}]={bounds!r}: expected (low, high) "
+                    "with low <= high (numbers; -inf/inf for an open side)"
+                )
+
+    def range_for(self, key: str, step_shape: tuple[int, ...]) -> tuple[float, float] | None:
+        """The ``(low, high)`` range checked on ``key`` of per-step shape ``step_shape``.
+
+        Examples:
+            >>> th = ScoreThresholds()
+            >>> th.range_for("actions", (7,)), th.range_for("actions", (4,))
+            ((-1.0, 1.0), None)
+            >>> ScoreThresholds(value_ranges={"actions": (-3, 3)}).range_for("actions", (4,))
+            (-3, 3)
+        """
+        if self.value_ranges is not None:
+            return self.value_ranges.get(key)
+        shape, bounds = LIBERO_RANGES.get(key, ((), None))
+        return bounds if bounds is not None and tuple(step_shape) == shape else None
 
     def replace(self, **changes: Any) -> ScoreThresholds:
         """A copy with some fields changed (``None`` values are ignored)."""
@@ -107,7 +182,8 @@ class ScoreThresholds:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (stored next to the scores so a report says how it was made)."""
         out = dataclasses.asdict(self)
-        out["value_ranges"] = {k: list(v) for k, v in self.value_ranges.items()}
+        out["value_ranges"] = None if self.value_ranges is None else {
+            k: list(v) for k, v in self.value_ranges.items()}
         out["quarantine"] = None if self.quarantine is None else sorted(self.quarantine)
         return out
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -53,6 +54,7 @@ from knonik_torchrl.errors import (
     DatasetExistsError,
     DiskFullError,
     KnonikError,
+    ReadOnlyDatasetError,
     SchemaMismatchError,
 )
 from knonik_torchrl.format.encode import check_key_layout, check_metadata, encode_episode
@@ -174,12 +176,19 @@ def _manifest_lock(fs: FileSystem, path: str) -> Iterator[None]:
     try:
         # 0o666 less the umask; never follow a link planted under the lock's name
         fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o666)
-    except OSError:
+    except OSError as exc:
         if os.path.islink(lock):
             raise CorruptEpisodeError(
                 f"{lock}: is a symbolic link; the manifest lock must be a regular file inside "
                 f"the dataset directory {local}: remove the link"
             ) from None
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise ReadOnlyDatasetError(
+                f"{lock}: cannot open the manifest lock for writing ({exc.strerror}), so the "
+                f"dataset {local} cannot be changed (every commit takes it: episodes, "
+                "metadata, the quarantine list): make the directory writable for this user "
+                "or remount it read-write, or copy the dataset somewhere writable"
+            ) from exc
         raise
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
@@ -189,6 +198,41 @@ def _manifest_lock(fs: FileSystem, path: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def _as_int(path: str, i: object, what: str = "episode") -> int:
+    """``i`` as an int episode index (``bool``, floats and other types are a TypeError)."""
+    if isinstance(i, bool) or not isinstance(i, int | np.integer):
+        raise TypeError(
+            f"{path}: {what} {i!r} is a {type(i).__name__}, not an int; pass integer episode "
+            "indices"
+        )
+    return int(i)
+
+
+def _int_index(ds: Dataset, i: object) -> int:
+    """``ds._index(i)`` of an int ``i`` (a bool or float is a TypeError, not an index)."""
+    return ds._index(_as_int(ds.path, i))
+
+
+def _quarantine_ids(path: str, episodes: Iterable[object], n: int) -> list[int]:
+    """The sorted ids of a quarantine list of a dataset of ``n`` episodes.
+
+    Raises:
+        TypeError: an id that is not an integer (``bool`` and floats are refused).
+        IndexError: an id outside ``0..n - 1`` (negative ids are refused too).
+    """
+    ids = set()
+    for i in episodes:
+        j = _as_int(path, i, "quarantine id")
+        if not 0 <= j < n:
+            have = f"ids 0..{n - 1}" if n else "no ids"
+            raise IndexError(
+                f"{path}: quarantine id {j} out of range; the dataset has {n} episodes "
+                f"({have}); pass ids in that range (negative ids are not accepted)"
+            )
+        ids.add(j)
+    return sorted(ids)
 
 
 @contextlib.contextmanager
@@ -647,15 +691,15 @@ class Dataset:
             updates: ``{episode index: metadata to merge}``. Every entry is validated
                 before the manifest is touched, so a bad one changes nothing.
         """
-        checked = {self._index(i): check_metadata(meta) for i, meta in updates.items()}
+        checked = {_int_index(self, i): check_metadata(m) for i, m in updates.items()}
         if not checked:
             return
         records = [{"update": j, "metadata": meta} for j, meta in checked.items()]
         self._commit(records, "cannot update metadata (the manifest is unchanged)")
 
     def set_quarantine(self, episodes: Iterable[int]) -> None:
-        """Replace the quarantine list with ``episodes`` (one commit, one manifest segment)."""
-        ids = sorted({self._index(i) for i in episodes})
+        """Replace the quarantine list with ``episodes`` (int ids in range; one commit)."""
+        ids = _quarantine_ids(self.path, episodes, len(self._episodes))
         self._commit([{"quarantine": ids}], "cannot set the quarantine (the manifest is unchanged)")
 
     def _commit(self, records: list[dict[str, Any]], what: str) -> None:

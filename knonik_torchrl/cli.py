@@ -950,6 +950,68 @@ def _split_value_ranges(items: Sequence[str]) -> tuple[list[str], dict[str, tupl
     return rest, ranges
 
 
+# --- curation: the quarantine list by hand ----------------------------------------
+def _register_quarantine(sub: argparse._SubParsersAction) -> None:
+    q = sub.add_parser(
+        "quarantine",
+        help="list a dataset's quarantined episodes, or add and release some by hand",
+        description="Without options, print the quarantined episodes of a Knonik dataset "
+        "with the flags and reasons `knonik score --write` stored. --add and --remove take "
+        "ids or ranges (3,7-9); --clear releases every episode. Quarantined episodes are "
+        "never sampled by KnonikStorage, the loaders or `knonik train`. A change is one "
+        "commit; entries added by hand stay through later `knonik score --write` runs.",
+    )
+    q.add_argument("dataset", help="Knonik dataset directory or URL")
+    q.add_argument("--add", type=_parse_range, default=[], metavar="IDS",
+                   help="quarantine these episodes too, e.g. 3,7-9")
+    q.add_argument("--remove", type=_parse_range, default=[], metavar="IDS",
+                   help="release these episodes")
+    q.add_argument("--clear", action="store_true", help="release every episode")
+    q.add_argument("--json", action="store_true", help="print the list as JSON")
+    _add_storage_options(q)
+    q.set_defaults(func=_cmd_quarantine)
+
+
+def _cmd_quarantine(args: argparse.Namespace) -> int:
+    import json
+
+    from knonik_torchrl.errors import InvalidArgumentError
+    from knonik_torchrl.format import Dataset
+
+    if args.clear and (args.add or args.remove):
+        raise InvalidArgumentError(
+            "knonik quarantine: --clear releases every episode; give it alone, or use "
+            "--add/--remove"
+        )
+    ds = Dataset(args.dataset, storage_options=_parse_storage_options(args.storage_options))
+    before = set(ds.quarantined)
+    after = set() if args.clear else (before | set(args.add)) - set(args.remove)
+    if after != before:
+        try:
+            ds.set_quarantine(sorted(after))  # checks every id against the dataset
+        except IndexError as exc:
+            raise InvalidArgumentError(str(exc)) from None
+    rows: list[dict[str, Any]] = []
+    for i in sorted(ds.quarantined):
+        stored = ds.episode(i).metadata.get("curation")
+        if isinstance(stored, dict) and stored.get("quarantined") is True:  # the scorer's
+            row: dict[str, Any] = {"by": "score", "flags": list(stored.get("flags", [])),
+                   "reasons": dict(stored.get("reasons", {}))}  # fmt: skip
+        else:
+            row = {"by": "hand", "flags": [], "reasons": {}}
+        rows.append({"episode": i, **row})
+    if args.json:
+        print(json.dumps({"dataset": str(args.dataset), "episodes": len(ds),
+                          "quarantined": rows}, indent=1))  # fmt: skip
+        return 0
+    changed = f" (was {len(before)})" if after != before else ""
+    print(f"{args.dataset}: {len(rows)} of {len(ds)} episodes quarantined{changed}")
+    for row in rows:
+        why = "; ".join(f"{f}: {row['reasons'].get(f, '')}" for f in row["flags"])
+        print(f"  {row['episode']:>6}  {row['by']:<5}  {why or '-'}")
+    return 0
+
+
 def _progress(desc: str) -> Any:
     from tqdm import tqdm
 
@@ -1116,6 +1178,7 @@ def build_parser() -> argparse.ArgumentParser:
         _register_libero,
         _register_training,
         _register_curation,
+        _register_quarantine,
         _register_bench,
     ):
         register(sub)

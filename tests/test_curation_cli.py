@@ -123,3 +123,25 @@ def test_score_value_ranges_from_the_command_line(dataset, capsys):
     assert capsys.readouterr().err == (
         "knonik score: error: --set 'value_ranges.actions=1': expected value_ranges.KEY=LO,HI "
         "with two numbers LO <= HI, e.g. value_ranges.actions=-3,3\n")
+
+
+def test_quarantine_by_hand_lists_adds_releases_and_survives_a_rescore(dataset, capsys):
+    assert main(["score", dataset, "--write"]) == 0
+    capsys.readouterr()
+    assert main(["quarantine", dataset]) == 0
+    out = capsys.readouterr().out
+    assert "2 of 5 episodes quarantined" in out and "task_failed" in out
+    assert main(["quarantine", dataset, "--add", "0-1", "--remove", "4"]) == 0
+    assert "3 of 5 episodes quarantined (was 2)" in capsys.readouterr().out
+    assert Dataset(dataset).quarantined == {0, 1, 3}
+    assert main(["quarantine", dataset, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["quarantined"]
+    assert [(r["episode"], r["by"]) for r in rows] == [(0, "hand"), (1, "hand"), (3, "score")]
+    assert main(["score", dataset, "--write"]) == 0  # 0 and 1 stay; the scorer's 4 is back
+    assert Dataset(dataset).quarantined == {0, 1, 3, 4}
+    capsys.readouterr()
+    assert main(["quarantine", dataset, "--add", "9"]) == 2  # names the range
+    assert "quarantine id 9 out of range; the dataset has 5 episodes" in capsys.readouterr().err
+    assert main(["quarantine", dataset, "--clear", "--add", "1"]) == 2
+    assert main(["quarantine", dataset, "--clear"]) == 0
+    assert Dataset(dataset).quarantined == frozenset()

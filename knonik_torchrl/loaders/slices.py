@@ -72,8 +72,9 @@ class SliceLoader(LoaderBase):
         if not episodes:
             raise EpisodeNotFoundError(
                 f"{type(self).__name__}: {source} holds no episode to load (every episode "
-                "is quarantined, or the source is empty); release episodes with "
-                "Dataset(path).set_quarantine([...]) or pass another source"
+                "is quarantined, or the source is empty); release episodes with knonik "
+                "quarantine DS --remove IDS (or Dataset(path).set_quarantine([...])), or "
+                "pass another source"
             )
         self.storage: Any = self._make_storage(sum(e.shape[0] for e in episodes))
         filler = TensorDictReplayBuffer(storage=self.storage)

@@ -215,8 +215,8 @@ def _knonik_selection(
         raise EpisodeNotFoundError(
             f"dataset {str(path)!r}: {what} is quarantined ({chosen[:10]}"
             f"{'...' if len(chosen) > 10 else ''}), so there is nothing to train on; clear "
-            "the quarantine (Dataset.set_quarantine([]), or knonik score --write with other "
-            "--quarantine flags)"
+            "the quarantine (knonik quarantine DS --clear or --remove IDS; "
+            "Dataset.set_quarantine([]) in Python), or re-score with other --quarantine flags"
         )
     return ids, visible, ds
 

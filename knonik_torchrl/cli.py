@@ -904,8 +904,6 @@ def _check_report_path(path: str | None) -> None:
         InvalidArgumentError: PATH is a directory, its folder does not exist or is not
             writable (names the path and the fix).
     """
-    import os
-
     from knonik_torchrl.errors import InvalidArgumentError
 
     if path is None:
@@ -996,7 +994,7 @@ def _cmd_quarantine(args: argparse.Namespace) -> int:
         stored = ds.episode(i).metadata.get("curation")
         if isinstance(stored, dict) and stored.get("quarantined") is True:  # the scorer's
             row: dict[str, Any] = {"by": "score", "flags": list(stored.get("flags", [])),
-                   "reasons": dict(stored.get("reasons", {}))}  # fmt: skip
+                                   "reasons": dict(stored.get("reasons", {}))}
         else:
             row = {"by": "hand", "flags": [], "reasons": {}}
         rows.append({"episode": i, **row})

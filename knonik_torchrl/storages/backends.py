@@ -75,6 +75,7 @@ from typing import Protocol
 
 import numpy as np
 
+from knonik_torchrl.errors import InvalidArgumentError
 from knonik_torchrl.storages.disk_budget import DiskBudget
 from knonik_torchrl.storages.entries import (
     FULL_DISK_ERRNOS,
@@ -407,8 +408,6 @@ def cache_limits(
         raise ValueError(f"cache={mode!r} is not a cache mode; use one of {CACHE_MODES}.")
     disk = parse_size(cache_limit, name="cache_limit")
     tier = parse_size(tier_limit, name="tier_limit")
-    from knonik_torchrl.errors import InvalidArgumentError  # a ValueError
-
     if disk is not None and mode == "ram":
         raise InvalidArgumentError(
             f"cache_limit={cache_limit!r} bounds the files of an mmap cache, and cache='ram' "

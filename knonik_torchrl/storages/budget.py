@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from knonik_torchrl.errors import InvalidArgumentError
+
 __all__ = ["ResidencyBudget", "Room", "Admission", "Plan", "PoolLimits"]
 
 Sizer = Callable[[int], int]
@@ -128,8 +130,6 @@ class ResidencyBudget:
     mean_steps: float | None = None
 
     def __post_init__(self) -> None:
-        from knonik_torchrl.errors import InvalidArgumentError  # a ValueError
-
         if self.capacity is not None and self.capacity < 1:
             raise InvalidArgumentError(
                 f"max_active_episodes must be >= 1 or None, got {self.capacity}."

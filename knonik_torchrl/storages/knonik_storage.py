@@ -221,7 +221,8 @@ class KnonikStorageCheckpointer(StorageCheckpointerBase):
 
 
 def _view_record(storage: KnonikStorage) -> dict[str, Any]:
-    """What :func:`_check_restored` checks a reopened view against: its episodes, their
+    """What :func:`_check_restored` checks a reopened view against (part of
+    :meth:`KnonikStorage.state_dict`, and of a pickled copy): its episodes, their
     checksums and its step count."""
     dataset = storage.dataset
     return {
@@ -661,15 +662,13 @@ class KnonikStorage(WritePath, StepStorage):
     # ---------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
         self._sync()
-        checksums = []
-        if self._dataset is not None:
-            checksums = [str(self._dataset.episode(int(i)).checksum) for i in self._ids]
+        view = _view_record(self)
         return {
             "path": self.path if is_url(self.path) else os.path.abspath(self.path),
-            "episodes": self._ids.tolist(),
-            "checksums": checksums,
+            "episodes": view["episodes"],
+            "checksums": view["checksums"],
             "keys": list(self._keys),
-            "num_steps": self._num_steps,
+            "num_steps": view["num_steps"],
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:

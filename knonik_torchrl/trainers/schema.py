@@ -43,7 +43,7 @@ def obs_name(key: str) -> str:
         >>> obs_name("obs/front_rgb"), obs_name("front_rgb")
         ('front_rgb', 'front_rgb')
     """
-    return key[len("obs/"):] if key.startswith("obs/") else key
+    return key.removeprefix("obs/")
 
 
 def source_schema(

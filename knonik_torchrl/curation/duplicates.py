@@ -219,21 +219,23 @@ def find_duplicates(
                 matches[i] = DuplicateMatch(i, j, True, frame_distance=m.frame_distance)
                 nearest[i] = 0.0
     coarse = [fp.coarse for fp in prints]
-    groups: dict[tuple[str, int], list[int]] = {}
+    groups: dict[tuple[str, int], tuple[list[int], list[np.ndarray]]] = {}
     for i, c in enumerate(coarse):
         if c is not None:
-            groups.setdefault(prints[i].layout, []).append(i)
-    for (kind, _), have in groups.items():
-        _near_pass(prints, [coarse[i] for i in have], have, kind == "path", th, matches, nearest)
+            have, rows = groups.setdefault(prints[i].layout, ([], []))
+            have.append(i)
+            rows.append(c)
+    for (kind, _), (have, rows) in groups.items():
+        _near_pass(prints, rows, have, kind == "path", th, matches, nearest)
     return matches, nearest
 
 
-def _near_pass(prints: Sequence[Fingerprint], coarse: Sequence[np.ndarray | None],
+def _near_pass(prints: Sequence[Fingerprint], coarse: Sequence[np.ndarray],
                have: list[int], with_path: bool, th: ScoreThresholds,
                matches: dict[int, DuplicateMatch], nearest: dict[int, float]) -> None:
     """The near-duplicate search among fingerprints ``have`` of one layout (in place)."""
     lengths = np.array([fp.length for fp in prints])
-    mat = np.stack([c for c in coarse if c is not None]).reshape(len(have), _COARSE_POINTS, -1)
+    mat = np.stack(coarse).reshape(len(have), _COARSE_POINTS, -1)
     # cheap pass: paths resampled to a fixed length within 5 cm (what a shift of
     # duplicate_shift steps can add at a few cm per step), or actions within 10x threshold
     loose = max(0.05, 10 * th.near_duplicate_path) if with_path else max(

@@ -983,12 +983,17 @@ def _cmd_quarantine(args: argparse.Namespace) -> int:
         )
     ds = Dataset(args.dataset, storage_options=_parse_storage_options(args.storage_options))
     before = set(ds.quarantined)
-    after = set() if args.clear else (before | set(args.add)) - set(args.remove)
-    if after != before:
-        try:
-            ds.set_quarantine(sorted(after))  # checks every id against the dataset
-        except IndexError as exc:
-            raise InvalidArgumentError(str(exc)) from None
+    try:
+        if args.clear:
+            if before:
+                ds.set_quarantine([])
+        elif args.add or args.remove:
+            # applied to the list as it is at the commit: a concurrent `score --write`
+            # or another `quarantine --add` is never overwritten
+            ds.update_quarantine(add=args.add, remove=args.remove)
+    except IndexError as exc:  # an id outside the dataset
+        raise InvalidArgumentError(str(exc)) from None
+    after = set(ds.quarantined)
     rows: list[dict[str, Any]] = []
     for i in sorted(ds.quarantined):
         stored = ds.episode(i).metadata.get("curation")

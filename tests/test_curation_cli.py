@@ -142,6 +142,11 @@ def test_quarantine_by_hand_lists_adds_releases_and_survives_a_rescore(dataset, 
     capsys.readouterr()
     assert main(["quarantine", dataset, "--add", "9"]) == 2  # names the range
     assert "quarantine id 9 out of range; the dataset has 5 episodes" in capsys.readouterr().err
+    assert main(["quarantine", dataset, "--remove", "9"]) == 2  # also when nothing would change
+    assert "quarantine id 9 out of range" in capsys.readouterr().err
+    assert main(["quarantine", dataset, "--add", "1-2", "--remove", "2"]) == 2
+    assert "quarantine ids [2] are both added and released" in capsys.readouterr().err
+    assert Dataset(dataset).quarantined == {0, 1, 3, 4}
     assert main(["quarantine", dataset, "--clear", "--add", "1"]) == 2
     assert main(["quarantine", dataset, "--clear"]) == 0
     assert Dataset(dataset).quarantined == frozenset()

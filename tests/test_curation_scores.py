@@ -3,13 +3,20 @@ the right reason, scores are stored and quarantined episodes listed in the manif
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
 import pytest
 from curation_episodes import cached_episode, write_dataset
 
-from knonik_torchrl.curation import ScoreThresholds, read_scores, score_dataset, score_episodes
+from knonik_torchrl.curation import (
+    ScoreThresholds,
+    read_scores,
+    score_dataset,
+    score_episodes,
+    write_scores,
+)
 from knonik_torchrl.curation.faults import FAULTS
 from knonik_torchrl.errors import InvalidArgumentError
 from knonik_torchrl.format import Dataset
@@ -174,6 +181,20 @@ def test_full_rescore_keeps_a_manual_quarantine(tmp_path, clean):
     score_dataset(path, write=True, thresholds=ScoreThresholds(require_success=False))
     assert Dataset(path).quarantined == {1}
     assert read_scores(path)[1]["quarantined"] is False
+
+
+def test_write_scores_keeps_an_entry_added_after_the_scorer_read_the_list(tmp_path, clean):
+    eps = [_no_cameras(e) for e in clean[:3]] + [FAULTS["failed_episode"][0](clean[3])]
+    path = write_dataset(tmp_path / "ds", [_no_cameras(e) for e in eps])
+    scorer = Dataset(path)  # opened before the hand edit below: its list is empty
+    scores = score_dataset(path)
+    Dataset(path).update_quarantine(add=[1])  # `knonik quarantine --add 1` meanwhile
+    generation = json.loads((tmp_path / "ds" / "manifest.json").read_text())["generation"]
+    write_scores(scorer, scores)
+    assert Dataset(path).quarantined == {1, 3}
+    assert read_scores(path)[3]["quarantined"] is True
+    assert json.loads((tmp_path / "ds" / "manifest.json").read_text())["generation"] == (
+        generation + 1)  # metadata and list in one commit
 
 
 def test_rescoring_a_duplicate_alone_keeps_its_verdict(tmp_path, clean):

@@ -20,6 +20,7 @@ from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
+    InvalidArgumentError,
     InvalidEpisodeError,
     SchemaMismatchError,
     UnknownCodecError,
@@ -149,6 +150,45 @@ def test_append_metadata_quarantine(small_dataset, episode_factory):
     assert again.quarantined == frozenset({0, 2})
     assert manifest_document(path)["quarantine"] == [0, 2]
     assert not [f for f in os.listdir(path) if f.endswith(".tmp")]
+
+
+def _generation(path) -> int:
+    return json.loads((path / MANIFEST).read_text())["generation"]
+
+
+def test_update_quarantine_applies_to_the_list_at_commit_time(small_dataset, episode_factory):
+    path, _ = small_dataset
+    with DatasetWriter(path, preset=None, append=True) as w:
+        w.add_episode(episode_factory(length=4, size=16))
+    first, second = Dataset(path), Dataset(path)  # two writers that both read an empty list
+    assert first.update_quarantine(add=[0, 2]) == {0, 2}
+    assert second.quarantined == frozenset()  # stale: its change applies to the committed list
+    assert second.update_quarantine(add=[1], remove=[2]) == {0, 1}
+    generation = _generation(path)
+    assert first.update_quarantine(add=[1], remove=[2]) == {0, 1}  # nothing changes: no commit
+    assert _generation(path) == generation and first.quarantined == {0, 1}
+    with pytest.raises(InvalidArgumentError, match=r"quarantine ids \[1\] are both added and "):
+        first.update_quarantine(add=[1], remove=[1])
+    with pytest.raises(IndexError, match="quarantine id 3 out of range; the dataset has 3"):
+        first.update_quarantine(remove=[3])
+    with pytest.raises(TypeError, match="quarantine id 1.0 is a float"):
+        first.update_quarantine(add=[1.0])
+    assert _generation(path) == generation and Dataset(path).quarantined == {0, 1}
+    # a rule sees the committed list and the stored metadata; one commit for both
+    seen = []
+
+    def rule(now, episodes):
+        seen.append((now, [e.metadata.get("score") for e in episodes]))
+        return now | {2}
+
+    second.update_metadata_many({2: {"score": 0.1}}, quarantine=rule)
+    assert seen == [(frozenset({0, 1}), [None, None, None])]  # before this call's merge
+    assert _generation(path) == generation + 1
+    again = Dataset(path)
+    assert again.quarantined == {0, 1, 2} and again.episode(2).metadata["score"] == 0.1
+    with pytest.raises(IndexError, match="quarantine id 7 out of range"):  # nothing committed
+        again.update_metadata_many({0: {"x": 1}}, quarantine=lambda now, eps: {7})
+    assert "x" not in Dataset(path).episode(0).metadata and _generation(path) == generation + 1
 
 
 def test_update_metadata_many_is_one_atomic_rewrite(tmp_path, episode_factory):

@@ -174,6 +174,32 @@ def test_concurrent_appenders_lose_no_episode(s3_bucket):
     assert again.episode(1).metadata["score"] == 0.5 and again.quarantined == frozenset({0})
 
 
+def test_quarantine_update_is_recomputed_after_a_lost_claim(s3_bucket, monkeypatch):
+    url, opts = s3_bucket.url("ds"), s3_bucket.storage_options
+    _write(url, [{"x": np.arange(3)} for _ in range(3)], storage_options=opts)
+    first, second = Dataset(url, storage_options=opts), Dataset(url, storage_options=opts)
+    s3_bucket.server.reset_counters()
+    first.update_quarantine(add=[0])
+    # the index; the segment claim and the index; then the refresh: the index and the new
+    # segment. The segments read at open are not read again to compute the new list.
+    assert (s3_bucket.server.methods["GET"], s3_bucket.server.methods["PUT"]) == (3, 2)
+    assert second.update_quarantine(add=[1]) == {0, 1}  # its stale view is not what it commits
+    real, raced = dataset_module.document_at, []
+
+    def racing(fs, path, index, cache=None):
+        doc = real(fs, path, index, cache)
+        if not raced:  # another writer commits between this read and the claim
+            raced.append(index["generation"])
+            Dataset(url, storage_options=opts).update_quarantine(add=[2])
+        return doc
+
+    monkeypatch.setattr(dataset_module, "document_at", racing)
+    assert second.update_quarantine(remove=[0]) == {1, 2}  # the claim was lost, then redone
+    assert Dataset(url, storage_options=opts).quarantined == {1, 2}
+    index = json.loads(FsspecFileSystem("s3", opts).read_bytes(url + "/manifest.json"))
+    assert index["generation"] == raced[0] + 2
+
+
 def test_lost_claim_waits_then_names_the_claim(s3_bucket, monkeypatch):
     url, opts = s3_bucket.url("ds"), s3_bucket.storage_options
     _write(url, [{"x": np.arange(3)}], storage_options=opts)

@@ -221,9 +221,13 @@ def score_dataset(
     return scores
 
 
-def _stored(ds: Any, i: int) -> Mapping[str, Any]:
-    meta = ds.episode(i).metadata.get(METADATA_KEY)
+def _curation(metadata: Mapping[str, Any]) -> Mapping[str, Any]:
+    meta = metadata.get(METADATA_KEY)
     return meta if isinstance(meta, Mapping) else {}
+
+
+def _stored(ds: Any, i: int) -> Mapping[str, Any]:
+    return _curation(ds.episode(i).metadata)
 
 
 def _unscored_originals(ds: Any, idx: Sequence[int]) -> list[int]:
@@ -276,17 +280,24 @@ def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
     holds every episode the scores quarantine, plus each listed episode the scores do
     not quarantine whose entry did not come from the scorer: its stored
     ``metadata["curation"]["quarantined"]`` is not ``True`` (never scored, or added by
-    hand with ``Dataset.set_quarantine`` after a score). Only the scorer's own earlier
-    verdicts are released; take a manual entry out with ``Dataset.set_quarantine``.
+    hand with ``Dataset.update_quarantine`` after a score). Only the scorer's own
+    earlier verdicts are released; take a manual entry out with
+    ``Dataset.update_quarantine(remove=...)``.
 
-    Two commits (the metadata, then the list): the Dataset API has no single commit
-    of both.
+    One commit: the list is derived from the manifest as it is when the commit is made,
+    so an entry another writer added meanwhile (``knonik quarantine --add``) is kept.
     """
     scored = {s.episode for s in scores}
-    keep = {i for i in ds.quarantined
-            if i not in scored or _stored(ds, i).get("quarantined") is not True}
-    ds.update_metadata_many({s.episode: {METADATA_KEY: s.to_metadata()} for s in scores})
-    ds.set_quarantine(sorted(keep | {s.episode for s in scores if s.quarantined}))
+    verdicts = {s.episode for s in scores if s.quarantined}
+
+    def rule(current: frozenset[int], episodes: Sequence[Any]) -> frozenset[int]:
+        by_scorer = {i for i in current & scored
+                     if _curation(episodes[i].metadata).get("quarantined") is True}
+        return (current - by_scorer) | verdicts
+
+    ds.update_metadata_many(
+        {s.episode: {METADATA_KEY: s.to_metadata()} for s in scores}, quarantine=rule
+    )
 
 
 def read_scores(

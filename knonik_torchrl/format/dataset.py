@@ -53,6 +53,7 @@ from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     DiskFullError,
+    InvalidArgumentError,
     KnonikError,
     ReadOnlyDatasetError,
     SchemaMismatchError,
@@ -91,6 +92,7 @@ from knonik_torchrl.format.manifest_log import (
     CommitConflict,
     claim_is_stale,
     commit,
+    document_at,
     load_document,
     read_index,
     remove_unlisted_segments,
@@ -466,6 +468,87 @@ def _episode_record(
     return {"episode": n, **entry}
 
 
+def _check_header(ds: Dataset, j: int, header: EpisodeHeader) -> EpisodeHeader:
+    """Cross-check a parsed header with its manifest entry and the schema.
+
+    The manifest's dtypes and shapes size the storage's buffers, so any difference
+    is corruption: data is never cast to what the manifest claims.
+    """
+    info = ds._episodes[j]
+    if header.checksum != info.checksum:
+        raise CorruptEpisodeError(
+            f"{header.file}: header checksum {header.checksum} does not match the manifest's "
+            f"{info.checksum} for episode {j}; the file was replaced or is corrupt"
+        )
+    if header.length != info.length:
+        raise CorruptEpisodeError(
+            f"{header.file}: {header.length} steps, the manifest expects {info.length}"
+        )
+    if header.file_size != info.nbytes:
+        raise CorruptEpisodeError(
+            f"{header.file}: {header.file_size} bytes, the manifest expects {info.nbytes} "
+            f"for episode {j}; restore the manifest or the file"
+        )
+    keys, schema = set(header.blobs), ds._schema
+    if keys != set(schema):
+        raise CorruptEpisodeError(
+            f"{header.file}: keys do not match the manifest schema: missing "
+            f"{sorted(set(schema) - keys)}, unexpected {sorted(keys - set(schema))}; "
+            "restore the manifest or the file"
+        )
+    for key, step in schema.items():
+        got = header.blobs[key].spec
+        want = (info.length, *step.shape)
+        if got.dtype != step.dtype or got.shape != want:
+            raise CorruptEpisodeError(
+                f"{header.file}: key {key!r}: dtype {got.dtype} with shape {got.shape} in "
+                f"the episode, the manifest expects dtype {step.dtype} with shape {want}; "
+                "the manifest was edited or the file replaced (data is never cast): "
+                "restore it"
+            )
+        expected_nbytes = info.key_nbytes.get(key)
+        actual_nbytes = header.blobs[key].nbytes
+        if expected_nbytes is not None and actual_nbytes != expected_nbytes:
+            raise CorruptEpisodeError(
+                f"{header.file}: key {key!r}: blob of {actual_nbytes} bytes, the manifest "
+                f"expects {expected_nbytes}; restore the manifest or the file"
+            )
+    return header
+
+
+#: ``quarantine(current_list, episodes) -> ids``: a list computed at commit time.
+QuarantineRule = Callable[[frozenset[int], Sequence[EpisodeInfo]], Iterable[int]]
+
+
+def _commit_from(
+    ds: Dataset,
+    make: list[dict[str, Any]] | Callable[[dict[str, Any]], list[dict[str, Any]]],
+    what: str,
+) -> None:
+    """Commit records that add no episode (none: no commit), then refresh ``ds``.
+
+    ``make`` is the records, or a function building them from the manifest document
+    the commit is made on, read under the dataset's lock (local disks) or again for
+    each claim attempt (object stores), so records computed from it (a quarantine list
+    derived from the current one) replace exactly that state.
+    """
+    fs, path = ds._fs, ds.path
+
+    def attempt(index: dict[str, Any], exclusive: bool) -> None:
+        records = make(document_at(fs, path, index, ds._segments)) if callable(make) else make
+        if records:
+            commit(fs, path, index, records, count=0, exclusive=exclusive)
+
+    if ds.remote:
+        _commit_unlocked(fs, path, lambda index: attempt(index, True), what)
+    else:
+        with _manifest_lock(fs, path):
+            index = writable_index(fs, path)
+            with _naming_dataset(path, what):
+                attempt(index, False)
+    ds.refresh()
+
+
 class Dataset:
     """Read a Knonik dataset directory.
 
@@ -684,88 +767,87 @@ class Dataset:
         """Merge ``metadata`` into episode ``i``'s metadata (manifest rewritten atomically)."""
         self.update_metadata_many({i: metadata})
 
-    def update_metadata_many(self, updates: Mapping[int, Mapping[str, Any]]) -> None:
+    def update_metadata_many(
+        self,
+        updates: Mapping[int, Mapping[str, Any]],
+        *,
+        quarantine: QuarantineRule | None = None,
+    ) -> None:
         """Merge metadata into several episodes with one commit (one manifest segment).
 
         Args:
             updates: ``{episode index: metadata to merge}``. Every entry is validated
                 before the manifest is touched, so a bad one changes nothing.
+
+        Keyword Args:
+            quarantine: also set the quarantine list in the same commit, to
+                ``quarantine(current_list, episodes)``: called with the manifest as it
+                is at the commit (under the dataset's lock; on an object store, again
+                for each claim attempt), ``episodes`` being the :class:`EpisodeInfo`
+                entries before this call's metadata is merged. A list derived from the
+                current one thus never drops a concurrent writer's entries.
         """
         checked = {_int_index(self, i): check_metadata(m) for i, m in updates.items()}
-        if not checked:
+        records: list[dict[str, Any]] = [
+            {"update": j, "metadata": meta} for j, meta in checked.items()
+        ]
+
+        if quarantine is None:
+            if records:
+                _commit_from(self, records, "cannot update metadata (the manifest is unchanged)")
             return
-        records = [{"update": j, "metadata": meta} for j, meta in checked.items()]
-        self._commit(records, "cannot update metadata (the manifest is unchanged)")
+
+        def make(doc: dict[str, Any]) -> list[dict[str, Any]]:
+            infos = [EpisodeInfo.from_json(i, e) for i, e in enumerate(doc["episodes"])]
+            chosen = quarantine(frozenset(doc["quarantine"]), infos)
+            ids = _quarantine_ids(self.path, chosen, len(infos))
+            return records + ([{"quarantine": ids}] if ids != doc["quarantine"] else [])
+
+        _commit_from(self, make, "cannot update metadata (the manifest is unchanged)")
 
     def set_quarantine(self, episodes: Iterable[int]) -> None:
-        """Replace the quarantine list with ``episodes`` (int ids in range; one commit)."""
-        ids = _quarantine_ids(self.path, episodes, len(self._episodes))
-        self._commit([{"quarantine": ids}], "cannot set the quarantine (the manifest is unchanged)")
+        """Replace the quarantine list with ``episodes`` (int ids in range; one commit).
 
-    def _commit(self, records: list[dict[str, Any]], what: str) -> None:
-        """Commit records that add no episode under the lock, then refresh the view."""
-        if self.remote:
-            fs, path = self._fs, self.path
-            _commit_unlocked(
-                fs, path, lambda index: commit(fs, path, index, records, count=0, exclusive=True),
-                what,
+        To add or release some ids, leaving the others as they are when the commit is
+        made (other writers' changes included), use :meth:`update_quarantine`.
+        """
+        ids = _quarantine_ids(self.path, episodes, len(self._episodes))
+        _commit_from(
+            self, [{"quarantine": ids}], "cannot set the quarantine (the manifest is unchanged)"
+        )
+
+    def update_quarantine(
+        self, add: Iterable[int] = (), remove: Iterable[int] = ()
+    ) -> frozenset[int]:
+        """Quarantine ``add`` and release ``remove`` in one commit; returns the new list.
+
+        Applied to the list as it is when the commit is made, not as this object last
+        read it: an id another writer added or released meanwhile stays so (unlike a
+        :meth:`set_quarantine` of a list read earlier). No commit if nothing changes.
+
+        Raises:
+            TypeError: an id that is not an integer.
+            IndexError: an id outside the dataset's episodes.
+            InvalidArgumentError: an id in both ``add`` and ``remove``.
+        """
+        n = len(self._episodes)
+        adding = set(_quarantine_ids(self.path, add, n))
+        releasing = set(_quarantine_ids(self.path, remove, n))
+        if adding & releasing:
+            raise InvalidArgumentError(
+                f"{self.path}: quarantine ids {sorted(adding & releasing)} are both added and "
+                "released; pass each id to one of add/remove"
             )
-            self.refresh()
-            return
-        with _manifest_lock(self._fs, self.path):
-            index = writable_index(self._fs, self.path)
-            with _naming_dataset(self.path, what):
-                commit(self._fs, self.path, index, records, count=0)
-        self.refresh()
+
+        def make(doc: dict[str, Any]) -> list[dict[str, Any]]:
+            now = set(doc["quarantine"])
+            new = (now | adding) - releasing
+            return [] if new == now else [{"quarantine": sorted(new)}]
+
+        _commit_from(self, make, "cannot update the quarantine (the manifest is unchanged)")
+        return self.quarantined
 
     # -- reading ---------------------------------------------------------------------
-    def _check_header(self, j: int, header: EpisodeHeader) -> EpisodeHeader:
-        """Cross-check a parsed header with its manifest entry and the schema.
-
-        The manifest's dtypes and shapes size the storage's buffers, so any difference
-        is corruption: data is never cast to what the manifest claims.
-        """
-        info = self._episodes[j]
-        if header.checksum != info.checksum:
-            raise CorruptEpisodeError(
-                f"{header.file}: header checksum {header.checksum} does not match the manifest's "
-                f"{info.checksum} for episode {j}; the file was replaced or is corrupt"
-            )
-        if header.length != info.length:
-            raise CorruptEpisodeError(
-                f"{header.file}: {header.length} steps, the manifest expects {info.length}"
-            )
-        if header.file_size != info.nbytes:
-            raise CorruptEpisodeError(
-                f"{header.file}: {header.file_size} bytes, the manifest expects {info.nbytes} "
-                f"for episode {j}; restore the manifest or the file"
-            )
-        keys, schema = set(header.blobs), self._schema
-        if keys != set(schema):
-            raise CorruptEpisodeError(
-                f"{header.file}: keys do not match the manifest schema: missing "
-                f"{sorted(set(schema) - keys)}, unexpected {sorted(keys - set(schema))}; "
-                "restore the manifest or the file"
-            )
-        for key, step in schema.items():
-            got = header.blobs[key].spec
-            want = (info.length, *step.shape)
-            if got.dtype != step.dtype or got.shape != want:
-                raise CorruptEpisodeError(
-                    f"{header.file}: key {key!r}: dtype {got.dtype} with shape {got.shape} in "
-                    f"the episode, the manifest expects dtype {step.dtype} with shape {want}; "
-                    "the manifest was edited or the file replaced (data is never cast): "
-                    "restore it"
-                )
-            expected_nbytes = info.key_nbytes.get(key)
-            actual_nbytes = header.blobs[key].nbytes
-            if expected_nbytes is not None and actual_nbytes != expected_nbytes:
-                raise CorruptEpisodeError(
-                    f"{header.file}: key {key!r}: blob of {actual_nbytes} bytes, the manifest "
-                    f"expects {expected_nbytes}; restore the manifest or the file"
-                )
-        return header
-
     def read_header(self, i: int) -> EpisodeHeader:
         """The parsed and checked header of episode ``i`` (cached)."""
         j = self._index(i)
@@ -789,7 +871,7 @@ class Dataset:
         header_len, _, _ = parse_preamble(file, head, size)
         if PREAMBLE_SIZE + header_len > len(head):
             head = self._fs.read_bytes(file, 0, PREAMBLE_SIZE + header_len)
-        header = self._remember(j, self._check_header(j, parse_header(file, head, size)))
+        header = self._remember(j, _check_header(self, j, parse_header(file, head, size)))
         return header, head
 
     def _remember(self, j: int, header: EpisodeHeader) -> EpisodeHeader:
@@ -820,7 +902,7 @@ class Dataset:
         file = self.file(j)
         if keys is None:
             data = self._fs.read_bytes(file)
-            header = self._check_header(j, parse_header(file, data, len(data)))
+            header = _check_header(self, j, parse_header(file, data, len(data)))
             check_padding(header, data)
             views = {key: header.blob(data, key) for key in header.blobs}
             return decode_keys(header, header.blobs, views, verify=self.verify)
@@ -844,7 +926,7 @@ class Dataset:
             wanted, int(info.nbytes), header_known=known, whole_fraction=_WHOLE_FRACTION
         ) == "whole":
             data = self._fs.read_bytes(file)
-            header = self._remember(j, self._check_header(j, parse_header(file, data, len(data))))
+            header = self._remember(j, _check_header(self, j, parse_header(file, data, len(data))))
             for key in keys:
                 _require_key(header, key)
             return {key: header.blob(data, key) for key in header.blob_keys(keys)}
@@ -911,7 +993,7 @@ class Dataset:
         j = self._index(i)
         file = self.file(j)
         data = self._fs.read_bytes(file)
-        self._check_header(j, verify_episode_bytes(file, data, deep=deep))
+        _check_header(self, j, verify_episode_bytes(file, data, deep=deep))
 
     def iter_episodes(self, keys: Sequence[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
         for i in range(len(self)):

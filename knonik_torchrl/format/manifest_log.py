@@ -71,6 +71,7 @@ __all__ = [
     "SEGMENT_NAME",
     "CommitConflict",
     "commit",
+    "document_at",
     "load_document",
     "read_index",
     "remove_unlisted_segments",
@@ -273,6 +274,13 @@ def _assemble(
     return {**doc, "episodes": episodes, "quarantine": sorted(set(quarantine))}
 
 
+def _missing_segment(path: str, gone: _Vanished) -> CorruptEpisodeError:
+    return CorruptEpisodeError(
+        f"{join(path, MANIFEST)}: lists the manifest segment {gone}, which does not exist; "
+        "restore it from a backup or re-convert the dataset"
+    )
+
+
 def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None) -> dict[str, Any]:
     """The whole manifest as one validated document: index fields, ``episodes``, ``quarantine``.
 
@@ -294,10 +302,7 @@ def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None
         except _Vanished as gone:
             again = read_index(fs, path)
             if again.get("generation") == index["generation"]:
-                raise CorruptEpisodeError(
-                    f"{join(path, MANIFEST)}: lists the manifest segment {gone}, which does not "
-                    "exist; restore it from a backup or re-convert the dataset"
-                ) from None
+                raise _missing_segment(path, gone) from None
             index = again
             continue
         if cache is not None:
@@ -308,6 +313,29 @@ def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None
     raise CorruptEpisodeError(
         f"{join(path, MANIFEST)}: changed {_RETRIES} times while it was read; retry"
     )
+
+
+def document_at(
+    fs: FileSystem, path: str, index: Mapping[str, Any], cache: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The document of exactly ``index``: what a commit on ``index`` changes.
+
+    For a read-modify-write (a quarantine list computed from the current one): read
+    with the lock held, or, without a lock, once per claim attempt on the index that
+    attempt commits on, so the records are computed from the state they replace.
+
+    Raises:
+        CommitConflict: a listed segment vanished: another writer compacted it, so the
+            index has moved on and the attempt must be retried on the new one.
+        CorruptEpisodeError: a listed segment is missing while the index stands.
+    """
+    try:
+        return _assemble(fs, path, index, cache)
+    except _Vanished as gone:
+        generation = int(index["generation"])
+        if read_index(fs, path).get("generation") == generation:
+            raise _missing_segment(path, gone) from None
+        raise CommitConflict(segment_file(generation + 1), generation + 1) from None
 
 
 # -- writing (the lock is held) ---------------------------------------------------------------

@@ -125,6 +125,27 @@ def test_score_value_ranges_from_the_command_line(dataset, capsys):
         "with two numbers LO <= HI, e.g. value_ranges.actions=-3,3\n")
 
 
+def test_quarantine_a_change_already_made_needs_no_write_access(dataset, capsys, monkeypatch):
+    import errno
+    import os
+
+    assert main(["quarantine", dataset, "--add", "2"]) == 0
+    real_open = os.open
+
+    def refuse(file, flags, *args, **kwargs):  # a read-only mount
+        if str(file).endswith(".manifest.lock"):
+            raise PermissionError(errno.EROFS, "Read-only file system", str(file))
+        return real_open(file, flags, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", refuse)
+    capsys.readouterr()
+    assert main(["quarantine", dataset, "--add", "2", "--remove", "0"]) == 0  # holds already
+    assert "1 of 5 episodes quarantined" in capsys.readouterr().out
+    assert main(["quarantine", dataset, "--add", "1"]) == 2  # a real change needs the lock
+    assert "cannot open the manifest lock for writing" in capsys.readouterr().err
+    assert Dataset(dataset).quarantined == {2}
+
+
 def test_quarantine_by_hand_lists_adds_releases_and_survives_a_rescore(dataset, capsys):
     assert main(["score", dataset, "--write"]) == 0
     capsys.readouterr()

@@ -174,21 +174,58 @@ def test_update_quarantine_applies_to_the_list_at_commit_time(small_dataset, epi
     with pytest.raises(TypeError, match="quarantine id 1.0 is a float"):
         first.update_quarantine(add=[1.0])
     assert _generation(path) == generation and Dataset(path).quarantined == {0, 1}
-    # a rule sees the committed list and the stored metadata; one commit for both
+    # a rule sees the committed list, not the caller's view; one commit for both
+    stale = Dataset(path)  # reads {0, 1}
+    first.update_quarantine(remove=[0])
     seen = []
 
     def rule(now, episodes):
         seen.append((now, [e.metadata.get("score") for e in episodes]))
         return now | {2}
 
-    second.update_metadata_many({2: {"score": 0.1}}, quarantine=rule)
-    assert seen == [(frozenset({0, 1}), [None, None, None])]  # before this call's merge
-    assert _generation(path) == generation + 1
+    stale.update_metadata_many({2: {"score": 0.1}}, quarantine=rule)
+    assert seen == [(frozenset({1}), [None, None, None])]  # before this call's merge
+    assert _generation(path) == generation + 2
     again = Dataset(path)
-    assert again.quarantined == {0, 1, 2} and again.episode(2).metadata["score"] == 0.1
+    assert again.quarantined == {1, 2} and again.episode(2).metadata["score"] == 0.1
     with pytest.raises(IndexError, match="quarantine id 7 out of range"):  # nothing committed
         again.update_metadata_many({0: {"x": 1}}, quarantine=lambda now, eps: {7})
-    assert "x" not in Dataset(path).episode(0).metadata and _generation(path) == generation + 1
+    assert "x" not in Dataset(path).episode(0).metadata and _generation(path) == generation + 2
+
+
+def test_quarantine_edits_check_ids_against_the_dataset_at_the_commit(tmp_path, episode_factory):
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        w.add_episode(episode_factory(length=4, size=16), metadata={"curation": {"v": 1}})
+    opened = Dataset(path)  # one episode
+    with DatasetWriter(path, preset=None, append=True) as w:
+        w.add_episode(episode_factory(length=4, size=16, seed=1))
+    assert opened.update_quarantine(add=[1]) == {1}  # appended after `opened` read the list
+    opened.set_quarantine([0, 1])
+    assert Dataset(path).quarantined == {0, 1}
+
+    def meddle(now, episodes):  # a rule that edits what it is shown changes nothing stored
+        episodes[0].metadata["curation"]["v"] = 999
+        return now
+
+    opened.update_metadata_many({}, quarantine=meddle)
+    assert opened.episode(0).metadata["curation"] == {"v": 1}
+    assert Dataset(path).episode(0).metadata["curation"] == {"v": 1}
+
+
+def test_failed_rule_commits_keep_the_segment_cache_to_the_listed_segments(
+    tmp_path, episode_factory
+):
+    path = tmp_path / "ds"
+    with DatasetWriter(path, preset=FAST) as w:
+        w.add_episode(episode_factory(length=4, size=16))
+    ds, other = Dataset(path), Dataset(path)
+    for k in range(40):  # other commits (folding segments every 16), ds's rule then fails
+        other.update_metadata(0, {"k": k})
+        with pytest.raises(IndexError):
+            ds.update_metadata_many({}, quarantine=lambda now, eps: {5})
+    listed = json.loads((path / MANIFEST).read_text())["segments"]
+    assert len(ds._segments) <= len(listed)
 
 
 def test_update_metadata_many_is_one_atomic_rewrite(tmp_path, episode_factory):

@@ -180,9 +180,10 @@ def test_quarantine_update_is_recomputed_after_a_lost_claim(s3_bucket, monkeypat
     first, second = Dataset(url, storage_options=opts), Dataset(url, storage_options=opts)
     s3_bucket.server.reset_counters()
     first.update_quarantine(add=[0])
-    # the index; the segment claim and the index; then the refresh: the index and the new
-    # segment. The segments read at open are not read again to compute the new list.
-    assert (s3_bucket.server.methods["GET"], s3_bucket.server.methods["PUT"]) == (3, 2)
+    # the index (is the change made already?); the index again, the segment claim and the
+    # index; then the refresh: the index and the new segment. The segments read at open
+    # are not read again to compute the new list.
+    assert (s3_bucket.server.methods["GET"], s3_bucket.server.methods["PUT"]) == (4, 2)
     assert second.update_quarantine(add=[1]) == {0, 1}  # its stale view is not what it commits
     real, raced = dataset_module.document_at, []
 

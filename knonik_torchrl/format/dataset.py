@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import copy
 import errno
 import fcntl
 import json
@@ -549,6 +550,28 @@ def _commit_from(
     ds.refresh()
 
 
+def _episode_copies(doc: Mapping[str, Any]) -> list[EpisodeInfo]:
+    """A document's episodes as deep copies: a quarantine rule must not reach the parsed
+    segments the dataset caches."""
+    return [EpisodeInfo.from_json(i, copy.deepcopy(e)) for i, e in enumerate(doc["episodes"])]
+
+
+def _quarantine_edit(
+    path: str, adding: set[int], releasing: set[int], *, replace: bool = False
+) -> Callable[[dict[str, Any]], list[dict[str, Any]]]:
+    """The records of a quarantine change, built from the document the commit is made
+    on: ids checked against its episodes (the dataset may have grown since it was
+    opened), ``adding`` joined to its list (or replacing it), ``releasing`` taken out."""
+
+    def make(doc: dict[str, Any]) -> list[dict[str, Any]]:
+        _quarantine_ids(path, adding | releasing, len(doc["episodes"]))  # in range
+        now = set(doc["quarantine"])
+        new = adding if replace else (now | adding) - releasing
+        return [] if new == now and not replace else [{"quarantine": sorted(new)}]
+
+    return make
+
+
 class Dataset:
     """Read a Knonik dataset directory.
 
@@ -798,7 +821,7 @@ class Dataset:
             return
 
         def make(doc: dict[str, Any]) -> list[dict[str, Any]]:
-            infos = [EpisodeInfo.from_json(i, e) for i, e in enumerate(doc["episodes"])]
+            infos = _episode_copies(doc)
             chosen = quarantine(frozenset(doc["quarantine"]), infos)
             ids = _quarantine_ids(self.path, chosen, len(infos))
             return records + ([{"quarantine": ids}] if ids != doc["quarantine"] else [])
@@ -811,10 +834,9 @@ class Dataset:
         To add or release some ids, leaving the others as they are when the commit is
         made (other writers' changes included), use :meth:`update_quarantine`.
         """
-        ids = _quarantine_ids(self.path, episodes, len(self._episodes))
-        _commit_from(
-            self, [{"quarantine": ids}], "cannot set the quarantine (the manifest is unchanged)"
-        )
+        chosen = [_as_int(self.path, i, "quarantine id") for i in episodes]
+        _commit_from(self, _quarantine_edit(self.path, set(chosen), set(), replace=True),
+                     "cannot set the quarantine (the manifest is unchanged)")  # fmt: skip
 
     def update_quarantine(
         self, add: Iterable[int] = (), remove: Iterable[int] = ()
@@ -823,28 +845,29 @@ class Dataset:
 
         Applied to the list as it is when the commit is made, not as this object last
         read it: an id another writer added or released meanwhile stays so (unlike a
-        :meth:`set_quarantine` of a list read earlier). No commit if nothing changes.
+        :meth:`set_quarantine` of a list read earlier). No commit (and no lock: a
+        read-only dataset is fine) if the list read now already holds the change.
 
         Raises:
             TypeError: an id that is not an integer.
-            IndexError: an id outside the dataset's episodes.
+            IndexError: an id outside the dataset's episodes (as they are at the commit).
             InvalidArgumentError: an id in both ``add`` and ``remove``.
         """
-        n = len(self._episodes)
-        adding = set(_quarantine_ids(self.path, add, n))
-        releasing = set(_quarantine_ids(self.path, remove, n))
+        adding = {_as_int(self.path, i, "quarantine id") for i in add}
+        releasing = {_as_int(self.path, i, "quarantine id") for i in remove}
         if adding & releasing:
             raise InvalidArgumentError(
                 f"{self.path}: quarantine ids {sorted(adding & releasing)} are both added and "
                 "released; pass each id to one of add/remove"
             )
-
-        def make(doc: dict[str, Any]) -> list[dict[str, Any]]:
-            now = set(doc["quarantine"])
-            new = (now | adding) - releasing
-            return [] if new == now else [{"quarantine": sorted(new)}]
-
-        _commit_from(self, make, "cannot update the quarantine (the manifest is unchanged)")
+        if not adding and not releasing:
+            return self.quarantined
+        self.refresh()  # a change the current list already holds needs no commit (no lock)
+        _quarantine_ids(self.path, adding | releasing, len(self._episodes))
+        if adding <= self.quarantined and not releasing & self.quarantined:
+            return self.quarantined
+        _commit_from(self, _quarantine_edit(self.path, adding, releasing),
+                     "cannot update the quarantine (the manifest is unchanged)")  # fmt: skip
         return self.quarantined
 
     # -- reading ---------------------------------------------------------------------

@@ -330,12 +330,17 @@ def document_at(
         CorruptEpisodeError: a listed segment is missing while the index stands.
     """
     try:
-        return _assemble(fs, path, index, cache)
+        doc = _assemble(fs, path, index, cache)
     except _Vanished as gone:
         generation = int(index["generation"])
         if read_index(fs, path).get("generation") == generation:
             raise _missing_segment(path, gone) from None
         raise CommitConflict(segment_file(generation + 1), generation + 1) from None
+    if cache is not None:  # only the segments this index lists (as load_document keeps it)
+        listed = {_segment_key(s) for s in index["segments"]}
+        for key in [k for k in cache if k not in listed]:
+            del cache[key]
+    return doc
 
 
 # -- writing (the lock is held) ---------------------------------------------------------------

@@ -73,7 +73,7 @@ class SliceLoader(LoaderBase):
             raise EpisodeNotFoundError(
                 f"{type(self).__name__}: {source} holds no episode to load (every episode "
                 "is quarantined, or the source is empty); release episodes with knonik "
-                "quarantine DS --remove IDS (or Dataset(path).set_quarantine([...])), or "
+                "quarantine DS --remove IDS (or Dataset(path).update_quarantine(remove=[...])), or "
                 "pass another source"
             )
         self.storage: Any = self._make_storage(sum(e.shape[0] for e in episodes))

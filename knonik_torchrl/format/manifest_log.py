@@ -281,6 +281,14 @@ def _missing_segment(path: str, gone: _Vanished) -> CorruptEpisodeError:
     )
 
 
+def _keep_listed(cache: dict[str, Any] | None, index: Mapping[str, Any]) -> None:
+    """Drop from a segment cache the segments ``index`` no longer lists."""
+    if cache is not None:
+        listed = {_segment_key(s) for s in index["segments"]}
+        for key in [k for k in cache if k not in listed]:
+            del cache[key]
+
+
 def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None) -> dict[str, Any]:
     """The whole manifest as one validated document: index fields, ``episodes``, ``quarantine``.
 
@@ -305,10 +313,7 @@ def load_document(fs: FileSystem, path: str, cache: dict[str, Any] | None = None
                 raise _missing_segment(path, gone) from None
             index = again
             continue
-        if cache is not None:
-            listed = {_segment_key(s) for s in index["segments"]}
-            for key in [k for k in cache if k not in listed]:
-                del cache[key]
+        _keep_listed(cache, index)
         return doc
     raise CorruptEpisodeError(
         f"{join(path, MANIFEST)}: changed {_RETRIES} times while it was read; retry"
@@ -336,10 +341,7 @@ def document_at(
         if read_index(fs, path).get("generation") == generation:
             raise _missing_segment(path, gone) from None
         raise CommitConflict(segment_file(generation + 1), generation + 1) from None
-    if cache is not None:  # only the segments this index lists (as load_document keeps it)
-        listed = {_segment_key(s) for s in index["segments"]}
-        for key in [k for k in cache if k not in listed]:
-            del cache[key]
+    _keep_listed(cache, index)
     return doc
 
 

@@ -93,6 +93,39 @@ def test_summary_and_subset(small_dataset):
     assert ds.cache_token(0) == Dataset(path).cache_token(0)
 
 
+def test_indices_must_be_integers_and_keys_a_list(small_dataset):
+    path, episodes = small_dataset
+    ds = Dataset(path)
+    # numpy integers and 0-d integer tensors (anything with __index__) are indices
+    np.testing.assert_array_equal(ds.read_episode(np.int64(1))["actions"], episodes[1]["actions"])
+    assert ds.episode(np.uint8(0)).length == 6
+    for bad, kind in [(1.9, "float"), (True, "bool"), ("1", "str"), (np.float64(0.0), "float64")]:
+        with pytest.raises(TypeError, match=re.escape(f"{path}: episode {bad!r} is a {kind}, not")):
+            ds.read_episode(bad)
+    with pytest.raises(TypeError, match=re.escape(f"{path}: episode 0.5 is a float, not an int")):
+        ds.update_metadata(0.5, {"x": 1})  # type: ignore[arg-type]
+    # one str would iterate as characters ("no key 'a'")
+    message = f"{path}: keys='actions' is a str; pass a list of keys, e.g. ['actions']"
+    for call in (ds.read_episode, ds.decode_workspace):
+        with pytest.raises(TypeError, match=re.escape(message)):
+            call(0, keys="actions")
+    with pytest.raises(TypeError, match=re.escape("keys='actions' is a str")):
+        read_episode_file(ds.file(0), keys="actions")
+
+
+def test_bool_bytes_other_than_0_and_1_are_stored_as_true(tmp_path):
+    # .view(bool) of uint8 data: numpy reads every nonzero byte as True
+    flags = np.frombuffer(bytes([0, 2, 1, 255, 0, 7]), np.bool_).reshape(3, 2)
+    constant = np.frombuffer(bytes([3, 3, 3]), np.bool_).reshape(3, 1)  # one constant column
+    with DatasetWriter(tmp_path / "ds", preset="lossless") as writer:
+        writer.add_episode({"flags": flags, "contact": constant, "actions": np.zeros((3, 2))})
+    out = Dataset(tmp_path / "ds").read_episode(0)
+    np.testing.assert_array_equal(out["flags"], flags)
+    np.testing.assert_array_equal(out["contact"], constant)
+    assert out["flags"].view(np.uint8).tolist() == [[0, 1], [1, 1], [0, 1]]
+    assert out["contact"].view(np.uint8).tolist() == [[1], [1], [1]]
+
+
 def test_decode_workspace_from_the_manifest(tmp_path, episode_factory):
     from knonik_torchrl.format.codecs import chain_decode_workspace, chain_from_json
 
@@ -202,6 +235,13 @@ def test_quarantine_edits_check_ids_against_the_dataset_at_the_commit(tmp_path, 
         w.add_episode(episode_factory(length=4, size=16, seed=1))
     assert opened.update_quarantine(add=[1]) == {1}  # appended after `opened` read the list
     opened.set_quarantine([0, 1])
+    stale = Dataset(path)  # two episodes
+    with DatasetWriter(path, preset=None, append=True) as w:
+        w.add_episode(episode_factory(length=4, size=16, seed=2))
+    stale.update_metadata(-1, {"note": "last"})  # the dataset's last episode, not the view's
+    stale.update_metadata(2, {"seen": True})
+    assert Dataset(path).episode(2).metadata == {"note": "last", "seen": True}
+    assert "note" not in Dataset(path).episode(1).metadata
     assert Dataset(path).quarantined == {0, 1}
 
     def meddle(now, episodes):  # a rule that edits what it is shown changes nothing stored

@@ -37,6 +37,7 @@ import copy
 import errno
 import fcntl
 import json
+import operator
 import os
 import random
 import re
@@ -204,18 +205,24 @@ def _manifest_lock(fs: FileSystem, path: str) -> Iterator[None]:
 
 
 def _as_int(path: str, i: object, what: str = "episode") -> int:
-    """``i`` as an int episode index (``bool``, floats and other types are a TypeError)."""
-    if isinstance(i, bool) or not isinstance(i, int | np.integer):
+    """``i`` as an int episode index: an ``int``, a numpy integer or anything with
+    ``__index__`` (``bool``, floats and other types are a TypeError)."""
+    try:
+        if isinstance(i, bool | np.bool_):
+            raise TypeError
+        return operator.index(i)  # type: ignore[arg-type]
+    except TypeError:
         raise TypeError(
             f"{path}: {what} {i!r} is a {type(i).__name__}, not an int; pass integer episode "
             "indices"
-        )
-    return int(i)
+        ) from None
 
 
-def _int_index(ds: Dataset, i: object) -> int:
-    """``ds._index(i)`` of an int ``i`` (a bool or float is a TypeError, not an index)."""
-    return ds._index(_as_int(ds.path, i))
+def _key_tuple(path: str, keys: Iterable[str]) -> tuple[str, ...]:
+    """``keys`` as a tuple; one ``str`` is a TypeError (it would iterate as characters)."""
+    if isinstance(keys, str):
+        raise TypeError(f"{path}: keys={keys!r} is a str; pass a list of keys, e.g. [{keys!r}]")
+    return tuple(keys)
 
 
 def _quarantine_ids(path: str, episodes: Iterable[object], n: int) -> list[int]:
@@ -358,7 +365,7 @@ def read_episode_file(
     data = fs.read_bytes(file)
     header = parse_header(file, data, len(data))
     check_padding(header, data)
-    chosen = list(header.blobs if keys is None else keys)
+    chosen = list(header.blobs if keys is None else _key_tuple(file, keys))
     for key in chosen:
         _require_key(header, key)
     blobs = {k: header.blob(data, k) for k in header.blob_keys(chosen)}
@@ -738,7 +745,7 @@ class Dataset:
         from knonik_torchrl.format.codecs import chain_decode_workspace, chain_from_json
 
         e = self.episode(i)
-        chosen = list(e.codecs) if keys is None else list(keys)
+        chosen = list(e.codecs) if keys is None else list(_key_tuple(self.path, keys))
         largest = 0
         for key in chosen:
             if key not in e.codecs or key not in self._schema:
@@ -757,8 +764,7 @@ class Dataset:
         return self._episodes[self._index(i)]
 
     def _index(self, i: int) -> int:
-        n = len(self._episodes)
-        j = int(i)
+        n, j = len(self._episodes), _as_int(self.path, i)
         if not -n <= j < n:
             raise IndexError(f"{self.path}: episode {i} out of range; the dataset has {n} episodes")
         return j % n
@@ -799,8 +805,11 @@ class Dataset:
         """Merge metadata into several episodes with one commit (one manifest segment).
 
         Args:
-            updates: ``{episode index: metadata to merge}``. Every entry is validated
-                before the manifest is touched, so a bad one changes nothing.
+            updates: ``{episode index: metadata to merge}``, indices into the episodes
+                the manifest lists when called (it is read again first: ``-1`` is the
+                last episode, also one appended by another writer since this object
+                read it). Every entry is validated before the manifest is touched, so a
+                bad one changes nothing.
 
         Keyword Args:
             quarantine: also set the quarantine list in the same commit, to
@@ -810,10 +819,9 @@ class Dataset:
                 entries before this call's metadata is merged. A list derived from the
                 current one thus never drops a concurrent writer's entries.
         """
-        checked = {_int_index(self, i): check_metadata(m) for i, m in updates.items()}
-        records: list[dict[str, Any]] = [
-            {"update": j, "metadata": meta} for j, meta in checked.items()
-        ]
+        self.refresh()
+        checked = {self._index(i): check_metadata(m) for i, m in updates.items()}
+        records: list[dict[str, Any]] = [{"update": j, "metadata": m} for j, m in checked.items()]
 
         if quarantine is None:
             if records:
@@ -929,7 +937,7 @@ class Dataset:
             check_padding(header, data)
             views = {key: header.blob(data, key) for key in header.blobs}
             return decode_keys(header, header.blobs, views, verify=self.verify)
-        chosen = tuple(keys)
+        chosen = _key_tuple(self.path, keys)
         prefetcher = self._prefetcher
         blobs = None if prefetcher is None else prefetcher.take(j, chosen)
         if blobs is None:
@@ -990,7 +998,7 @@ class Dataset:
         """
         if not self.remote or self.prefetch_bytes <= 0:
             return
-        chosen = tuple(self._schema) if keys is None else tuple(keys)
+        chosen = tuple(self._schema) if keys is None else _key_tuple(self.path, keys)
         ids = [self._index(e) for e in episodes]
         with self._lock:
             if self._prefetcher is None:

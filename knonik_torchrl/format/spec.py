@@ -183,6 +183,9 @@ def check_key(key: object) -> str:
 def validate_arrays(arrays: Mapping[str, object]) -> dict[str, np.ndarray]:
     """Check that ``arrays`` can form an episode and return them as little-endian arrays.
 
+    A bool array holding bytes other than 0 and 1 (which numpy reads as True) comes back
+    with those bytes as 1: the same values, in the bytes every codec stores.
+
     Raises:
         InvalidEpisodeError: no arrays, a bad key, a scalar, an unsupported dtype,
             zero steps, or arrays whose leading (time) dimensions differ.
@@ -209,6 +212,10 @@ def validate_arrays(arrays: Mapping[str, object]) -> dict[str, np.ndarray]:
             )
         if array.dtype.byteorder == ">":
             array = array.astype(array.dtype.newbyteorder("<"))
+        if array.dtype == np.bool_ and array.size and array.view(np.uint8).max() > 1:
+            # bytes other than 0/1 (``.view(bool)`` of uint8 data) are True to numpy:
+            # store them as the canonical True byte the codecs expect
+            array = array.view(np.uint8) != 0
         out[key] = np.ascontiguousarray(array)
     check_lengths({key: a.shape[0] for key, a in out.items()})
     return out

@@ -57,6 +57,24 @@ def test_dataloader_batches_and_resume(dataset_path, tmp_path, cap):  # noqa: F8
         assert starts == [(e, s) for e, n in enumerate(LENGTHS) for s in range(n)]
 
 
+@pytest.mark.parametrize("batch_size", [8, 200], ids=["remainder", "larger-than-epoch"])
+def test_dataloader_passes_never_repeat_a_window(dataset_path, batch_size):  # noqa: F811
+    """81 windows: batches of 8 give 10 full batches per pass (the last window of each
+    epoch skipped), a batch larger than the epoch one short batch of every window."""
+    loader = make_dataloader(dataset_path, batch_size=batch_size, seq_len=5, seed=2,
+                             cache="ram", keys=["actions"])  # fmt: skip
+    every = {(e, s) for e, n in enumerate(LENGTHS) for s in range(n)}
+    for _ in range(3):
+        batches = list(loader)
+        starts = [(int(e), int(s)) for b in batches
+                  for e, s in zip(b["episode"][:, 0], b["step"][:, 0], strict=True)]  # fmt: skip
+        assert len(starts) == len(set(starts)) and set(starts) <= every
+        if batch_size > len(every):
+            assert len(batches) == 1 and set(starts) == every
+        else:
+            assert [b.shape[0] for b in batches] == [batch_size] * (len(every) // batch_size)
+
+
 def _windows(batch):
     """What identifies a batch: the (episode, step) of every step of every window."""
     return torch.stack([batch["episode"], batch["step"]])

@@ -130,13 +130,31 @@ def test_epoch_order_yields_each_window_once_and_runs_out_at_the_end():
     n = len(shard.windows)
     order = EpochOrder()
     drawn: list[int] = []
+    sizes = []
     while not order.ran_out:
-        drawn += window_ids(shard, order.draw(shard, None, 7, None))
-    assert sorted(drawn[:n]) == list(range(n))
-    assert drawn[:n] == shard.epoch_permutation(0).tolist()
-    assert drawn[n:] == shard.epoch_permutation(1)[: len(drawn) - n].tolist()
-    order.draw(shard, None, 1, None)
+        sizes.append(len(got := window_ids(shard, order.draw(shard, None, 7, None))))
+        drawn += got
+    assert n % 7 and sizes == [7] * (n // 7) + [n % 7]  # the last batch: the windows left
+    assert drawn == shard.epoch_permutation(0).tolist()  # no batch mixes two epochs
+    assert window_ids(shard, order.draw(shard, None, 3, None)) == (
+        shard.epoch_permutation(1)[:3].tolist())
     assert not order.ran_out and order.state_dict()["epoch"] == 1
+
+
+def test_epoch_order_with_drop_last_skips_the_windows_left_after_the_last_full_batch():
+    shard = shard_of()
+    n = len(shard.windows)
+    order = EpochOrder(drop_last=True)
+    for epoch in range(2):
+        batches = []
+        while not order.ran_out:
+            batches.append(window_ids(shard, order.draw(shard, None, 7, None)))
+        assert [len(b) for b in batches] == [7] * (n // 7)
+        assert sum(batches, []) == shard.epoch_permutation(epoch)[: 7 * (n // 7)].tolist()
+        order.ran_out = False  # as ReplayBuffer.__iter__ does at each pass
+    small = EpochOrder(drop_last=True)  # an epoch smaller than one batch comes whole
+    assert sorted(window_ids(shard, small.draw(shard, None, n + 5, None))) == list(range(n))
+    assert small.ran_out
 
 
 def test_epoch_order_with_a_prefix_only_reorders_the_epoch():

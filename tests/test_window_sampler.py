@@ -310,6 +310,21 @@ def test_state_is_plain_data_and_resumes_from_a_weights_only_checkpoint(mode, tm
     assert resumed.state_dict() == sampler.state_dict()
 
 
+def test_a_state_saved_before_drop_last_and_pool_passes_existed_loads():
+    storage = FakeStorage(MANY, max_active_episodes=3)
+    sampler = KnonikWindowSampler(10, seed=9, without_replacement=True)
+    sampler.sample(storage, 8)
+    state = sampler.state_dict()
+    assert state["drop_last"] is False and state["pool"]["pass_drawn"] == 8
+    del state["drop_last"], state["pool"]["pass_drawn"], state["pool"]["ran_out"]
+    resumed = KnonikWindowSampler(10, without_replacement=True)
+    resumed.load_state_dict(state)  # a pass begins where it was saved
+    assert resumed.state_dict()["pool"]["pass_drawn"] == 0
+    assert torch.equal(resumed.sample(storage, 8)[0], sampler.sample(storage, 8)[0])
+    with pytest.raises(ValueError, match=re.escape("saved with drop_last=False but this sampler")):
+        KnonikWindowSampler(10, without_replacement=True, drop_last=True).load_state_dict(state)
+
+
 def test_load_state_dict_refuses_a_state_of_another_layout():
     state = KnonikWindowSampler(10, seed=1).state_dict()
     del state["warmup_schedule"], state["order"]
@@ -486,7 +501,7 @@ def test_warmup_keeps_each_window_once_per_epoch():
                                                warmup=False), storage, 2 * n)
     assert drawn[:8] != strict[:8]  # the warm-up reordered epoch 0
     assert sampler.state_dict()["order"]["taken"] == []  # nothing drawn ahead is left
-    while len(drawn) < 2 * n:  # the batch that ended epoch 0 began epoch 1
+    while len(drawn) < 2 * n:  # the next batch begins epoch 1
         drawn += sampler.sample_windows(storage, 8).tolist()
     assert drawn[n : 2 * n] == strict[n : 2 * n]  # epoch 1: the plain permutation
 
@@ -578,6 +593,50 @@ def test_replay_buffer_passes_each_cover_every_window_once(dataset_path):  # noq
     sampler.ran_out = False  # the flag alone: the epoch position stays
     assert not sampler.ran_out
     assert sampler.state_dict()["order"] == dict(position, ran_out=False)
+
+
+def _passes(rb, count: int, limit: int = 100) -> list[list[tuple[int, int]]]:
+    """``count`` passes of ``for batch in rb``: each the (episode, step) of its windows."""
+    out = []
+    for _ in range(count):
+        starts: list[tuple[int, int]] = []
+        for b, batch in enumerate(rb):
+            assert b < limit, "the pass does not end"
+            pairs = zip(batch["episode"][:, 0].tolist(), batch["step"][:, 0].tolist(), strict=True)
+            starts += [(int(e), int(s)) for e, s in pairs]
+        out.append(starts)
+    return out
+
+
+@pytest.mark.parametrize("cap", [None, 2], ids=["uncapped", "pool-cap2"])
+@pytest.mark.parametrize("drop_last", [False, True], ids=["short-last", "drop-last"])
+def test_each_pass_of_the_replay_buffer_is_one_epoch_with_any_batch_size(
+    dataset_path, cap, drop_last  # noqa: F811
+):
+    """A batch size that does not divide the windows: no window twice in a pass, and the
+    pass ends (an active pool's too: ``max_active_episodes`` made it endless)."""
+    from torchrl.data import TensorDictReplayBuffer
+
+    from knonik_torchrl.storages import KnonikStorage
+
+    storage = KnonikStorage(dataset_path, cache="ram", keys=["actions"], max_active_episodes=cap)
+    windows = sum(STORED_LENGTHS)  # 81: pad=True, every step anchors one window
+    sampler = KnonikWindowSampler(4, seed=0, without_replacement=True, drop_last=drop_last)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8)
+    every = [(e, s) for e, n in enumerate(STORED_LENGTHS) for s in range(n)]
+    try:
+        passes = _passes(rb, 3)
+    finally:
+        storage.close()
+    for starts in passes:
+        assert len(starts) == (80 if drop_last else windows)
+        if cap is None:  # an exact permutation of the epoch
+            assert len(set(starts)) == len(starts) and set(starts) <= set(every)
+            if not drop_last:
+                assert sorted(starts) == every
+        else:  # the pool's stream, an epoch's worth per pass: each episode visit's windows once
+            assert set(starts) <= set(every)
+            assert len(set(starts)) > 0.8 * len(starts)
 
 
 def test_batch_size_is_checked_and_zero_draws_nothing():

@@ -202,10 +202,13 @@ class WindowBatchSampler(torch.utils.data.Sampler):
     rank (:func:`rank_window_counts`, computed locally: the split depends only on the
     lengths, the seed and the world size). Like ``DistributedSampler(drop_last=True)``
     this keeps a pass within one epoch on every rank (``without_replacement``: no rank
-    sees a window twice in a pass); unlike it nothing is dropped: a rank with more
-    windows continues its epoch in the next pass (the sampler state carries over), so
-    its epochs span passes. Pass the same ``seed`` on every rank; ``num_batches``
-    overrides.
+    sees a window twice in a pass); a rank with more windows continues its epoch in
+    the next pass (the sampler state carries over), so its epochs span passes. The
+    window sampler decides where an epoch ends: :func:`make_dataloader` builds it with
+    ``drop_last=True``, so every batch is full and the fewer than ``batch_size``
+    windows an epoch has left are skipped (a dataset with fewer windows than one batch
+    gives one short batch of all of them). Pass the same ``seed`` on every rank;
+    ``num_batches`` overrides.
 
     DataLoader workers make batches ahead of the caller (``num_workers *
     prefetch_factor`` of them), so the window sampler itself stands that far ahead of the
@@ -430,6 +433,7 @@ def make_dataloader(
         shuffle=shuffle,
         frame_stack=frame_stack,
         without_replacement=without_replacement,
+        drop_last=True,  # a pass is windows // batch_size full batches: one epoch each
         rank=rank,
         world_size=world_size,
         warmup=warmup,

@@ -39,7 +39,9 @@ class KnonikLoader(LoaderBase):
             compressed tier (bytes or ``"20GB"``).
         without_replacement: draw each window once per pass over the dataset, in a
             seeded order (as robomimic's ``RandomSampler`` does), instead of uniformly
-            with replacement (default).
+            with replacement (default). Batches stay full: the fewer than
+            ``batch_size`` windows an epoch has left after its last full batch are
+            skipped (``drop_last``; the next epoch's order differs).
 
     Raises:
         TypeError: ``source`` is not one path.
@@ -91,7 +93,8 @@ class KnonikLoader(LoaderBase):
         )
         self._prefetch = prefetch
         self.sampler: KnonikWindowSampler = KnonikWindowSampler(
-            seq_len, seed=seed, without_replacement=without_replacement
+            # drop_last: full batches for the trainers, an epoch's remainder skipped
+            seq_len, seed=seed, without_replacement=without_replacement, drop_last=True
         )
         self.buffer: TensorDictReplayBuffer = TensorDictReplayBuffer(
             storage=self.storage, sampler=self.sampler, batch_size=batch_size, prefetch=prefetch

@@ -82,9 +82,13 @@ class EpochOrder:
 
     The permutation is ``shard.epoch_order(epoch)``, a
     :class:`~knonik_torchrl.samplers.streams.SeededBijection` read from a cursor (its
-    next slot), never materialised. Every window comes exactly once per epoch;
-    :attr:`ran_out` is True after the draw that ended an epoch (the rest of that batch
-    begins the next one). With a warm-up ``prefix`` a batch takes windows of the first
+    next slot), never materialised. Every window comes exactly once per epoch, and no
+    batch mixes two epochs; :attr:`ran_out` is True after the draw that ended an epoch.
+    As TorchRL's ``SamplerWithoutReplacement(drop_last=...)``: with ``drop_last=False``
+    the epoch's last batch holds only the windows left (a short batch); with
+    ``drop_last=True`` the epoch ends after its last full batch, the fewer than
+    ``batch_size`` windows left are skipped (an epoch smaller than one batch still comes
+    whole). With a warm-up ``prefix`` a batch takes windows of the first
     ``prefix`` episodes of the warm-up order that the epoch has not yielded yet, in the
     order ``shard.warmup_permutation(epoch, windows)`` gives them (then the next windows
     at the cursor, if too few), and the cursor later skips them ("taken"), so the
@@ -96,13 +100,19 @@ class EpochOrder:
     Examples:
         >>> shard = RankShard(np.array([3, 5]), seq_len=2, seed=0)
         >>> order = EpochOrder()
-        >>> drawn = [order.draw(shard, None, 4, None) for _ in range(2)]
+        >>> drawn = [order.draw(shard, None, 3, None) for _ in range(3)]
+        >>> [d[0].size for d in drawn], order.ran_out, order.state_dict()["epoch"]
+        ([3, 3, 2], True, 1)
         >>> ids = np.concatenate([shard.windows.window_id(*d) for d in drawn])
-        >>> sorted(ids.tolist()), order.ran_out, order.state_dict()["epoch"]
-        ([0, 1, 2, 3, 4, 5, 6, 7], True, 1)
+        >>> sorted(ids.tolist())
+        [0, 1, 2, 3, 4, 5, 6, 7]
+        >>> order = EpochOrder(drop_last=True)
+        >>> [order.draw(shard, None, 3, None)[0].size for _ in range(2)], order.ran_out
+        ([3, 3], True)
     """
 
-    def __init__(self) -> None:
+    def __init__(self, drop_last: bool = False) -> None:
+        self.drop_last = bool(drop_last)
         self.epoch = 0
         self.cursor = 0  # next slot of the epoch's order
         self.yielded = 0  # windows of the epoch drawn so far (at the cursor or taken ahead)
@@ -131,17 +141,14 @@ class EpochOrder:
             ids = self._from_prefix(shard, batch_size, prefix)
             if ids.size < batch_size:  # too few left there: the next ones at the cursor
                 ids = np.concatenate([ids, self._from_cursor(shard, batch_size - ids.size)])
-            return ids
-        parts = []
-        need = batch_size
-        while need > 0:
-            got = self._from_cursor(shard, need)
-            parts.append(got)
-            need -= got.size
-            if self.yielded >= n or self.cursor >= shard.epoch_order(self.epoch).slots:
-                self.epoch, self.cursor, self.yielded, self.ran_out = self.epoch + 1, 0, 0, True
-                self.taken = np.empty(0, dtype=np.int64)
-        return np.concatenate(parts)
+        else:
+            ids = self._from_cursor(shard, batch_size)  # the epoch's next ones: maybe fewer
+        left = n - self.yielded
+        if (left <= 0 or (self.drop_last and left < batch_size)
+                or self.cursor >= shard.epoch_order(self.epoch).slots):  # fmt: skip
+            self.epoch, self.cursor, self.yielded, self.ran_out = self.epoch + 1, 0, 0, True
+            self.taken = np.empty(0, dtype=np.int64)
+        return ids
 
     def _is_taken(self, ids: np.ndarray) -> np.ndarray:
         """Whether each of ``ids`` is taken: O(len(ids) x log taken)."""

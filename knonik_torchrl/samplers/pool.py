@@ -172,6 +172,26 @@ class ActivePoolOrder:
     def __init__(self) -> None:
         self.entries: list[PoolEntry] = []
         self.queue = EpisodeQueue()
+        # epoch-style passes (the sampler's without_replacement or shuffle=False): windows
+        # drawn in the current pass, and whether the last draw ended one
+        self.pass_drawn = 0
+        self.ran_out = False
+
+    def pass_batch(self, windows: int, batch_size: int, drop_last: bool) -> int:
+        """Windows the next batch draws when passes hold ``windows`` (an epoch's worth):
+        ``batch_size``, or the pass's remainder (``drop_last=False``, or an epoch smaller
+        than one batch)."""
+        left = windows - self.pass_drawn
+        return batch_size if drop_last and windows >= batch_size else min(batch_size, left)
+
+    def end_pass(self, drawn: int, windows: int, batch_size: int, drop_last: bool) -> None:
+        """Count a batch of ``drawn`` windows (:meth:`pass_batch`'s); set :attr:`ran_out`
+        when it ended the pass (``drop_last``: when the next would not be full)."""
+        self.pass_drawn += drawn
+        left = windows - self.pass_drawn
+        self.ran_out = left <= 0 or (drop_last and left < batch_size)
+        if self.ran_out:
+            self.pass_drawn = 0
 
     def restart(self) -> None:
         """Empty the pool (the storage changed); the queue goes on where it was."""
@@ -284,6 +304,8 @@ class ActivePoolOrder:
             "entries": [asdict(entry) for entry in self.entries],
             "queue_epoch": self.queue.epoch,
             "queue_pos": self.queue.pos,
+            "pass_drawn": self.pass_drawn,
+            "ran_out": self.ran_out,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -293,3 +315,6 @@ class ActivePoolOrder:
         ]
         self.queue.epoch = int(state["queue_epoch"])
         self.queue.pos = int(state["queue_pos"])
+        # states saved before passes existed: a pass starts here
+        self.pass_drawn = int(state.get("pass_drawn", 0))
+        self.ran_out = bool(state.get("ran_out", False))

@@ -44,6 +44,7 @@ _OPTIONS = (
     "pad",
     "shuffle",
     "without_replacement",
+    "drop_last",
     "rank",
     "world_size",
     "warmup",
@@ -102,9 +103,11 @@ class KnonikWindowSampler(Sampler):
     * default: uniform over every window start of the (rank's share of the) dataset, with
       replacement: a true global shuffle;
     * ``without_replacement=True``: epoch-style, a seeded permutation of all windows per
-      epoch (``shuffle=False``: in order); ``ran_out`` turns True when an epoch ends. The
-      permutation is a seeded bijection evaluated a batch at a time, never an array of
-      all windows;
+      epoch (``shuffle=False``: in order); ``ran_out`` turns True when an epoch ends, so
+      ``for batch in rb`` yields one epoch per pass, each window once. As TorchRL's
+      ``SamplerWithoutReplacement``, the epoch's last batch is short (the windows left)
+      unless ``drop_last=True`` skips them. The permutation is a seeded bijection
+      evaluated a batch at a time, never an array of all windows;
     * an active pool, when ``pool_size`` is given or the storage has
       ``max_active_episodes=k`` (the pool then holds at most ``k - prefetch_depth``
       episodes and at most as many mean-sized episodes' steps, ``storage.budget.
@@ -114,7 +117,11 @@ class KnonikWindowSampler(Sampler):
       permutation, windows are drawn from the pool in proportion to episode length and
       without replacement inside an episode, an episode retires once it has yielded all
       its windows (the first pool is staggered so retirements are spread out), and the
-      next one, already decoded in the background, takes its place.
+      next one, already decoded in the background, takes its place. The pool's order is
+      one endless stream; with ``without_replacement=True`` (or ``shuffle=False``) it is
+      cut into passes of one epoch's worth of windows (``ran_out`` after each; the last
+      batch short unless ``drop_last``): a visit never repeats a window, but a pass is
+      not an exact permutation (the staggered first pool, visits straddling passes).
 
     Warm-up (``warmup=True``, the default): uniform sampling makes the very first batch
     touch most episodes (32 windows over 50 episodes touch ~24), and a cold cache must
@@ -150,6 +157,9 @@ class KnonikWindowSampler(Sampler):
         frame_stack: robomimic's ``frame_stack``; the window starts ``frame_stack - 1``
             steps before its anchor.
         without_replacement: epoch-style order instead of sampling with replacement.
+        drop_last: epoch-style orders: end each epoch (pass) after its last full batch
+            instead of drawing a short batch of the windows left (TorchRL's
+            ``SamplerWithoutReplacement(drop_last=...)``).
         pool_size: active-pool size; ``None`` derives it from the storage's budget
             (``storage.budget.capacity``; no pool when the storage has no count cap).
         prefetch_depth: episodes decoded ahead of the pool; ``None`` picks 1 or 2.
@@ -185,6 +195,7 @@ class KnonikWindowSampler(Sampler):
         shuffle: bool = True,
         frame_stack: int = 1,
         without_replacement: bool = False,
+        drop_last: bool = False,
         pool_size: int | None = None,
         prefetch_depth: int | None = None,
         rank: int | None = None,
@@ -215,6 +226,7 @@ class KnonikWindowSampler(Sampler):
         self.pad = bool(pad)
         self.shuffle = bool(shuffle)
         self.without_replacement = bool(without_replacement)
+        self.drop_last = bool(drop_last)
         self.pool_size = pool_size
         self.prefetch_depth = prefetch_depth
         self.rank = int(rank)
@@ -234,7 +246,9 @@ class KnonikWindowSampler(Sampler):
         # pickling clears it)
         self._np_rng = draw_generator(self.seed)
         self._order: WindowOrder = (
-            EpochOrder() if self.without_replacement or not self.shuffle else UniformOrder()
+            EpochOrder(self.drop_last)
+            if self.without_replacement or not self.shuffle
+            else UniformOrder()
         )
         self._active_pool = ActivePoolOrder()
         self._schedule = WarmupSchedule(self.warmup_episodes, warming=self.warmup)
@@ -324,10 +338,16 @@ class KnonikWindowSampler(Sampler):
             self.pool_size, self.prefetch_depth, getattr(storage, "budget", None)
         )
         if capacity is not None:
-            sub_eps, anchors = self._active_pool.draw(
-                shard, self._np_rng, batch_size, capacity, self._schedule, hint
-            )
+            self._order.ran_out = False
+            pool, windows = self._active_pool, len(shard.windows)
+            passes = isinstance(self._order, EpochOrder)  # an epoch's worth per pass
+            count = pool.pass_batch(windows, batch_size, self.drop_last) if passes else batch_size
+            sub_eps, anchors = pool.draw(shard, self._np_rng, count, capacity, self._schedule,
+                                         hint)  # fmt: skip
+            if passes:
+                pool.end_pass(count, windows, batch_size, self.drop_last)
             return shard, sub_eps, anchors
+        self._active_pool.ran_out = False
         if self._schedule.warming and not self.shuffle:
             self._schedule.stop()  # in order, windows already come one episode after another
         prefix = None
@@ -385,11 +405,11 @@ class KnonikWindowSampler(Sampler):
         epoch position stays), which ``ReplayBuffer.__iter__`` clears at the start of each
         pass; the next draw sets it again.
         """
-        return self._order.ran_out
+        return self._order.ran_out or self._active_pool.ran_out
 
     @ran_out.setter
     def ran_out(self, value: bool) -> None:
-        self._order.ran_out = bool(value)
+        self._order.ran_out = self._active_pool.ran_out = bool(value)
 
     # ------------------------------------------------------------ persistence
     def _empty(self) -> None:
@@ -416,6 +436,7 @@ class KnonikWindowSampler(Sampler):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state_dict = {"drop_last": False, **state_dict}  # saved before drop_last existed
         missing = [key for key in _STATE_KEYS if key not in state_dict]
         if missing:
             raise ValueError(
@@ -461,7 +482,8 @@ class KnonikWindowSampler(Sampler):
         pool = f", pool_size={self.pool_size}" if self.pool_size is not None else ""
         return (
             f"{type(self).__name__}(seq_len={self.seq_len}, seed={self.seed}, pad={self.pad}, "
-            f"shuffle={self.shuffle}, without_replacement={self.without_replacement}{pool}, "
+            f"shuffle={self.shuffle}, without_replacement={self.without_replacement}, "
+            f"drop_last={self.drop_last}{pool}, "
             f"warmup={self.warmup}, "
             f"rank={self.rank}/{self.world_size})"
         )

@@ -973,6 +973,7 @@ def _register_quarantine(sub: argparse._SubParsersAction) -> None:
 def _cmd_quarantine(args: argparse.Namespace) -> int:
     import json
 
+    from knonik_torchrl.curation.scores import quarantined_by_score
     from knonik_torchrl.errors import InvalidArgumentError
     from knonik_torchrl.format import Dataset
 
@@ -997,7 +998,7 @@ def _cmd_quarantine(args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     for i in sorted(ds.quarantined):
         stored = ds.episode(i).metadata.get("curation")
-        if isinstance(stored, dict) and stored.get("quarantined") is True:  # the scorer's
+        if isinstance(stored, dict) and quarantined_by_score(stored):  # the scorer's
             row: dict[str, Any] = {"by": "score", "flags": list(stored.get("flags", [])),
                                    "reasons": dict(stored.get("reasons", {}))}
         else:

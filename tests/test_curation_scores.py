@@ -18,7 +18,8 @@ from knonik_torchrl.curation import (
     write_scores,
 )
 from knonik_torchrl.curation.faults import FAULTS
-from knonik_torchrl.errors import InvalidArgumentError
+from knonik_torchrl.curation.scores import quarantined_by_score
+from knonik_torchrl.errors import CommitConflictError, InvalidArgumentError
 from knonik_torchrl.format import Dataset
 
 CLEAN = 12
@@ -181,6 +182,58 @@ def test_full_rescore_keeps_a_manual_quarantine(tmp_path, clean):
     score_dataset(path, write=True, thresholds=ScoreThresholds(require_success=False))
     assert Dataset(path).quarantined == {1}
     assert read_scores(path)[1]["quarantined"] is False
+
+
+def test_a_hand_entry_the_scorer_agrees_with_stays_the_hands(tmp_path, clean):
+    eps = [_no_cameras(e) for e in clean[:3]] + [FAULTS["failed_episode"][0](clean[3])]
+    path = write_dataset(tmp_path / "ds", [_no_cameras(e) for e in eps])
+    Dataset(path).update_quarantine(add=[3])  # by hand, before any score
+    score_dataset(path, write=True)  # the scorer flags episode 3 too
+    stored = read_scores(path)[3]
+    assert stored["quarantined"] is True and stored["listed_by_score"] is False
+    assert not quarantined_by_score(stored)
+    score_dataset(path, write=True)  # a listed episode keeps whoever listed it
+    assert read_scores(path)[3]["listed_by_score"] is False
+    score_dataset(path, write=True, thresholds=ScoreThresholds(require_success=False))
+    assert Dataset(path).quarantined == {3}  # a passing rescore releases only its own
+    Dataset(path).update_quarantine(remove=[3])
+    score_dataset(path, write=True)  # unlisted: the scorer puts it there, and owns it
+    assert read_scores(path)[3]["listed_by_score"] is True
+    score_dataset(path, write=True, thresholds=ScoreThresholds(require_success=False))
+    assert Dataset(path).quarantined == frozenset()
+
+
+def test_write_scores_reads_again_when_a_scored_entry_changes_before_its_commit(
+    tmp_path, clean, monkeypatch
+):
+    eps = [_no_cameras(e) for e in clean[:3]] + [FAULTS["failed_episode"][0](clean[3])]
+    path = write_dataset(tmp_path / "ds", [_no_cameras(e) for e in eps])
+    scores = score_dataset(path)
+    scorer = Dataset(path)
+    real = Dataset.update_metadata_many
+    calls = []
+
+    def meddling(self, updates, *, quarantine=None):
+        calls.append(updates[3]["curation"]["listed_by_score"])
+        if len(calls) == 1:  # `knonik quarantine --add 3` between the read and the commit
+            Dataset(path).update_quarantine(add=[3])
+        return real(self, updates, quarantine=quarantine)
+
+    monkeypatch.setattr(Dataset, "update_metadata_many", meddling)
+    write_scores(scorer, scores)
+    assert calls == [True, False]  # the first attempt's records were stale: not committed
+    assert Dataset(path).quarantined == {3}
+    assert read_scores(path)[3]["listed_by_score"] is False
+
+    def always(self, updates, *, quarantine=None):  # the entry changes at every attempt
+        ds = Dataset(path)
+        ds.update_quarantine(remove=[3]) if 3 in ds.quarantined else ds.update_quarantine(add=[3])
+        return real(self, updates, quarantine=quarantine)
+
+    monkeypatch.setattr(Dataset, "update_metadata_many", always)
+    with pytest.raises(CommitConflictError, match=re.escape(
+            "during each of 8 attempts to store the scores; nothing was stored")):
+        write_scores(scorer, scores)
 
 
 def test_write_scores_keeps_an_entry_added_after_the_scorer_read_the_list(tmp_path, clean):

@@ -27,9 +27,10 @@ from knonik_torchrl.curation.thresholds import (
     ScoreThresholds,
     ScoreThresholdWarning,
 )
+from knonik_torchrl.errors import CommitConflictError
 
 __all__ = ["analyze_episode", "score_episodes", "score_dataset", "write_scores", "read_scores",
-           "check_writable"]
+           "quarantined_by_score", "check_writable"]
 
 METADATA_KEY = "curation"
 
@@ -273,30 +274,88 @@ def check_writable(path: str | os.PathLike[str],
                 )
 
 
+#: Commits ``write_scores`` attempts when other writers keep changing the scored
+#: episodes' place on the quarantine list between its read and its commit.
+_SCORE_ATTEMPTS = 8
+
+
+class _StaleView(Exception):
+    """A scored episode's place on the list changed between the read and the commit."""
+
+
+def quarantined_by_score(curation: Mapping[str, Any]) -> bool:
+    """Whether the scorer put the episode on the quarantine list (its stored
+    ``metadata["curation"]``): ``listed_by_score``, or, in records written before that
+    field existed, ``quarantined``.
+
+    Examples:
+        >>> quarantined_by_score({"quarantined": True, "listed_by_score": False})
+        False
+        >>> quarantined_by_score({"quarantined": True}), quarantined_by_score({})
+        (True, False)
+    """
+    by = curation.get("listed_by_score")
+    return curation.get("quarantined") is True if by is None else by is True
+
+
+def _listed_by_score(listed: bool, verdict: bool, stored: Mapping[str, Any]) -> bool:
+    """Whether the scorer owns the episode's place on the list after its commit: it puts
+    an unlisted episode there; a listed one keeps whoever listed it."""
+    return verdict and (not listed or quarantined_by_score(stored))
+
+
 def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
     """Store scores in episode metadata and the quarantine list in the manifest of ``ds``.
 
     Episodes not in ``scores`` keep their metadata and quarantine state. The new list
     holds every episode the scores quarantine, plus each listed episode the scores do
-    not quarantine whose entry did not come from the scorer: its stored
-    ``metadata["curation"]["quarantined"]`` is not ``True`` (never scored, or added by
-    hand with ``Dataset.update_quarantine`` after a score). Only the scorer's own
-    earlier verdicts are released; take a manual entry out with
-    ``Dataset.update_quarantine(remove=...)``.
+    not quarantine that the scorer did not put there. Each record says whether it did
+    (``metadata["curation"]["listed_by_score"]``: True when the episode was not listed
+    before the scorer quarantined it; an episode listed by hand, with
+    ``Dataset.update_quarantine`` or ``knonik quarantine --add``, stays the hand's even
+    when a score agrees). Only the scorer's own earlier verdicts are released; take a
+    manual entry out with ``Dataset.update_quarantine(remove=...)``.
 
-    One commit: the list is derived from the manifest as it is when the commit is made,
-    so an entry another writer added meanwhile (``knonik quarantine --add``) is kept.
+    One commit, derived from the manifest as it is when the commit is made, so an entry
+    another writer added meanwhile is kept; if another writer changed a scored episode's
+    place on the list since this call read it (which the records depend on), it reads
+    again and retries.
+
+    Raises:
+        CommitConflictError: other writers changed the scored episodes' entries at every
+            one of a few attempts.
     """
     scored = {s.episode for s in scores}
     verdicts = {s.episode for s in scores if s.quarantined}
 
-    def rule(current: frozenset[int], episodes: Sequence[Any]) -> frozenset[int]:
-        by_scorer = {i for i in current & scored
-                     if _curation(episodes[i].metadata).get("quarantined") is True}
-        return (current - by_scorer) | verdicts
+    def owners(listed: frozenset[int], stored: Callable[[int], Mapping[str, Any]]) -> dict:
+        return {s.episode: _listed_by_score(s.episode in listed, s.quarantined,
+                                            stored(s.episode)) for s in scores}  # fmt: skip
 
-    ds.update_metadata_many(
-        {s.episode: {METADATA_KEY: s.to_metadata()} for s in scores}, quarantine=rule
+    for _ in range(_SCORE_ATTEMPTS):
+        ds.refresh()
+        owned = owners(ds.quarantined, lambda i: _stored(ds, i))
+
+        def rule(current: frozenset[int], episodes: Sequence[Any],
+                 owned: dict = owned) -> frozenset[int]:  # fmt: skip
+            if owners(current, lambda i: _curation(episodes[i].metadata)) != owned:
+                raise _StaleView  # nothing committed: read again
+            by_scorer = {i for i in current & scored
+                         if quarantined_by_score(_curation(episodes[i].metadata))}
+            return (current - by_scorer) | verdicts
+
+        records = {s.episode: {METADATA_KEY: {**s.to_metadata(),
+                                              "listed_by_score": owned[s.episode]}}
+                   for s in scores}  # fmt: skip
+        try:
+            ds.update_metadata_many(records, quarantine=rule)
+            return
+        except _StaleView:
+            continue
+    raise CommitConflictError(
+        f"{ds.path}: other writers changed the quarantine entries of the scored episodes "
+        f"during each of {_SCORE_ATTEMPTS} attempts to store the scores; nothing was "
+        "stored: run the scoring again when they are done"
     )
 
 

@@ -8,6 +8,7 @@ import re
 import unicodedata
 import warnings
 
+import h5py
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -141,6 +142,49 @@ def test_attrs_json_roundtrip():
     back = attrs_from_json(json.loads(json.dumps(attrs_to_json(attrs))))
     assert back["s"] == "x" and back["i"].dtype == np.int64 and back["f"].dtype == np.float32
     np.testing.assert_array_equal(back["a"], attrs["a"])
+
+
+def _odd_attrs() -> dict:
+    """Valid HDF5 attribute values that plain JSON cannot hold as they are."""
+    return {
+        "nan": np.float64("nan"), "inf": np.float32("-inf"),
+        "ranges": np.array([[0.0, np.inf], [np.nan, -1.0]]),
+        "cameras": np.array([b"agentview", b"robot0_eye_in_hand"]),  # fixed-length S
+        "names": np.array(["a", "bc"], dtype=h5py.string_dtype()),  # variable-length
+        "raw": np.bytes_(b"\xff\x00\xfe"), "z": np.complex64(1 - 2j), "ok": np.int16(-3),
+    }
+
+
+def _same_attr(a, b) -> bool:
+    if isinstance(a, np.ndarray | np.generic):
+        same = a.tolist() == b.tolist() if a.dtype.kind == "O" else a.tobytes() == b.tobytes()
+        return type(a) is type(b) and a.dtype == b.dtype and np.shape(a) == np.shape(b) and same
+    return type(a) is type(b) and a == b
+
+
+def test_attrs_json_keeps_nan_byte_strings_and_complex_exactly():
+    attrs = _odd_attrs()
+    back = attrs_from_json(json.loads(json.dumps(attrs_to_json(attrs), allow_nan=False)))
+    assert {k: _same_attr(v, back[k]) for k, v in attrs.items()} == dict.fromkeys(attrs, True)
+    plain = attrs_from_json(attrs_to_json({"b": b"\xff", "t": b"text"}))
+    assert plain == {"b": b"\xff", "t": "text"}  # Python bytes of text: kept as text
+
+
+def test_convert_and_export_keep_odd_attributes(tmp_path):
+    src = tmp_path / "src" / "odd_demo.hdf5"
+    src.parent.mkdir()
+    with h5py.File(src, "w") as f:
+        for where in ("data", "data/demo_0"):
+            f.require_group(where).attrs.update(_odd_attrs())
+        f["data/demo_0/actions"] = np.zeros((4, 7))
+    convert(src.parent, tmp_path / "knk", preset="lossless", progress=False, workers=1)
+    export_hdf5(tmp_path / "knk", tmp_path / "out", progress=False)
+    (out,) = (tmp_path / "out").glob("*.hdf5")
+    with h5py.File(out) as f:
+        for where in ("data", "data/demo_0"):
+            got = dict(f[where].attrs)
+            for k, v in _odd_attrs().items():
+                assert _same_attr(v, got[k]), (where, k, got[k])
 
 
 # --- hostile names: export stays inside its directory, never replaces silently --------

@@ -34,6 +34,7 @@ existing output file is replaced only with ``overwrite=True``.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import dataclasses
 import hashlib
@@ -84,34 +85,88 @@ _DEMO_NAME = "hdf5_demo"
 
 
 # --- attribute (de)serialisation -----------------------------------------------------
+def _plain(dtype: np.dtype, values: np.ndarray) -> bool:
+    """Whether ``values`` of ``dtype`` read back exactly from ``tolist()`` JSON (ints,
+    bools, unicode, finite floats)."""
+    return dtype.kind in "biuU" or (dtype.kind == "f" and bool(np.isfinite(values).all()))
+
+
+def _utf8(items: list[bytes]) -> list[str] | None:
+    try:
+        return [b.decode("utf-8") for b in items]
+    except UnicodeDecodeError:
+        return None
+
+
 def _to_json(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return {"__ndarray__": value.tolist(), "dtype": value.dtype.str, "shape": value.shape}
-    if isinstance(value, np.generic):
-        return {"__npscalar__": value.item(), "dtype": value.dtype.str}
+    """One attribute value as JSON that :func:`_from_json` turns back into the same value
+    and type: numbers and text readable, anything else (NaN, complex, raw bytes) as
+    base64 of its bytes, tagged with its dtype."""
+    if isinstance(value, np.ndarray | np.generic):
+        array, scalar = np.asarray(value), isinstance(value, np.generic)
+        tag = {"dtype": array.dtype.str} if scalar else {
+            "dtype": array.dtype.str, "shape": list(array.shape)}
+        if array.dtype.kind == "O":  # h5py's variable-length strings
+            return {"__ndarray__": [_to_json(v) for v in array.ravel().tolist()], **tag}
+        flat = array.ravel()
+        if _plain(array.dtype, flat):
+            return {("__npscalar__" if scalar else "__ndarray__"): array.tolist(), **tag}
+        text = _utf8(flat.tolist()) if array.dtype.kind == "S" else None
+        if text is not None:  # fixed-length byte strings of text
+            return {"__bytes__": text[0] if scalar else text, "encoding": "utf-8", **tag}
+        raw = base64.b64encode(np.ascontiguousarray(array).tobytes()).decode("ascii")
+        return {"__bytes__": raw, "encoding": "base64", **tag}
     if isinstance(value, bytes):
-        return value.decode("utf-8")
+        text = _utf8([value])
+        return text[0] if text is not None else {
+            "__bytes__": base64.b64encode(value).decode("ascii"), "encoding": "base64"}
+    if isinstance(value, float) and not np.isfinite(value):
+        return {"__float__": repr(value)}
     return value
 
 
 def _from_json(value: Any) -> Any:
-    if isinstance(value, dict) and "__ndarray__" in value:
-        return np.asarray(value["__ndarray__"], dtype=np.dtype(value["dtype"])).reshape(
-            value["shape"]
-        )
-    if isinstance(value, dict) and "__npscalar__" in value:
+    if not isinstance(value, dict):
+        return value
+    if "__float__" in value:
+        return float(value["__float__"])
+    if "__bytes__" in value:
+        data, dtype = value["__bytes__"], value.get("dtype")
+        if dtype is None:  # a Python bytes value
+            return base64.b64decode(data)
+        shape = value.get("shape")
+        if value["encoding"] == "utf-8":
+            items = [t.encode("utf-8") for t in (data if shape is not None else [data])]
+            array = np.array(items, dtype=np.dtype(dtype))
+        else:
+            array = np.frombuffer(base64.b64decode(data), dtype=np.dtype(dtype)).copy()
+        return array.reshape(shape) if shape is not None else array[0]
+    if "__ndarray__" in value:
+        dtype = np.dtype(value["dtype"])
+        if dtype.kind == "O":
+            objects = np.empty(len(value["__ndarray__"]), dtype=object)
+            objects[:] = [_from_json(v) for v in value["__ndarray__"]]
+            return objects.reshape(value["shape"])
+        return np.asarray(value["__ndarray__"], dtype=dtype).reshape(value["shape"])
+    if "__npscalar__" in value:
         return np.dtype(value["dtype"]).type(value["__npscalar__"])
     return value
 
 
 def attrs_to_json(attrs: Mapping[str, Any]) -> dict[str, Any]:
-    """HDF5 attributes -> JSON-safe dict (numpy arrays and scalars keep their dtype).
+    """HDF5 attributes -> JSON-safe dict: numpy arrays and scalars keep their dtype and
+    shape, NaN and inf, byte strings (fixed-length ``S`` arrays, non-UTF-8 bytes) and
+    variable-length strings come back exactly; Python ``bytes`` of UTF-8 text are kept
+    as text (``str``).
 
     Examples:
-        >>> d = attrs_to_json({"n": np.int64(3), "v": np.array([1.5, 2.0])})
-        >>> back = attrs_from_json(d)
-        >>> back["n"].dtype, back["v"].tolist()
-        (dtype('int64'), [1.5, 2.0])
+        >>> d = attrs_to_json({"n": np.int64(3), "v": np.array([1.5, np.nan]),
+        ...                    "names": np.array([b"agentview", b"wrist"])})
+        >>> json.dumps(d["v"])[:30], d["names"]["__bytes__"]
+        ('{"__bytes__": "AAAAAAAA+D8AAAA', ['agentview', 'wrist'])
+        >>> back = attrs_from_json(json.loads(json.dumps(d)))
+        >>> back["n"].dtype, back["v"].tolist(), back["names"].tolist()
+        (dtype('int64'), [1.5, nan], [b'agentview', b'wrist'])
     """
     return {str(k): _to_json(v) for k, v in attrs.items()}
 

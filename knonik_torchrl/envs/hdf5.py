@@ -163,8 +163,10 @@ def _demo_names(data: h5py.Group) -> list[str]:
 
 
 def _attr_value(value: Any) -> Any:
+    """An attribute as read: byte strings of UTF-8 text as ``str``, other bytes as they are."""
     if isinstance(value, bytes):
-        return value.decode("utf-8")
+        with contextlib.suppress(UnicodeDecodeError):
+            return value.decode("utf-8")
     return value
 
 

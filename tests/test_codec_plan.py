@@ -20,7 +20,7 @@ from knonik_torchrl.envs.codec_plan import (
     sample_indices,
 )
 from knonik_torchrl.envs.convert import convert
-from knonik_torchrl.errors import CodecError, UnknownCodecError
+from knonik_torchrl.errors import CodecError, InvalidArgumentError, UnknownCodecError
 from knonik_torchrl.format import ArraySpec, Dataset, DatasetWriter, get_preset, stream_kind
 from knonik_torchrl.format import presets as presets_module
 from knonik_torchrl.format.codecs import FFV1, X264, X264RGB, Bytes, Zstd
@@ -300,6 +300,11 @@ def test_user_plan_and_cli(sources, tmp_path, capsys):
             progress=False,
         )
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "codec plan: key(s) ['obs/agentview'] are not in the data (")):  # a typo
+        convert(sources / "one", tmp_path / "bad", codec_plan={"obs/agentview": ["ffv1"]},
+                progress=False)  # fmt: skip
+    assert not (tmp_path / "bad").exists()
     with pytest.raises(SystemExit):  # a usage error, before any work
         main(["convert", str(sources / "one"), str(tmp_path / "bad"), "--codec-plan", "fast"])
     assert "argument --codec-plan: --codec-plan 'fast': expected auto or search" in (

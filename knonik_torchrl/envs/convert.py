@@ -44,7 +44,7 @@ import re
 import time
 import unicodedata
 import warnings
-from collections.abc import Generator, Iterator, Mapping
+from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -177,6 +177,38 @@ def attrs_from_json(obj: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # --- sources -------------------------------------------------------------------------
+def _check_plan_keys(
+    plan: CodecPlan | None,
+    sources: Sequence[tuple[Any, dict[str, Any], bool]],
+    schema: Mapping[str, Any] | None,
+) -> None:
+    """Refuse a given codec plan naming a key the sources lack, before anything is written.
+
+    Raises:
+        InvalidArgumentError: names the unknown keys and the keys the sources have.
+    """
+    if plan is None or not plan.chains or not sources:
+        return
+    first = sources[0][0]
+    if schema:
+        keys, where = set(schema), "the destination dataset"
+    elif first.kind == "hdf5":
+        scan = hdf5.scan_file(first.path)
+        keys = set(next(d for d in scan.demos if d.name == first.item).specs)
+        where = f"{first.path!r} {first.item}"
+    else:
+        from knonik_torchrl.format import Dataset
+
+        keys, where = set(Dataset(first.path).schema), repr(first.path)
+    unknown = sorted(set(plan.chains) - keys)
+    if unknown:
+        raise InvalidArgumentError(
+            f"codec plan: key(s) {unknown} are not in the data ({where} has keys "
+            f"{sorted(keys)}); name the keys as the source stores them"
+        )
+
+
+
 @dataclass(frozen=True)
 class _Source:
     """One episode to convert: an HDF5 demo or a Knonik episode."""
@@ -568,6 +600,8 @@ def convert(
     except BaseException:
         bar.close()
         raise
+    if codec_plan != "auto":  # a given plan: its keys must be the sources' (typos)
+        _check_plan_keys(run.plan, sources, schema)
     report.codec_plan = None if run.plan is None else run.plan.to_json()
     if writer is None:  # a new dataset records the plan in its manifest (preset_config)
         writer = DatasetWriter(dstp, preset=run.preset, **remote)

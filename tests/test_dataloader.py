@@ -111,8 +111,22 @@ def test_spawned_workers_load_batches_and_resume_exactly(dataset_path, tmp_path)
         resumed.batch_sampler.load_state_dict(loader.batch_sampler.state_dict())
         assert torch.equal(_windows(next(iter(resumed))), reference[skipped + 1])
         assert len(loader.batch_sampler._before) <= 2 * 2  # the batches in flight only
+        workers = list(loader._iterator._workers)  # persistent: the one iterator's
+        with loader:  # close(): receives the batches in flight, then stops the workers
+            pass
+        assert loader._iterator is None and not any(w.is_alive() for w in workers)
+        assert torch.equal(_windows(next(iter(resumed))), reference[skipped + 2])  # still open
     finally:
-        stop_dataloader_workers(it)  # receives the batches in flight, then stops them
+        stop_dataloader_workers(it)  # (a no-op once stopped)
+        storage.close()
+
+
+def test_close_closes_the_storage_make_dataloader_opened(dataset_path):  # noqa: F811
+    with make_dataloader(dataset_path, batch_size=4, seq_len=3, cache="ram") as loader:
+        storage = loader.dataset.storage
+        next(iter(loader))
+    assert storage._cache_obj is None  # closed: decode threads stopped, episodes dropped
+    loader.close()  # again: nothing more
 
 
 @pytest.mark.parametrize("option, value, unit", [

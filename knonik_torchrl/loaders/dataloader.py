@@ -335,14 +335,41 @@ class WindowDataLoader(torch.utils.data.DataLoader):
     torchdata's ``StatefulDataLoader`` does. Batches received inside a pass are counted
     at once (pin-memory and worker threads included: the count is taken in the
     caller's thread, when ``next()`` returns).
+
+    :meth:`close` (or leaving a ``with`` block) stops its worker processes, the batches
+    they have in flight received first (:func:`~knonik_torchrl.loaders.base.
+    stop_dataloader_workers`), and closes the storage when :func:`make_dataloader`
+    opened it (a :class:`KnonikStorage` passed in stays open: it is the caller's).
     """
 
     batch_sampler: WindowBatchSampler
+    dataset: KnonikDataset
 
     def __init__(self, dataset: KnonikDataset, *, batch_sampler: WindowBatchSampler,
-                 **kwargs: Any) -> None:  # fmt: skip
+                 owns_storage: bool = False, **kwargs: Any) -> None:  # fmt: skip
         super().__init__(dataset, batch_sampler=batch_sampler, **kwargs)
         batch_sampler.track_consumption()
+        self._owns_storage = owns_storage
+
+    def close(self) -> None:
+        """Stop the workers (their batches in flight received and dropped) and close the
+        storage if this loader opened it. Iterating again afterwards starts new workers
+        (and, with a closed storage, fails); later calls do nothing more."""
+        from knonik_torchrl.loaders.base import stop_dataloader_workers
+
+        iterator, self._iterator = self._iterator, None  # persistent workers' iterator
+        try:
+            if iterator is not None:
+                stop_dataloader_workers(iterator)
+        finally:
+            if self._owns_storage:
+                self.dataset.storage.close()
+
+    def __enter__(self) -> WindowDataLoader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def __iter__(self) -> Any:
         return _CountingIterator(super().__iter__(), self.batch_sampler)
@@ -453,4 +480,5 @@ def make_dataloader(
         pin_memory=pin_memory,
         multiprocessing_context=multiprocessing_context if num_workers else None,
         persistent_workers=num_workers > 0,
+        owns_storage=not isinstance(path, KnonikStorage),
     )

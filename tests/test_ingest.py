@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
+from knonik_torchrl.errors import CorruptEpisodeError, ReadOnlyDatasetError, SchemaMismatchError
 from knonik_torchrl.format import Dataset
 from knonik_torchrl.format.staging import STAGING_DIR, StagingArea, read_records
 from knonik_torchrl.samplers import KnonikWindowSampler
@@ -188,7 +188,11 @@ def test_staged_bytes_stay_bounded_in_ram(tmp_path):
     storage.flush()
     assert storage.episode_lengths.tolist() == [120]
     assert torch.equal(storage[torch.arange(120)]["pixels"], torch.cat(pieces)["pixels"])
-    assert os.listdir(tmp_path / "ds" / STAGING_DIR) == []
+    staged = os.listdir(tmp_path / "ds" / STAGING_DIR)
+    assert [n for n in staged if n.startswith("traj-")] == []  # committed: removed
+    assert len(staged) == 1 and staged[0].startswith("writer-")  # the live writer's lock
+    storage.close()
+    assert os.listdir(tmp_path / "ds" / STAGING_DIR) == []  # released, nothing staged
 
 
 def test_close_keeps_or_commits_open_trajectories(tmp_path):
@@ -268,7 +272,7 @@ def test_torn_record_is_cut_and_damage_is_named(tmp_path):
     storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
     storage.set(None, _stream(4))
     storage.close()
-    (file,) = (tmp_path / "ds" / STAGING_DIR).iterdir()
+    (file,) = (tmp_path / "ds" / STAGING_DIR).glob("traj-*")
     whole = file.stat().st_size
     with open(file, "ab") as f:
         f.write(b"KNKS\x10\x00")  # a crash in the middle of the next record
@@ -327,3 +331,92 @@ def test_a_batch_of_padding_only_stores_nothing(tmp_path):
     batch["collector", "mask"] = torch.zeros(3, dtype=torch.bool)
     storage.set(None, batch)
     assert len(storage) == 0 and storage.staged_steps == 0
+
+
+# -- the caller's buffers, several writers, failed commits, copies in other processes ---
+@pytest.mark.parametrize("workers", [0, 1], ids=["inline", "background"])
+def test_staged_steps_do_not_share_the_callers_buffers(tmp_path, workers):
+    """A collector with ``return_same_td=True`` refills one TensorDict in place."""
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram", encode_workers=workers)
+    batch = _stream(5)
+    storage.set(None, batch)
+    batch.update(_stream(5, start=5, ends=(9,)), inplace=True)  # the same tensors, refilled
+    storage.set(None, batch)
+    storage.flush()
+    got = storage[torch.arange(10)]["observation"][:, 0]
+    assert got.tolist() == list(range(10))
+    storage.close()
+
+
+def test_a_second_writer_leaves_a_running_writers_staged_steps_alone(tmp_path):
+    path = tmp_path / "ds"
+    first = KnonikStorage(path, writable=True, cache="ram")
+    first.set(None, _stream(4))  # an open trajectory, staged by a running writer
+    second = KnonikStorage(path, writable=True, cache="ram")
+    assert second.staged_steps == 0  # not adopted: its writer holds its lock
+    second.set(None, _stream(3, start=100, ends=(102,)))
+    second.flush()
+    first.set(None, _stream(2, start=4, ends=(5,)))
+    first.flush()
+    episodes = sorted(Dataset(path).read_episode(i)["observation"][:, 0].tolist()
+                      for i in range(2))  # fmt: skip
+    assert episodes == [[0, 1, 2, 3, 4, 5], [100, 101, 102]]
+    first.set(None, _stream(3, start=10))
+    first.close()  # keeps its open trajectory staged, releases its lock
+    third, fourth = (KnonikStorage(path, writable=True, cache="ram") for _ in range(2))
+    assert (third.staged_steps, fourth.staged_steps) == (3, 0)  # adopted once, by the first
+    third.set(None, _stream(1, start=13, ends=(13,)))
+    third.flush()
+    assert Dataset(path).read_episode(2)["observation"][:, 0].tolist() == [10, 11, 12, 13]
+    for storage in (second, third, fourth):
+        storage.close()
+    assert os.listdir(path / STAGING_DIR) == []
+
+
+def test_a_failed_commit_does_not_stop_the_ones_after_it(tmp_path, monkeypatch):
+    from knonik_torchrl.storages import ingest
+
+    real, calls = ingest.encode_episode, []
+
+    def flaky(arrays, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError("transient failure (simulated)")
+        return real(arrays, **kw)
+
+    monkeypatch.setattr(ingest, "encode_episode", flaky)
+    path = tmp_path / "ds"
+    storage = KnonikStorage(path, writable=True, cache="ram", encode_workers=0)
+    raised = []
+    for k in range(6):
+        try:
+            storage.set(None, _stream(3, start=10 * k, ends=(10 * k + 2,)))
+        except OSError as exc:
+            raised.append((k, exc))
+    storage.flush()
+    assert [k for k, _ in raised] == [1]  # raised once, by the call whose batch failed
+    notes = "\n".join(raised[0][1].__notes__)
+    assert "raised by the background encode or commit of trajectory" in notes
+    assert "the steps of this extend() call are staged; do not extend them again" in notes
+    assert len(storage.episode_lengths) == 5  # the ones after it were committed
+    storage.close()
+    monkeypatch.setattr(ingest, "encode_episode", real)
+    again = KnonikStorage(path, writable=True, cache="ram")  # commits the one left staged
+    again.flush()
+    firsts = sorted(int(Dataset(path).read_episode(i)["observation"][0, 0]) for i in range(6))
+    assert firsts == [0, 10, 20, 30, 40, 50]
+    again.close()
+
+
+def test_a_copy_of_a_writer_in_another_process_says_why_it_cannot_write(tmp_path):
+    import pickle
+
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    copy = pickle.loads(pickle.dumps(storage))  # before anything is committed: it opens
+    assert len(copy) == 0
+    with pytest.raises(ReadOnlyDatasetError, match=re.escape(
+            "of a writable storage (pickled: a DataLoader or collector worker")):
+        copy.set(None, _stream(2, ends=(1,)))
+    storage.close()
+    with pytest.raises(ReadOnlyDatasetError, match=re.escape("was closed, so it cannot store")):
+        storage.set(None, _stream(2, ends=(1,)))

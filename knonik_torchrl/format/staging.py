@@ -3,8 +3,11 @@
 A TorchRL collector hands out batches that rarely end on an episode boundary, so the
 steps of a trajectory still running are *staged* until its last step arrives. Every
 staged chunk is appended to the trajectory's own staging file in the dataset directory
-(``staging/traj-<uuid>.knks``) and fsynced before :meth:`StagingArea.stage` returns, so
-a crash loses nothing a caller was told is stored. RAM holds copies of staged chunks
+(``staging/traj-<writer>-<uuid>.knks``) and fsynced before :meth:`StagingArea.stage`
+returns, so a crash loses nothing a caller was told is stored. Each writer holds an
+exclusive lock on its own ``staging/writer-<writer>.lock`` while it lives, so a writer
+that starts beside a running one recovers only the files of writers that are gone (it
+takes their locks: two new writers never adopt the same files). RAM holds copies of staged chunks
 only up to ``ram_bytes`` (the largest trajectories are dropped from RAM first and read
 back from their file when they end), so staged bytes in RAM stay bounded however long
 the trajectories run.
@@ -22,6 +25,7 @@ other damage is an error naming the file and the record.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import struct
@@ -44,6 +48,14 @@ _MAGIC = b"KNKS"
 _PREFIX = struct.Struct("<4sII")
 _MAX_HEADER = 1 << 20
 _SUFFIX = ".knks"
+_LOCK_SUFFIX = ".lock"
+
+
+def _writer_of(name: str) -> str | None:
+    """The writer id in a staging file name ``traj-<writer>-<uuid>.knks`` (``None`` for
+    the ``traj-<uuid>.knks`` files of writers that held no lock)."""
+    parts = name[len("traj-") : -len(_SUFFIX)].split("-")
+    return parts[0] if len(parts) == 2 else None
 
 
 @dataclass
@@ -201,6 +213,49 @@ class StagingArea:
         self.durable = durable
         self.open: dict[Any, StagedTrajectory] = {}
         self._schema: dict[str, tuple[str, tuple[int, ...]]] | None = None
+        self.writer = uuidlib.uuid4().hex
+        self._locks: dict[str, int] = {}  # writer id -> descriptor holding its lock
+
+    # ---------------------------------------------------------------- writer locks
+    def _lock_file(self, writer: str) -> str:
+        return os.path.join(self.dir, f"writer-{writer}{_LOCK_SUFFIX}")
+
+    def _hold(self, writer: str) -> bool:
+        """Take ``writer``'s lock (this area's own, or a gone writer's); False while
+        another live writer holds it."""
+        if writer in self._locks:
+            return True
+        os.makedirs(self.dir, exist_ok=True)
+        if writer == self.writer:  # created locked, then renamed: nobody sees it unlocked
+            tmp = self._lock_file(writer) + ".tmp"
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            os.replace(tmp, self._lock_file(writer))
+        else:
+            try:  # a missing lock (files copied without it): the first to create it owns it
+                fd = os.open(self._lock_file(writer), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC,
+                             0o666)  # fmt: skip
+            except OSError:
+                return False
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                return False
+        self._locks[writer] = fd
+        return True
+
+    def close(self) -> None:
+        """Release the writer locks this area holds (its own and adopted ones); a lock
+        whose writer has no staging file left is removed."""
+        names = os.listdir(self.dir) if os.path.isdir(self.dir) else []
+        left = {_writer_of(n) for n in names if n.startswith("traj-") and n.endswith(_SUFFIX)}
+        for writer, fd in self._locks.items():
+            if writer not in left:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(self._lock_file(writer))
+            os.close(fd)  # releases the lock
+        self._locks.clear()
 
     # ---------------------------------------------------------------- state
     @property
@@ -240,9 +295,10 @@ class StagingArea:
 
     # ---------------------------------------------------------------- writes
     def _new(self, key: Any) -> StagedTrajectory:
-        os.makedirs(self.dir, exist_ok=True)
+        self._hold(self.writer)
         uid = uuidlib.uuid4().hex
-        traj = StagedTrajectory(key, uid, os.path.join(self.dir, f"traj-{uid}{_SUFFIX}"))
+        name = f"traj-{self.writer}-{uid}{_SUFFIX}"
+        traj = StagedTrajectory(key, uid, os.path.join(self.dir, name))
         self.open[key] = traj
         return traj
 
@@ -270,8 +326,8 @@ class StagingArea:
                     )
                 os.write(fd, _record(traj, arrays, end))
                 traj.steps += len(next(iter(arrays.values())))
-                if traj.chunks is not None:
-                    traj.chunks.append(arrays)
+                if traj.chunks is not None:  # copies: the caller may reuse its buffers
+                    traj.chunks.append({k: np.array(a, copy=True) for k, a in arrays.items()})
                     traj.nbytes += sum(int(a.nbytes) for a in arrays.values())
                 if end:
                     traj.ended = True
@@ -331,7 +387,8 @@ class StagingArea:
 
     # -------------------------------------------------------------- recovery
     def recover(self) -> list[StagedTrajectory]:
-        """Load the staging files a previous writer left.
+        """Load the staging files that writers which are gone left (a running writer's
+        files, whose lock it holds, are its own; this area takes the others' locks).
 
         Torn last records are cut off (the file is truncated to its last whole record).
         Open trajectories become :attr:`open` again (later chunks with the same key
@@ -346,6 +403,11 @@ class StagingArea:
             key=lambda n: os.stat(os.path.join(self.dir, n)).st_mtime_ns,
         )
         for name in names:
+            writer = _writer_of(name)
+            if writer is not None and not self._hold(writer):
+                continue  # a live writer's trajectory
+            if not os.path.exists(os.path.join(self.dir, name)):
+                continue  # committed and removed by its writer meanwhile
             traj = self._load(os.path.join(self.dir, name))
             if traj is None:
                 continue

@@ -122,11 +122,12 @@ class EpisodeIngest:
 
         Raises:
             ValueError / SchemaMismatchError / InvalidEpisodeError: ``data`` cannot be
-                stored (nothing of it is staged); or the error a background encode or
-                commit raised since the last call (its trajectory stays staged on disk,
-                and a restarted writer commits it).
+                stored (nothing of it is staged).
+            Exception: the error a background encode or commit raised since the last
+                call, raised after ``data`` is staged (a note says so: do not extend it
+                again); that trajectory stays staged on disk and a restarted writer
+                commits it, while the trajectories after it are committed as usual.
         """
-        self.raise_error()
         chunks = trajectory_chunks(data, where=self.where)
         if not chunks:  # every step masked out (split_trajs padding only)
             return
@@ -141,9 +142,11 @@ class EpisodeIngest:
         for _, arrays, _ in chunks:
             self.staging.check(arrays, where=self.where)
         for traj in self.staging.stage(chunks):
-            self._submit(traj)
+            self._submit(traj, raise_now=False)
+        self.raise_error(staged=True)
 
-    def _submit(self, traj: StagedTrajectory, truncated: bool = False) -> None:
+    def _submit(self, traj: StagedTrajectory, truncated: bool = False,
+                raise_now: bool = True) -> None:  # fmt: skip
         truncated = truncated or not traj.ended
         future: Future[Any]
         if self._pool is None:
@@ -157,7 +160,7 @@ class EpisodeIngest:
         with self._lock:
             self._queue.append((traj, future))
         future.add_done_callback(lambda _: self._commit_ready())
-        if self._pool is None:
+        if self._pool is None and raise_now:
             self.raise_error()
 
     def _encode(self, traj: StagedTrajectory, truncated: bool) -> Any:
@@ -168,10 +171,15 @@ class EpisodeIngest:
         return encode_episode(arrays, preset=self.preset, metadata=metadata)
 
     def _commit_ready(self) -> None:
-        """Commit the queue's finished head (in order); called from encode threads."""
+        """Commit the queue's finished head (in order); called from encode threads.
+
+        A trajectory whose encode or commit fails leaves the queue (its staging file
+        stays, for a restarted writer to commit) and its error is kept for the next call
+        to raise (the first such error, if several); the ones after it go on.
+        """
         with self._lock:
-            while self._queue and self._queue[0][1].done() and self._error is None:
-                traj, future = self._queue[0]
+            while self._queue and self._queue[0][1].done():
+                traj, future = self._queue.popleft()
                 try:
                     encoded = future.result()
                     if self._writer is None:
@@ -180,17 +188,25 @@ class EpisodeIngest:
                         self._writer = DatasetWriter(self.path, preset=self.preset, append=True)
                     self._writer.add_encoded(encoded)
                 except BaseException as exc:  # noqa: BLE001 - raised by the next call
-                    self._error = exc
-                    return
-                self._queue.popleft()
+                    exc.add_note(
+                        f"{self.where}: raised by the background encode or commit of "
+                        f"trajectory {traj.key!r}, which stays staged in {traj.file} (a "
+                        "writer opened on the dataset later commits it)"
+                    )
+                    self._error = self._error or exc
+                    continue
                 self.staging.discard(traj)
                 self.commits += 1
 
-    def raise_error(self) -> None:
-        """Raise (once) the error a background encode or commit hit."""
+    def raise_error(self, *, staged: bool = False) -> None:
+        """Raise (once) the error a background encode or commit hit; ``staged``: from an
+        ``extend`` whose batch is staged (a note says so)."""
         with self._lock:
             exc, self._error = self._error, None
         if exc is not None:
+            if staged:
+                exc.add_note(f"{self.where}: the steps of this extend() call are staged; "
+                             "do not extend them again")  # fmt: skip
             if isinstance(exc, KnonikError | OSError | ValueError):
                 raise exc
             raise RuntimeError(f"{self.where}: a background episode encode failed") from exc
@@ -207,10 +223,10 @@ class EpisodeIngest:
         and commits the open ones (marked ``truncated_by_writer`` in their metadata)."""
         if commit_open:
             for traj in self.staging.close_open():
-                self._submit(traj, truncated=True)
+                self._submit(traj, truncated=True, raise_now=False)
         while True:
             with self._lock:
-                if not self._queue or self._error is not None:
+                if not self._queue:
                     break
                 future = self._queue[0][1]
             try:
@@ -229,6 +245,7 @@ class EpisodeIngest:
                 self._pool = None
             if self._writer is not None:
                 self._writer.close()
+            self.staging.close()
 
     # -------------------------------------------------------------- figures
     @property

@@ -247,6 +247,7 @@ def _pickled_state(storage: KnonikStorage, state: dict[str, Any]) -> dict[str, A
     for name in _UNPICKLED:
         state.pop(name, None)
     state["_ingest"] = None
+    state["_copy_of_writer"] = bool(storage.writable)  # named by extend()'s refusal
     state["writable"] = False
     state["episodes_requested"] = storage.episode_ids.tolist()
     state["exclude_quarantined"] = False
@@ -409,8 +410,8 @@ class KnonikStorage(WritePath, StepStorage):
         from knonik_torchrl.format import Dataset, is_dataset
 
         exists = is_dataset(self.path, storage_options=self.storage_options)
-        if not exists and self.writable:
-            self._dataset = None
+        if not exists and (self.writable or self.__dict__.get("_copy_of_writer")):
+            self._dataset = None  # nothing committed yet (a writer creates it, a copy waits)
             self._set_view(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), {})
             return
         dataset = Dataset(self.path, storage_options=self.storage_options)
@@ -696,6 +697,7 @@ class KnonikStorage(WritePath, StepStorage):
         encode and decode threads and drop the decoded episodes."""
         ingest, self._ingest = self.__dict__.get("_ingest"), None
         if ingest is not None:
+            self._writer_closed = True  # named by a later extend()'s refusal
             ingest.close()
             self._ingest = ingest
             self._sync()

@@ -11,6 +11,7 @@ methods call it first). The host class provides the view: ``_open()``, ``_datase
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -97,6 +98,20 @@ class WritePath:
         where = f"KnonikStorage({self.path!r})"
         if self._ingest is None:
             n = len(data) if hasattr(data, "__len__") else 1
+            if self.__dict__.get("_copy_of_writer"):
+                raise ReadOnlyDatasetError(
+                    f"{where} is a copy, in process {os.getpid()}, of a writable storage "
+                    f"(pickled: a DataLoader or collector worker, e.g. MultiSyncCollector("
+                    f"..., replay_buffer=rb)), so it cannot store {n} new step(s): only the "
+                    "storage that opened the dataset writes. Extend the buffer in that "
+                    "process: iterate the collector there and call rb.extend(batch) (leave "
+                    "out replay_buffer=)."
+                )
+            if self.__dict__.get("_writer_closed"):
+                raise ReadOnlyDatasetError(
+                    f"{where} was closed, so it cannot store {n} new step(s); open a new "
+                    "KnonikStorage(path, writable=True) to append more episodes."
+                )
             raise ReadOnlyDatasetError(
                 f"{where} is read-only: it cannot store {n} new step(s). Open it with "
                 "KnonikStorage(path, writable=True) to append episodes."

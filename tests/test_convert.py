@@ -273,6 +273,14 @@ def test_export_hostile_source_file_stays_inside(tmp_path, source_file, expected
     ]
 
 
+def test_export_writes_num_samples_for_episodes_from_any_writer(tmp_path):
+    """robomimic's SequenceDataset reads a demo's length from its num_samples attribute."""
+    written = _dataset_with(tmp_path / "ds", [{"demo_id": 0}, {"demo_id": 1}])
+    (path,) = export_hdf5(tmp_path / "ds", tmp_path / "out", progress=False)
+    for demo, arrays in zip(("demo_0", "demo_1"), written, strict=True):
+        assert hdf5.read_demo_attrs(path, demo)["num_samples"] == len(arrays["actions"])
+
+
 def test_export_fallback_and_overlong_names(tmp_path):
     long_name = "é" * 300 + ".hdf5"  # 600 bytes: over every file system's name limit
     entries = [

@@ -219,6 +219,53 @@ def test_resume_refuses_changed_policy_overrides(tmp_path):
               data=TrainData(loader=batches))
 
 
+def test_resume_refuses_another_config(tmp_path):
+    batches = synthetic_batches()
+    train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
+    latest = str(tmp_path / "run" / "latest.pt")
+    with pytest.raises(KnonikError, match=re.escape(
+            f"--resume {latest!r}: the checkpoint was trained with --config cpu-small, not "
+            "paper; resume with --config cpu-small")):
+        train(config(tmp_path, epochs=2, resume=latest, policy="paper"),
+              data=TrainData(loader=batches))
+
+
+class _Interrupted:
+    """A loader whose second pass is interrupted (Ctrl-C) after one batch."""
+
+    def __init__(self, batches):
+        self.batches, self.passes = batches, 0
+
+    def __len__(self):
+        return len(self.batches)
+
+    def __iter__(self):
+        self.passes += 1
+        for i, batch in enumerate(self.batches):
+            if self.passes == 2 and i == 1:
+                raise KeyboardInterrupt
+            yield batch
+
+
+def test_an_interrupted_run_is_not_recorded_complete(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        train(config(tmp_path, epochs=3), data=TrainData(loader=_Interrupted(synthetic_batches())))
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["complete"] is False and metrics["epochs"] == 1  # resumed, not skipped
+    train(config(tmp_path, epochs=3, resume=str(tmp_path / "run" / "latest.pt")),
+          data=TrainData(loader=synthetic_batches()))
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["complete"] is True
+
+
+def test_evaluation_refuses_actions_libero_cannot_take_before_training(tmp_path):
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "--eval-every: the policy's actions have 4 dims, but LIBERO's robot takes 7")):
+        train(config(tmp_path, eval_every=1, eval_rollouts=1,
+                     policy_overrides={**TINY, "action_dim": 4}),
+              data=TrainData(loader=synthetic_batches()))
+    assert not (tmp_path / "run" / "latest.pt").exists()
+
+
 # -- library argument checks -----------------------------------------------------------
 def test_library_argument_checks_are_knonik_value_errors():
     from knonik_torchrl.loaders.base import check_positive_int

@@ -931,6 +931,8 @@ def export_hdf5(
                 if _FILE_ATTRS in m:
                     file_attrs = attrs_from_json(m[_FILE_ATTRS])
                 demo_attrs = attrs_from_json(m.get(_DEMO_ATTRS, {}))
+                # robomimic's SequenceDataset reads each demo's length from num_samples
+                demo_attrs.setdefault("num_samples", np.int64(ds.episode(i).length))
                 demos[demo] = (ds.read_episode(i), demo_attrs)
                 bar.update(1)
             if not file_attrs:

@@ -138,6 +138,11 @@ def _require_libero() -> None:
     _ensure_libero_config()
 
 
+#: Action width of LIBERO's robot (Panda, OSC_POSE controller): a 6-D end-effector delta
+#: and the gripper command.
+ACTION_DIM = 7
+
+
 def task_info(task_id: int, *, suite: str = "libero_object") -> dict[str, Any]:
     """Describe one LIBERO task without building a simulator.
 

@@ -177,6 +177,31 @@ def _worker(args: tuple[Any, ...]) -> list[dict[str, Any]]:
     return [asdict(r) for r in res]
 
 
+def check_action_dim(action_dim: int, *, where: str) -> None:
+    """Refuse, before a simulator starts, a policy whose actions LIBERO's robot cannot take.
+
+    Raises:
+        InvalidArgumentError: ``action_dim`` is not LIBERO's (names both widths).
+
+    Examples:
+        >>> check_action_dim(7, where="ckpt.pt")
+        >>> check_action_dim(4, where="ckpt.pt")
+        Traceback (most recent call last):
+            ...
+        knonik_torchrl.errors.InvalidArgumentError: ckpt.pt: the policy's actions have 4 dims, ...
+    """
+    from knonik_torchrl.envs.libero import ACTION_DIM
+    from knonik_torchrl.errors import InvalidArgumentError
+
+    if action_dim != ACTION_DIM:
+        raise InvalidArgumentError(
+            f"{where}: the policy's actions have {action_dim} dims, but LIBERO's robot takes "
+            f"{ACTION_DIM} (a 6-D end-effector delta and the gripper); LIBERO rollouts can "
+            f"only evaluate a policy trained on {ACTION_DIM}-D actions (train with "
+            "--eval-every 0 for other robots)"
+        )
+
+
 def evaluate(
     policy: BCTransformerPolicy | str | os.PathLike[str],
     task_id: int,
@@ -221,6 +246,7 @@ def evaluate(
     Raises:
         SimulatorUnavailableError: LIBERO is not installed.
         ValueError: an index outside ``range(rollouts)``.
+        InvalidArgumentError: the policy's action width is not LIBERO's.
     """
     from knonik_torchrl.trainers.checkpoint import load_checkpoint
 
@@ -229,6 +255,10 @@ def evaluate(
         ckpt = load_checkpoint(policy)
         if policy_task is None:
             policy_task = int(ckpt.get("train_config", {}).get("task", task_id))
+        action_dim = int(ckpt.get("policy_config", {}).get("action_dim", 7))
+    else:
+        action_dim = policy.config.action_dim
+    check_action_dim(action_dim, where=str(policy) if ckpt is not None else "the policy")
     if policy_task is None:
         policy_task = task_id
     kwargs: dict[str, Any] = {

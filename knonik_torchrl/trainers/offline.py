@@ -212,6 +212,9 @@ def _check_task(config: TrainConfig, pcfg: PolicyConfig) -> None:
         )
     if config.eval_every > 0 and config.eval_rollouts > 0:  # evaluation needs the suite's
         from knonik_torchrl.errors import SimulatorUnavailableError
+        from knonik_torchrl.trainers.evaluate import check_action_dim
+
+        check_action_dim(pcfg.action_dim, where="--eval-every")  # before any training
 
         try:
             from knonik_torchrl.envs import task_info
@@ -462,6 +465,13 @@ class Trainer:
                                  given=set(cfg.policy_overrides))
         if ckpt is not None:
             saved = PolicyConfig.from_dict(ckpt["policy_config"])
+            was = ckpt.get("train_config", {}).get("policy", cfg.policy)
+            if was != cfg.policy:  # the checkpoint's architecture would be trained instead
+                raise KnonikError(
+                    f"--resume {str(cfg.resume)!r}: the checkpoint was trained with --config "
+                    f"{was}, not {cfg.policy}; resume with --config {was}, or start a new "
+                    "run (another --out) to train the other configuration"
+                )
             _refuse_changed(saved, pcfg, asked, where=str(cfg.resume))
             pcfg = fit_policy_config(saved, schema, given=set(saved.to_dict()))
         _check_task(cfg, pcfg)
@@ -719,7 +729,8 @@ class Trainer:
         if self._history_file is not None:
             self._history_file.close()
         self.monitor.stop()
-        result = self.metrics(final=True, gather=completed)
+        # ``complete`` only when every epoch ran: an interrupted run is resumed, not skipped
+        result = self.metrics(final=completed, gather=completed)
         if self.is_main:
             arrays = {"loss": np.asarray(self.state.step_losses), **self.timer.arrays()}
             np.savez(self.out / "timings.npz", **arrays)  # type: ignore[arg-type]

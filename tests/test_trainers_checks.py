@@ -266,6 +266,15 @@ def test_evaluation_refuses_actions_libero_cannot_take_before_training(tmp_path)
     assert not (tmp_path / "run" / "latest.pt").exists()
 
 
+def test_a_non_finite_loss_stops_training_before_it_is_saved(tmp_path):
+    batches = synthetic_batches()
+    batches[1]["actions"][0, 0, 0] = float("nan")
+    with pytest.raises(KnonikError, match=re.escape(
+            "epoch 1: the loss is nan from step 2 of 3 on: a batch holds non-finite values")):
+        train(config(tmp_path, epochs=2), data=TrainData(loader=batches))
+    assert not (tmp_path / "run" / "latest.pt").exists()
+
+
 # -- library argument checks -----------------------------------------------------------
 def test_library_argument_checks_are_knonik_value_errors():
     from knonik_torchrl.loaders.base import check_positive_int

@@ -569,6 +569,14 @@ class Trainer:
         losses, epoch_time = self._train_steps(epoch)
         if self.dist is not None:  # the same records, hence decisions, on every rank
             losses, epoch_time = self.dist.mean(losses), self.dist.max(epoch_time)
+        bad = [i for i, v in enumerate(losses) if not math.isfinite(v)]
+        if bad:  # before any checkpoint: latest.pt stays the last good epoch
+            raise KnonikError(
+                f"epoch {epoch + 1}: the loss is {losses[bad[0]]} from step {bad[0] + 1} of "
+                f"{len(losses)} on: a batch holds non-finite values (`knonik score` flags "
+                "nan_values; quarantine those episodes) or the optimiser diverged (a lower "
+                "--lr); nothing of this epoch was saved"
+            )
         st.epoch = epoch
         st.step_losses.extend(losses)
         st.train_time_s += epoch_time

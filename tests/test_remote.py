@@ -332,6 +332,8 @@ def test_cli_convert_to_s3_then_verify_deep(s3_bucket, tmp_path, episode_factory
     assert json.loads(capsys.readouterr().out)["episodes"] == 2
     assert main(["convert", str(src), url, "--preset", FAST, *options]) == 0  # resumes
     assert "converted 0 episodes (2 already present)" in capsys.readouterr().out
+    assert main(["convert", url, str(tmp_path / "back"), *options]) == 2  # SRC is local
+    assert f"{url!r}: convert reads its source from a local path" in capsys.readouterr().err
     assert main(["score", url, "--write", "--allow-failed", *options]) == 0
     assert main(["annotate", url, *options]) == 0
     scored = Dataset(url, storage_options=s3_bucket.storage_options).episode(1).metadata

@@ -107,3 +107,60 @@ def test_an_unreachable_endpoint_names_it_and_the_fix(s3_server):
         Dataset("s3://knonik-any/ds", storage_options=opts)
     assert isinstance(got.value, ConnectionError)
     assert "that the server is running and reachable from this machine" in str(got.value)
+
+
+def test_an_option_the_client_refuses_at_its_first_request_names_the_url(s3_bucket):
+    """s3fs builds its session lazily: the option is refused by the first request."""
+    url = s3_bucket.url("ds")
+    with pytest.raises(StorageURLError, match=re.escape(
+            f"{url}/manifest.json: storage options ['bogus', 'endpoint_url',")) as got:
+        Dataset(url, storage_options={**s3_bucket.storage_options, "bogus": 1})
+    assert "are not accepted by the store's client (TypeError: " in str(got.value)
+
+
+def test_verify_raises_store_errors_instead_of_reporting_corrupt_data(
+    s3_server, tmp_path, monkeypatch, capsys
+):
+    from knonik_torchrl.cli import main
+    from knonik_torchrl.format.inspect import verify_path
+
+    endpoint = f"http://127.0.0.1:{_closed_port()}"
+    opts = {**s3_server.storage_options(), "endpoint_url": endpoint,
+            "config_kwargs": {"retries": {"max_attempts": 1}, "connect_timeout": 2}}
+    with pytest.raises(ObjectStoreConnectionError):
+        verify_path("s3://knonik-any/ds", storage_options=opts)
+    import json
+
+    assert main(["verify", "s3://knonik-any/ds", "--storage-options", json.dumps(opts)]) == 2
+    assert "CORRUPT" not in capsys.readouterr().out
+    with DatasetWriter(tmp_path / "ds", preset="lossless-fast") as w:  # a store failing mid-run
+        for _ in range(3):
+            w.add_episode(ARRAYS)
+
+    def unreachable(self, i, deep=False):
+        if i == 1:
+            raise ObjectStoreConnectionError(f"{self.path}: cannot reach the store")
+
+    monkeypatch.setattr(Dataset, "verify_episode", unreachable)
+    with pytest.raises(ObjectStoreConnectionError, match="cannot reach the store"):
+        verify_path(tmp_path / "ds")
+
+
+def test_closing_a_storage_stops_its_datasets_fetch_threads(s3_bucket):
+    import threading
+
+    from knonik_torchrl.storages import KnonikStorage
+
+    url = s3_bucket.url("ds")
+    with DatasetWriter(url, preset="lossless-fast", storage_options=s3_bucket.storage_options) as w:
+        for _ in range(2):
+            w.add_episode(ARRAYS)
+    storage = KnonikStorage(url, cache="ram", storage_options=s3_bucket.storage_options)
+    storage.dataset.prefetch([0, 1], keys=["actions"])
+    assert storage.dataset._prefetcher is not None
+    storage.close()
+    assert storage.dataset._prefetcher is None  # its pool shut down, its bytes dropped
+    for t in threading.enumerate():
+        if t.name.startswith("knonik-fetch"):
+            t.join(timeout=5)
+            assert not t.is_alive()

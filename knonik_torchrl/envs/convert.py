@@ -518,7 +518,8 @@ def convert(
     """Convert LIBERO/robomimic HDF5 (a file or a directory) or a Knonik dataset.
 
     Args:
-        src: an HDF5 file, a directory of HDF5 files, or a Knonik dataset directory.
+        src: an HDF5 file, a directory of HDF5 files, or a Knonik dataset directory (a
+            local path: a URL is refused).
         dst: the Knonik dataset to create or resume.
 
     Keyword Args:
@@ -558,6 +559,12 @@ def convert(
     started = time.perf_counter()
 
     check_engine(engine, ray_address)  # before anything is written
+    if is_url(src):  # Path() would turn s3://b/ds into s3:/b/ds
+        raise InvalidArgumentError(
+            f"{os.fspath(src)!r}: convert reads its source from a local path (an HDF5 file, "
+            "a directory of them or a Knonik dataset); copy a dataset from a store to a "
+            "local directory first (DST may be a URL, with --storage-options)"
+        )
     srcp, dstp = Path(src), (os.fspath(dst) if is_url(dst) else Path(dst))
     remote: dict[str, Any] = {"storage_options": storage_options}
     if not srcp.exists():

@@ -8,7 +8,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from knonik_torchrl.errors import KnonikError
+from knonik_torchrl.errors import (
+    DependencyUnavailableError,
+    KnonikError,
+    ObjectStoreError,
+    StorageURLError,
+)
 from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
 from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 from knonik_torchrl.format.manifest import MANIFEST
@@ -198,6 +203,10 @@ def _problem(file: str, exc: Exception) -> str:
     return f"{file}: unexpected {type(exc).__name__} while checking: {exc}"
 
 
+#: Errors of the store, not of the data: :func:`verify_path` raises them.
+_STORE_ERRORS = (ObjectStoreError, StorageURLError, DependencyUnavailableError)
+
+
 def verify_path(
     path: str | os.PathLike[str],
     *,
@@ -212,6 +221,8 @@ def verify_path(
 
     Raises:
         EpisodeNotFoundError: ``path`` is neither a dataset nor an episode file.
+        ObjectStoreError, StorageURLError: the store cannot be reached, refuses access
+            or the URL/options are wrong: not reported as corrupt data.
 
     Examples:
         >>> import tempfile, numpy as np
@@ -229,14 +240,14 @@ def verify_path(
         try:
             verify_episode_bytes(p, fs.read_bytes(p), deep=deep)
         except Exception as exc:  # reported, see _problem
-            if isinstance(exc, FileNotFoundError):
+            if isinstance(exc, (FileNotFoundError, *_STORE_ERRORS)):
                 raise
             return VerifyReport(p, 1, [(None, _problem(p, exc))])
         return VerifyReport(p, 1, [])
     try:
         ds = Dataset(p, storage_options=storage_options)
     except Exception as exc:  # reported, see _problem
-        if isinstance(exc, FileNotFoundError):
+        if isinstance(exc, (FileNotFoundError, *_STORE_ERRORS)):
             raise
         return VerifyReport(p, 0, [(None, _problem(join(p, MANIFEST), exc))])
     problems: list[tuple[int | None, str]] = []
@@ -244,6 +255,8 @@ def verify_path(
         try:
             ds.verify_episode(i, deep=deep)
         except Exception as exc:  # reported, see _problem
+            if isinstance(exc, _STORE_ERRORS):
+                raise  # not the data's fault: every later episode would fail alike
             try:
                 file = ds.file(i)
             except Exception:  # a manifest entry without a usable file name

@@ -126,6 +126,13 @@ def store_error(exc: BaseException, url: str, options: Mapping[str, Any]) -> Kno
             f"{url}: the store failed the request ({what}){at}; check the URL, the "
             "credentials and the endpoint_url, then retry"
         )
+    if isinstance(exc, TypeError) and "unexpected keyword argument" in str(exc):
+        # a client that builds its session at the first request (s3fs) refuses an
+        # option only then
+        return StorageURLError(
+            f"{url}: storage options {sorted(options)} are not accepted by the store's "
+            f"client ({what}); pass the options its documentation lists"
+        )
     return None
 
 

@@ -694,7 +694,7 @@ class KnonikStorage(WritePath, StepStorage):
 
     def close(self) -> None:
         """Commit what ended (and, with ``on_close="commit"``, what is open), stop the
-        encode and decode threads and drop the decoded episodes."""
+        encode, decode and fetch threads and drop the decoded episodes."""
         ingest, self._ingest = self.__dict__.get("_ingest"), None
         if ingest is not None:
             self._writer_closed = True  # named by a later extend()'s refusal
@@ -705,6 +705,9 @@ class KnonikStorage(WritePath, StepStorage):
         if self._cache_obj is not None:
             self._cache_obj.close()
             self._cache_obj = None
+        dataset = self.__dict__.get("_dataset")
+        if dataset is not None:  # its prefetch threads and the bytes they fetched
+            dataset.close()
         self.__dict__.pop("_buffers_obj", None)
 
     def __repr__(self) -> str:

@@ -399,10 +399,18 @@ def _cmd_collect_libero(args: argparse.Namespace) -> int:
 def _cmd_convert(args: argparse.Namespace) -> int:
     from knonik_torchrl.envs.convert import convert
     from knonik_torchrl.envs.lerobot import import_lerobot, is_lerobot_dataset
+    from knonik_torchrl.errors import InvalidArgumentError
 
     if is_lerobot_dataset(args.src):  # SRC/meta/info.json: a LeRobot v3 dataset
+        if args.codec_plan != "auto" or args.plan_episodes != 3:
+            raise InvalidArgumentError(
+                f"knonik convert: {args.src} is a LeRobot dataset, whose import encodes each "
+                "episode's streams with the preset's own search: --codec-plan and "
+                "--plan-episodes apply to HDF5 and Knonik sources only"
+            )
         report = import_lerobot(args.src, args.dst, preset=args.preset, workers=args.workers,
-                                engine=args.engine, ray_address=args.ray_address)
+                                engine=args.engine, ray_address=args.ray_address,
+                                storage_options=_parse_storage_options(args.storage_options))
         print(report.summary())
         return 0
     report = convert(args.src, args.dst, preset=args.preset, workers=args.workers,

@@ -559,6 +559,33 @@ def test_export_overwrites_only_a_lerobot_dataset(knonik_source, tmp_path):
                                      "episode_index", "index", "task_index"}
 
 
+def test_export_writes_nan_values_and_a_failed_overwrite_keeps_the_old_export(
+    knonik_source, tmp_path, monkeypatch
+):
+    from knonik_torchrl.envs import lerobot_export
+
+    with DatasetWriter(tmp_path / "nan") as w:
+        state = np.arange(10.0).reshape(5, 2)
+        state[2, 1] = np.nan
+        w.add_episode({"state": state})
+    dst = export_lerobot(tmp_path / "nan", tmp_path / "le", fps=10, progress=False)
+    stats = json.loads((dst / "meta/stats.json").read_text())  # NaN tokens, as LeRobot's
+    assert stats["state"]["min"][0] == 0.0 and np.isnan(stats["state"]["min"][1])
+    table = pq.read_table(next((dst / "data").rglob("*.parquet")))
+    got = np.stack(table.column("state").to_pylist())
+    assert got.tobytes() == state.tobytes()  # the values themselves, NaN included
+    before = (dst / "meta/info.json").read_bytes()
+
+    def failing(*args, **kwargs):
+        raise OSError("disk trouble (simulated)")
+
+    monkeypatch.setattr(lerobot_export._Exporter, "finish", failing)
+    with pytest.raises(OSError, match="disk trouble"):
+        export_lerobot(knonik_source, dst, overwrite=True, progress=False)
+    assert (dst / "meta/info.json").read_bytes() == before  # the old export is still whole
+    assert [p.name for p in tmp_path.iterdir() if "knonik-export" in p.name] == []
+
+
 # --- command line ---------------------------------------------------------------------------
 def test_cli_convert_detects_lerobot_and_export_lerobot(documented, tmp_path, capsys):
     root, _ = documented
@@ -571,6 +598,20 @@ def test_cli_convert_detects_lerobot_and_export_lerobot(documented, tmp_path, ca
     info = json.loads((out / "meta/info.json").read_text())
     assert info["features"]["observation.images.front"]["info"]["video.codec"] == "h264"
     assert info["fps"] == 10
+
+
+def test_cli_import_writes_to_a_url_and_refuses_options_it_would_ignore(documented, tmp_path,
+                                                                        capsys):
+    root, _ = documented
+    url = f"memory://knonik-lerobot-{tmp_path.name}/ds"
+    assert main(["convert", str(root), url, "--storage-options", "{}"]) == 0
+    assert "converted 3 episodes" in capsys.readouterr().out
+    assert len(Dataset(url)) == 3 and not any(tmp_path.iterdir())  # nothing written locally
+    assert main(["convert", str(root), url]) == 0  # resumes from the URL
+    assert "converted 0 episodes (3 already present)" in capsys.readouterr().out
+    assert main(["convert", str(root), str(tmp_path / "k"), "--codec-plan", "search"]) == 2
+    assert "--codec-plan and --plan-episodes apply to HDF5 and Knonik sources only" in (
+        capsys.readouterr().err)
 
 
 def test_cli_reports_a_bad_info_json(documented, tmp_path, capsys):

@@ -317,12 +317,13 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
     return jobs
 
 
-def _done(dst: Path, preset: str) -> set[tuple[str, int]]:
+def _done(dst: Path | str, preset: str, options: Mapping[str, Any] | None
+          ) -> set[tuple[str, int]]:  # fmt: skip
     from knonik_torchrl.format import Dataset, is_dataset
 
-    if not is_dataset(dst):
+    if not is_dataset(dst, storage_options=options):
         return set()
-    existing = Dataset(dst)
+    existing = Dataset(dst, storage_options=options)
     if existing.preset != preset:
         raise ValueError(
             f"{str(dst)!r} holds a dataset written with preset {existing.preset!r}, not "
@@ -351,12 +352,14 @@ def import_lerobot(
     tolerance_s: float = 1e-4,
     engine: str = "local",
     ray_address: str | None = None,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> ConvertReport:
     """Convert a local LeRobot v3 dataset directory into a Knonik dataset (or resume one).
 
     Args:
         src: the LeRobot dataset's root (the directory holding ``meta/info.json``).
-        dst: the Knonik dataset to create or resume.
+        dst: the Knonik dataset to create or resume: a local path or an fsspec URL
+            (``s3://bucket/ds``, with ``storage_options``).
 
     Keyword Args:
         preset: Knonik preset; ``lossless`` keeps the decoded frames bit for bit.
@@ -383,14 +386,16 @@ def import_lerobot(
     from tqdm import tqdm
 
     from knonik_torchrl.format import DatasetWriter, is_dataset
+    from knonik_torchrl.format.io import is_url
 
     check_engine(engine, ray_address)  # before anything is read or written
-    srcp, dstp = Path(src).absolute(), Path(dst)
+    srcp = Path(src).absolute()
+    dstp: Path | str = os.fspath(dst) if is_url(dst) else Path(dst)
     info = meta.read_info(srcp)
-    if srcp.resolve() == dstp.resolve():
+    if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
         raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
     jobs = _import_jobs(srcp, info, preset=preset, rename=rename, tolerance_s=tolerance_s)
-    done = _done(dstp, preset)
+    done = _done(dstp, preset, storage_options)
     todo = [j for j in jobs if (j.metadata["source_file"], j.row["episode_index"]) not in done]
     report = ConvertReport(skipped=len(jobs) - len(todo), engine=engine, source_bytes=sum(
         _dir_bytes(srcp / d) for d in ("data", "videos", "meta", "images") if (srcp / d).is_dir()))
@@ -398,5 +403,6 @@ def import_lerobot(
                disable=not progress)
     results = cast(Generator[tuple[Any, float], None, None], run_in_order(
         _import_job, todo, engine=engine, workers=workers, ray_address=ray_address))
-    writer = DatasetWriter(dstp, preset=preset, append=is_dataset(dstp))
+    writer = DatasetWriter(dstp, preset=preset, storage_options=storage_options,
+                           append=is_dataset(dstp, storage_options=storage_options))
     return commit_in_order(results, writer, report, bar)

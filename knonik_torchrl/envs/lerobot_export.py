@@ -313,8 +313,9 @@ class _Exporter:
             pq.write_table(meta.tasks_table(list(self.tasks)), f)
         stats = {c.name: meta.aggregate_stats([s[c.name] for s in self.stats])
                  for c in self.columns}
+        # NaN/inf in a key's values: written as LeRobot's own write_stats does (NaN tokens)
         write_atomic(self.root / meta.STATS, _json({n: {k: v.tolist() for k, v in s.items()}
-                                                   for n, s in stats.items()}))
+                                                   for n, s in stats.items()}, allow_nan=True))
         features = {c.name: c.feature() for c in self.columns}
         for name, out in self.videos.items():
             if out.first is not None:
@@ -333,15 +334,15 @@ class _Exporter:
         return info
 
 
-def _json(obj: Any) -> bytes:
-    return (json.dumps(obj, indent=4, ensure_ascii=False, allow_nan=False) + "\n").encode()
+def _json(obj: Any, *, allow_nan: bool = False) -> bytes:
+    return (json.dumps(obj, indent=4, ensure_ascii=False, allow_nan=allow_nan) + "\n").encode()
 
 
 _LAYOUT = {"meta", "data", "videos", "images"}
 
 
-def _prepare_dst(dst: Path, overwrite: bool) -> None:
-    """Refuse (or, with ``overwrite``, clear) an existing non-empty ``dst``."""
+def _prepare_dst(dst: Path, overwrite: bool, *, clear: bool = True) -> None:
+    """Refuse (or, with ``overwrite`` and ``clear``, clear) an existing non-empty ``dst``."""
     if not dst.exists():
         return
     entries = {p.name for p in dst.iterdir()}
@@ -355,6 +356,8 @@ def _prepare_dst(dst: Path, overwrite: bool) -> None:
             f"{str(dst)!r} already exists{why}; export into a new directory"
             + (", or pass --overwrite (overwrite=True) to replace it" if looks else "")
         )
+    if not clear:
+        return
     for entry in dst.iterdir():
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry)
@@ -450,10 +453,11 @@ def export_lerobot(
     for c in columns:  # and so does a frame size it cannot take (the schema's shape)
         if c.dtype == "video":
             video.check_frame_size(vcodec, c.shape[0], c.shape[1], where=f"{where} key {c.key!r}")
-    _prepare_dst(dstp, overwrite)
-    dstp.mkdir(parents=True, exist_ok=True)
+    _prepare_dst(dstp, overwrite, clear=False)  # replaced only once the new one is whole
+    dstp.parent.mkdir(parents=True, exist_ok=True)
+    build = Path(tempfile.mkdtemp(prefix=f".{dstp.name}.knonik-export-", dir=dstp.parent))
     info, _ = _source_info(ds)
-    exporter = _Exporter(dstp, columns, rate, encoder)
+    exporter = _Exporter(build, columns, rate, encoder)
     bar = tqdm(total=len(ds), desc="export-lerobot", unit="ep", disable=not progress)
     try:
         for i in range(len(ds)):
@@ -461,9 +465,14 @@ def export_lerobot(
             exporter.add(arrays, _tasks_of(ds.episode(i).metadata), f"{where} episode {i}")
             bar.update(1)
         exporter.finish(info.get("robot_type"))
+        _prepare_dst(dstp, overwrite)  # a dataset being replaced goes only now
+        if dstp.exists():
+            dstp.rmdir()  # empty
+        os.replace(build, dstp)
     except BaseException as exc:
         exporter.abort(exc)
         raise
     finally:
         bar.close()
+        shutil.rmtree(build, ignore_errors=True)
     return dstp

@@ -30,6 +30,7 @@ from knonik_torchrl.errors import (
     DatasetExistsError,
     EpisodeNotFoundError,
     InvalidEpisodeError,
+    SchemaMismatchError,
     UnsupportedFormatVersionError,
 )
 from knonik_torchrl.format import Dataset, DatasetWriter
@@ -391,6 +392,24 @@ def test_import_resumes_and_workers_give_the_same_episodes(documented, tmp_path)
     for i in range(3):
         x, y = a.read_episode(i), b.read_episode(i)
         assert all(np.array_equal(x[k], y[k]) for k in x)
+
+
+def test_appending_follows_the_destinations_task_index_key(documented, tmp_path, monkeypatch):
+    root, _ = documented  # episode 1 switches task: its import stores a task_index key
+    single = tmp_path / "single" / "one_task_each"
+    monkeypatch.setitem(globals(), "EPISODES", [(9, [0] * 9), (7, [1] * 7), (6, [2] * 6)])
+    write_documented_dataset(single)
+    import_lerobot(root, tmp_path / "k", progress=False)
+    import_lerobot(single, tmp_path / "k", progress=False)  # one task each: the key anyway
+    ds = Dataset(tmp_path / "k")
+    assert len(ds) == 6 and ds.read_episode(4)["task_index"].tolist() == [0] * 7
+    import_lerobot(single, tmp_path / "plain", progress=False)
+    assert "task_index" not in Dataset(tmp_path / "plain").schema
+    with pytest.raises(SchemaMismatchError, match=re.escape(
+            "episode 1: the episode switches task mid-episode (['place it in the bowl', "
+            "'pick the red cube']), but the destination was imported when every episode had "
+            "one task")):
+        import_lerobot(root, tmp_path / "plain", progress=False)
 
 
 def test_a_frame_off_its_timestamp_is_refused_unless_tolerated(documented, tmp_path):

@@ -43,7 +43,7 @@ from knonik_torchrl.envs import lerobot_video as video
 from knonik_torchrl.envs.convert import ConvertReport, commit_in_order
 from knonik_torchrl.envs.engines import check_engine, run_in_order
 from knonik_torchrl.envs.lerobot_export import export_lerobot
-from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError
+from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError, SchemaMismatchError
 
 __all__ = ["export_lerobot", "import_lerobot", "is_lerobot_dataset"]
 
@@ -256,6 +256,12 @@ def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any
     tasks, positions = _episode_tasks(job, table, where)
     if job.task_key:
         arrays["task_index"] = positions
+    elif len(tasks) > 1:  # only when appending to a dataset imported without the key
+        raise SchemaMismatchError(
+            f"{where}: the episode switches task mid-episode ({tasks}), but the destination "
+            "was imported when every episode had one task, so it stores no per-step "
+            "task_index key; import into a new directory"
+        )
     first_task = int(np.asarray(table["task_index"].to_numpy(zero_copy_only=False))[0])
     metadata = {
         **job.metadata, "task": tasks[0], "language_instruction": tasks[0], "tasks": tasks,
@@ -288,7 +294,9 @@ def _several_tasks(files: Sequence[Path]) -> bool:
 
 
 def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mapping[str, str] | None,
-                 tolerance_s: float) -> list[_ImportJob]:
+                 tolerance_s: float, task_key: bool | None = None) -> list[_ImportJob]:
+    """The episodes' jobs; ``task_key``: store a per-step ``task_index`` (``None``: when
+    some episode switches task; an existing destination's schema decides otherwise)."""
     features = info["features"]
     keys = meta.import_keys(features, rename, where=str(src / meta.INFO))
     tasks = meta.read_tasks(src)
@@ -299,7 +307,8 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
                      chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
         for row in rows
     ]
-    task_key = _several_tasks(data_files)
+    if task_key is None:
+        task_key = _several_tasks(data_files)
     jobs = []
     for row, data in zip(rows, data_files, strict=True):
         where = f"{str(src)!r} episode {row['episode_index']}"
@@ -318,11 +327,13 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
 
 
 def _done(dst: Path | str, preset: str, options: Mapping[str, Any] | None
-          ) -> set[tuple[str, int]]:  # fmt: skip
+          ) -> tuple[set[tuple[str, int]], bool | None]:  # fmt: skip
+    """The ``(source_file, demo_id)`` the destination holds, and whether its schema has
+    a ``task_index`` key (``None``: no episode yet)."""
     from knonik_torchrl.format import Dataset, is_dataset
 
     if not is_dataset(dst, storage_options=options):
-        return set()
+        return set(), None
     existing = Dataset(dst, storage_options=options)
     if existing.preset != preset:
         raise ValueError(
@@ -334,7 +345,7 @@ def _done(dst: Path | str, preset: str, options: Mapping[str, Any] | None
         m = existing.episode(i).metadata
         if "source_file" in m and "demo_id" in m:
             done.add((str(m["source_file"]), int(m["demo_id"])))
-    return done
+    return done, ("task_index" in existing.schema if len(existing) else None)
 
 
 def _dir_bytes(path: Path) -> int:
@@ -394,8 +405,9 @@ def import_lerobot(
     info = meta.read_info(srcp)
     if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
         raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
-    jobs = _import_jobs(srcp, info, preset=preset, rename=rename, tolerance_s=tolerance_s)
-    done = _done(dstp, preset, storage_options)
+    done, task_key = _done(dstp, preset, storage_options)  # appending: follow its schema
+    jobs = _import_jobs(srcp, info, preset=preset, rename=rename, tolerance_s=tolerance_s,
+                        task_key=task_key)
     todo = [j for j in jobs if (j.metadata["source_file"], j.row["episode_index"]) not in done]
     report = ConvertReport(skipped=len(jobs) - len(todo), engine=engine, source_bytes=sum(
         _dir_bytes(srcp / d) for d in ("data", "videos", "meta", "images") if (srcp / d).is_dir()))

@@ -381,6 +381,19 @@ def test_lerobot_to_knonik_to_lerobot(documented, tmp_path):
     assert tasks == [TASKS[0], TASKS[1], TASKS[2]]
 
 
+def test_the_round_trip_keeps_lerobots_task_numbering(tmp_path, monkeypatch):
+    monkeypatch.setitem(globals(), "EPISODES", [(9, [2] * 9), (7, [2] * 4 + [0] * 3), (6, [2] * 6)])
+    made = write_documented_dataset(tmp_path / "src")  # task 2 first, task 1 unused
+    import_lerobot(tmp_path / "src", tmp_path / "k", progress=False)
+    out = export_lerobot(tmp_path / "k", tmp_path / "again", progress=False)
+    got = np.concatenate([pq.read_table(f)["task_index"].to_numpy()
+                          for f in sorted((out / "data").rglob("*.parquet"))])  # fmt: skip
+    assert got.tolist() == np.concatenate([c["task_index"] for c in made["columns"]]).tolist()
+    tasks = pq.read_table(out / "meta/tasks.parquet")["__index_level_0__"].to_pylist()
+    assert tasks == TASKS  # every task, at its own index
+    assert json.loads((out / "meta/info.json").read_text())["total_tasks"] == 3
+
+
 def test_import_resumes_and_workers_give_the_same_episodes(documented, tmp_path):
     root, _ = documented
     one = tmp_path / "one"
@@ -647,9 +660,9 @@ def test_default_export_crf_is_lerobots_unless_the_frames_came_from_lerobot(
     seen = []
     real = lerobot_export._Exporter
 
-    def spy(dst, columns, rate, encoder):
+    def spy(dst, columns, rate, encoder, **kw):
         seen.append(encoder["crf"])
-        return real(dst, columns, rate, encoder)
+        return real(dst, columns, rate, encoder, **kw)
 
     monkeypatch.setattr(lerobot_export, "_Exporter", spy)
     first = export_lerobot(knonik_source, tmp_path / "le", progress=False)

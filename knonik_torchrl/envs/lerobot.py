@@ -321,6 +321,8 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
         extra = dict(base)
         if row["episode_index"] == 0:  # once, so the manifest stays small
             extra.update(lerobot_info=info, lerobot_keys=keys)
+            if sorted(tasks) == list(range(len(tasks))):  # its task_index numbering, kept
+                extra["lerobot_tasks"] = [tasks[i] for i in range(len(tasks))]
         jobs.append(_ImportJob(str(src), row, str(data), videos, features, keys, tasks, preset,
                                tolerance_s, task_key, extra))
     return jobs

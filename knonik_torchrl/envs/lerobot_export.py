@@ -83,6 +83,16 @@ def _source_info(ds: Any) -> tuple[dict[str, Any], dict[str, str]]:
     return {}, {}
 
 
+def _source_tasks(ds: Any) -> list[str]:
+    """The task strings, by task_index, of the LeRobot dataset ``ds`` was imported from
+    (``lerobot_tasks``, on its first episode); ``[]`` otherwise."""
+    for i in range(len(ds)):
+        tasks = ds.episode(i).metadata.get("lerobot_tasks")
+        if isinstance(tasks, list) and all(isinstance(t, str) for t in tasks):
+            return list(tasks)
+    return []
+
+
 def _plan_columns(ds: Any, keys: Sequence[str], rename: Mapping[str, str] | None,
                   where: str) -> list[_Column]:
     info, known = _source_info(ds)
@@ -174,14 +184,15 @@ class _Exporter:
     """Writes one LeRobot v3 dataset episode by episode; :meth:`finish` writes ``meta/``."""
 
     def __init__(self, root: Path, columns: list[_Column], fps: int,
-                 encoder: dict[str, Any]) -> None:
+                 encoder: dict[str, Any], tasks: Sequence[str] = ()) -> None:
         self.root, self.columns, self.fps, self.encoder = root, columns, fps, encoder
         self.scratch = Path(tempfile.mkdtemp(prefix=".knonik-export-", dir=root))
         self.videos = {c.name: _VideoFile(root, c.name, self.scratch)
                        for c in columns if c.dtype == "video"}
         self.data_columns = [c for c in columns if c.dtype != "video"]
         self.keys = {c.name: c.key for c in columns}
-        self.tasks: dict[str, int] = {}
+        # task -> task_index: an imported dataset's own numbering (and all its tasks) first
+        self.tasks: dict[str, int] = {t: i for i, t in enumerate(dict.fromkeys(tasks))}
         self.rows: list[dict[str, Any]] = []
         self.stats: list[dict[str, dict[str, np.ndarray]]] = []
         self.frames = 0
@@ -457,7 +468,7 @@ def export_lerobot(
     dstp.parent.mkdir(parents=True, exist_ok=True)
     build = Path(tempfile.mkdtemp(prefix=f".{dstp.name}.knonik-export-", dir=dstp.parent))
     info, _ = _source_info(ds)
-    exporter = _Exporter(build, columns, rate, encoder)
+    exporter = _Exporter(build, columns, rate, encoder, tasks=_source_tasks(ds))
     bar = tqdm(total=len(ds), desc="export-lerobot", unit="ep", disable=not progress)
     try:
         for i in range(len(ds)):

@@ -410,9 +410,15 @@ def _cmd_convert(args: argparse.Namespace) -> int:
             )
         report = import_lerobot(args.src, args.dst, preset=args.preset, workers=args.workers,
                                 engine=args.engine, ray_address=args.ray_address,
+                                rename=args.rename,
                                 storage_options=_parse_storage_options(args.storage_options))
         print(report.summary())
         return 0
+    if args.rename:
+        raise InvalidArgumentError(
+            f"knonik convert: --rename applies to LeRobot sources; {args.src} is not one "
+            "(HDF5 and Knonik sources keep their keys)"
+        )
     report = convert(args.src, args.dst, preset=args.preset, workers=args.workers,
                      engine=args.engine, ray_address=args.ray_address,
                      codec_plan=args.codec_plan, plan_episodes=args.plan_episodes,
@@ -436,8 +442,28 @@ def _cmd_export_lerobot(args: argparse.Namespace) -> int:
 
     crf = "auto" if args.crf is None else args.crf
     print(export_lerobot(args.src, args.dst, fps=args.fps, vcodec=args.vcodec, crf=crf,
-                         keys=args.keys, overwrite=args.overwrite))
+                         keys=args.keys, rename=args.rename, overwrite=args.overwrite))
     return 0
+
+
+def _rename_arg(text: str) -> dict[str, str]:
+    """``--rename``: comma-separated ``NAME=KEY`` pairs (a usage error if not).
+
+    Examples:
+        >>> _rename_arg("action=actions, observation.images.front=obs/front_rgb")
+        {'action': 'actions', 'observation.images.front': 'obs/front_rgb'}
+    """
+    out: dict[str, str] = {}
+    for part in (p.strip() for p in text.split(",")):
+        name, sep, key = (x.strip() for x in part.partition("="))
+        if not (sep and name and key) or name in out:
+            raise argparse.ArgumentTypeError(
+                f"--rename {text!r}: expected comma-separated NAME=KEY pairs, each NAME once "
+                "(e.g. 'action=actions,observation.images.front=obs/front_rgb'), got "
+                f"{part!r}"
+            )
+        out[name] = key
+    return out
 
 
 def _codec_plan_arg(text: str) -> str | dict[str, Any]:
@@ -489,6 +515,11 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    "'{\"obs/eye_in_hand_rgb\": [\"ffv1\"]}'")
     c.add_argument("--plan-episodes", type=_POSITIVE, default=3, metavar="N",
                    help="sample episodes --codec-plan auto searches (default 3)")
+    c.add_argument("--rename", type=_rename_arg, default=None, metavar="NAME=KEY,...",
+                   help="LeRobot sources: store features under other keys, e.g. "
+                   "'action=actions,observation.images.front=obs/front_rgb,"
+                   "observation.state=obs/state' (what `knonik train` reads: cameras and "
+                   "proprio under obs/, the actions as 'actions')")
     _add_storage_options(c)
     c.set_defaults(func=_cmd_convert)
     e = sub.add_parser(
@@ -531,6 +562,9 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    help="export only these keys (default: all)")
     x.add_argument("--overwrite", action="store_true",
                    help="replace DST if it holds a LeRobot dataset (default: refuse)")
+    x.add_argument("--rename", type=_rename_arg, default=None, metavar="KEY=NAME,...",
+                   help="write keys under other LeRobot feature names, e.g. "
+                   "'actions=action,obs/front_rgb=observation.images.front'")
     x.set_defaults(func=_cmd_export_lerobot)
 
     p = sub.add_parser(

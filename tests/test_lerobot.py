@@ -646,6 +646,32 @@ def test_cli_import_writes_to_a_url_and_refuses_options_it_would_ignore(document
         capsys.readouterr().err)
 
 
+def test_cli_rename_imports_lerobot_keys_where_the_trainer_reads_them(documented, tmp_path,
+                                                                      capsys):
+    from knonik_torchrl.policies import PolicyConfig
+    from knonik_torchrl.trainers.schema import fit_policy_config, source_schema
+
+    root, _ = documented
+    config = PolicyConfig(image_keys=("obs/front",), proprio_keys=("state",))
+    assert main(["convert", str(root), str(tmp_path / "plain")]) == 0
+    with pytest.raises(SchemaMismatchError, match=re.escape(
+            "its observation keys are [] (it holds ['action', ")) as got:
+        fit_policy_config(config, source_schema("knonik", tmp_path / "plain", task=None))
+    assert "knonik convert --rename 'action=actions," in str(got.value)
+    assert main(["convert", str(root), str(tmp_path / "k"), "--rename",
+                 "action=actions,observation.images.front=obs/front,"
+                 "observation.state=obs/state"]) == 0
+    fitted = fit_policy_config(config, source_schema("knonik", tmp_path / "k", task=None))
+    assert (fitted.image_keys, fitted.proprio_keys, fitted.action_dim) == (
+        ("front",), (("state", 4),), 3)
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # a usage error
+        main(["convert", str(root), str(tmp_path / "x"), "--rename", "action"])
+    assert "expected comma-separated NAME=KEY pairs" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "k"), str(tmp_path / "y"), "--rename", "a=b"]) == 2
+    assert "--rename applies to LeRobot sources" in capsys.readouterr().err  # keys kept
+
+
 def test_cli_reports_a_bad_info_json(documented, tmp_path, capsys):
     root = _broken(documented, tmp_path, lambda i: i.update(codebase_version="v2.1"))
     assert main(["convert", str(root), str(tmp_path / "k")]) == 2

@@ -88,9 +88,17 @@ def source_schema(
 
 
 def _missing(schema: SourceSchema, key: str, field: str, option: str) -> SchemaMismatchError:
+    held = schema.obs_keys()
+    # keys stored elsewhere (a LeRobot import keeps observation/..., action): say how to
+    # store them where the loaders read
+    elsewhere = "" if held else (
+        f" (it holds {sorted(schema.shapes)[:8]}: the loaders read observations under obs/ "
+        "and the actions as 'actions'; a LeRobot import stores them so with knonik convert "
+        "--rename 'action=actions,observation.images.NAME=obs/NAME,...')"
+    )
     return SchemaMismatchError(
         f"{schema.source}: the policy's {field} names 'obs/{key}', which the data does "
-        f"not hold; its observation keys are {schema.obs_keys()}; name the keys to read "
+        f"not hold; its observation keys are {held}{elsewhere}; name the keys to read "
         f"with {option} (policy_overrides={{{field!r}: ...}})"
     )
 

@@ -114,6 +114,10 @@ class ObjectStoreConnectionError(ObjectStoreError, ConnectionError):
     """An object store's endpoint could not be reached (down, wrong address, network)."""
 
 
+class ClusterUnavailableError(KnonikError, ConnectionError):
+    """A compute cluster (``--ray-address``) could not be reached or joined."""
+
+
 class InvalidArgumentError(KnonikError, ValueError):
     """An argument is out of its range (a size below 1, a cache limit of the other cache
     mode): raised before anything is opened or written."""

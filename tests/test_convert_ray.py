@@ -131,3 +131,55 @@ def test_engine_errors(source, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["convert", str(source), str(tmp_path / "c"), "--engine", "spark"])
     assert "invalid choice: 'spark'" in capsys.readouterr().err
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_ray_address_nothing_answers_at_fails_at_once(tmp_path, capsys):
+    """Ray itself retries such an address for ever; nothing is written before the error."""
+    import time
+
+    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[distributed]'")
+    from knonik_torchrl.envs.engines import check_engine
+    from knonik_torchrl.errors import ClusterUnavailableError
+
+    address = f"127.0.0.1:{_closed_port()}"
+    t0 = time.perf_counter()
+    for given in (address, f"ray://{address}"):
+        with pytest.raises(ClusterUnavailableError, match=re.escape(
+                f"--ray-address {given!r}: nothing answers at 127.0.0.1:")):
+            check_engine("ray", given)
+    assert time.perf_counter() - t0 < 15
+    src = tmp_path / "src"
+    hdf5.write_demos(src / "x_demo.hdf5", {"demo_0": ({"actions": np.zeros((4, 7))}, {})})
+    assert main(["convert", str(src), str(tmp_path / "out"), "--engine", "ray",
+                 "--ray-address", address]) == 2
+    assert "knonik convert: error: --ray-address" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_joining_ray_failures_are_library_errors():
+    from knonik_torchrl.envs.engines import _join_ray
+    from knonik_torchrl.errors import ClusterUnavailableError
+
+    class Refusing:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def init(self, address):
+            raise self.exc
+
+    with pytest.raises(ClusterUnavailableError, match=re.escape(
+            "--ray-address 'auto': Could not find any running Ray instance; start a cluster")):
+        _join_ray(Refusing(ConnectionError("Could not find any running Ray instance")), "auto")
+    with pytest.raises(DependencyUnavailableError, match=re.escape("pip install 'ray[client]'")):
+        _join_ray(Refusing(ValueError("Ray Client requires pip package `ray[client]`.")),
+                  "ray://h:10001")
+    with pytest.raises(ValueError, match="other"):
+        _join_ray(Refusing(ValueError("other")), "auto")

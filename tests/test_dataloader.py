@@ -178,11 +178,33 @@ def test_dataloader_ranks_agree_and_too_many_ranks_fail_on_every_rank(dataset_pa
     # 7 ranks for 6 episodes: every rank refuses (rank 6 for itself), none waits for it
     with pytest.raises(ValueError, match=re.escape(
             "make_dataloader: ranks [6] of world_size=7 get no window of seq_len=3 from the "
-            "6 episode(s) (the split is by episode), so the ranks could not run the same "
-            "number of batches: use world_size <= 6 or add episodes")):
+            "6 episode(s) (6 of them hold a window; the split is by episode), so the ranks "
+            "could not run the same number of batches: use world_size <= 6 or add episodes")):
         make_dataloader(storage, rank=0, world_size=7, **kw)
     with pytest.raises(ValueError, match=re.escape("do not reach this rank")):
         make_dataloader(storage, rank=6, world_size=7, **kw)
+    # without padding, short episodes hold no window: fewer ranks is not the fix
+    with pytest.raises(ValueError, match=re.escape(
+            "(3 of them hold a window; the split is by episode), so the ranks could not run "
+            "the same number of batches: use world_size <= 3 or add episodes")):
+        make_dataloader(storage, rank=0, world_size=4, pad=False, **dict(kw, seq_len=14))
+    messages = []
+    for rank in range(3):  # 3 ranks for 3 episodes with windows, one rank gets none
+        with pytest.raises(ValueError) as got:
+            make_dataloader(storage, rank=rank, world_size=3, pad=False, **dict(kw, seq_len=14))
+        messages.append(str(got.value))
+    assert any("use pad=True or a shorter seq_len, so that more episodes hold a window" in m
+               for m in messages)
+
+
+def test_the_trainers_loader_refuses_an_empty_rank_on_every_rank(dataset_path, monkeypatch):  # noqa: F811
+    from knonik_torchrl.loaders import make_loader
+    from knonik_torchrl.samplers import window_sampler
+
+    monkeypatch.setattr(window_sampler, "distributed_rank", lambda rank, world: (0, 7))
+    with pytest.raises(ValueError, match=re.escape(  # rank 0 holds windows; rank 6 none
+            "make_loader('knonik'): ranks [6] of world_size=7 get no window")):
+        make_loader("knonik", dataset_path, batch_size=4, seq_len=3, cache="ram")
 
 
 def test_memory_urls_refuse_worker_processes(episode_factory):

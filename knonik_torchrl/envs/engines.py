@@ -21,10 +21,14 @@ names the fix when it is missing.
 from __future__ import annotations
 
 import multiprocessing as mp
+import socket
 from collections.abc import Callable, Generator, Sequence
 from typing import Any, TypeVar
 
-from knonik_torchrl.errors import DependencyUnavailableError
+from knonik_torchrl.errors import ClusterUnavailableError, DependencyUnavailableError
+
+#: Seconds a ``--ray-address HOST:PORT`` may take to accept a connection.
+_CONNECT_TIMEOUT_S = 5.0
 
 __all__ = ["ENGINES", "check_engine", "require_ray", "run_in_order"]
 
@@ -75,6 +79,47 @@ def check_engine(engine: str, ray_address: str | None = None) -> None:
         )
     if engine == "ray":
         require_ray()
+        if ray_address is not None:
+            _check_reachable(ray_address)
+
+
+def _check_reachable(address: str) -> None:
+    """Refuse at once a ``HOST:PORT`` (or ``ray://HOST:PORT``) nothing listens on: Ray
+    itself retries such an address for ever.
+
+    Raises:
+        ClusterUnavailableError: the connection is refused or times out (names the fix).
+    """
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():  # "auto", "local", a bare host: Ray resolves it
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ClusterUnavailableError(
+            f"--ray-address {address!r}: nothing answers at {host}:{port} ({exc}); start the "
+            "cluster there (ray start --head), pass its address, or drop --ray-address to "
+            "start a local Ray instance"
+        ) from None
+
+
+def _join_ray(ray: Any, address: str) -> None:
+    """``ray.init(address=address)``, its failures as library errors."""
+    try:
+        ray.init(address=address)
+    except ConnectionError as exc:
+        raise ClusterUnavailableError(
+            f"--ray-address {address!r}: {exc}; start a cluster (ray start --head) or drop "
+            "--ray-address to start a local Ray instance"
+        ) from None
+    except ValueError as exc:
+        if "ray[client]" not in str(exc):
+            raise
+        raise DependencyUnavailableError(
+            f"--ray-address {address!r}: a ray:// address needs Ray's client: pip install "
+            "'ray[client]'"
+        ) from None
 
 
 def run_in_order(
@@ -133,8 +178,8 @@ def _ray(
     started = not ray.is_initialized()
     if started and address is None:
         ray.init(num_cpus=max(1, workers), include_dashboard=False)
-    elif started:
-        ray.init(address=address)
+    elif started and address is not None:
+        _join_ray(ray, address)
     pending: dict[Any, int] = {}
     try:
         task = ray.remote(num_cpus=1, max_retries=3)(fn)

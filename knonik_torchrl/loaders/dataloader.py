@@ -140,7 +140,9 @@ def _check_sizes(where: str, **sizes: int | None) -> None:
             check_positive_int(value, name, where=where, unit=units[name])
 
 
-def rank_window_counts(sampler: KnonikWindowSampler, lengths: np.ndarray) -> list[int]:
+def rank_window_counts(
+    sampler: KnonikWindowSampler, lengths: np.ndarray, *, where: str = "make_dataloader"
+) -> list[int]:
     """Windows each rank of ``sampler``'s job draws from (one epoch's worth per rank).
 
     The rank split depends only on the episode lengths, the seed, ``shuffle`` and the
@@ -158,6 +160,7 @@ def rank_window_counts(sampler: KnonikWindowSampler, lengths: np.ndarray) -> lis
         [12, 9]
     """
     from knonik_torchrl.samplers.shard import RankShard
+    from knonik_torchrl.samplers.windows import window_counts
 
     lengths = np.asarray(lengths, dtype=np.int64)
     counts = [
@@ -168,11 +171,15 @@ def rank_window_counts(sampler: KnonikWindowSampler, lengths: np.ndarray) -> lis
     ]  # fmt: skip
     if lengths.size and min(counts) == 0:
         empty = [r for r, n in enumerate(counts) if n == 0]
+        holding = int(np.count_nonzero(window_counts(
+            lengths, sampler.seq_len, frame_stack=sampler.frame_stack, pad=sampler.pad)))
+        fix = (f"use world_size <= {holding} or add episodes" if holding < sampler.world_size
+               else "use pad=True or a shorter seq_len, so that more episodes hold a window")
         raise ValueError(
-            f"make_dataloader: ranks {empty[:8]} of world_size={sampler.world_size} get no "
-            f"window of seq_len={sampler.seq_len} from the {lengths.size} episode(s) (the "
-            "split is by episode), so the ranks could not run the same number of batches: "
-            f"use world_size <= {int(np.count_nonzero(lengths))} or add episodes"
+            f"{where}: ranks {empty[:8]} of world_size={sampler.world_size} get no "
+            f"window of seq_len={sampler.seq_len} from the {lengths.size} episode(s) "
+            f"({holding} of them hold a window; the split is by episode), so the ranks "
+            f"could not run the same number of batches: {fix}"
         )
     return counts
 

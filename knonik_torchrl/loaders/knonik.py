@@ -96,6 +96,15 @@ class KnonikLoader(LoaderBase):
             # drop_last: full batches for the trainers, an epoch's remainder skipped
             seq_len, seed=seed, without_replacement=without_replacement, drop_last=True
         )
+        if self.sampler.world_size > 1 and len(self.storage):
+            from knonik_torchrl.loaders.dataloader import rank_window_counts
+
+            try:  # on every rank, before training: a rank without windows would fail alone
+                rank_window_counts(self.sampler, self.storage.episode_lengths,
+                                   where="make_loader('knonik')")  # fmt: skip
+            except ValueError:
+                self.storage.close()
+                raise
         self.buffer: TensorDictReplayBuffer = TensorDictReplayBuffer(
             storage=self.storage, sampler=self.sampler, batch_size=batch_size, prefetch=prefetch
         )

@@ -136,6 +136,10 @@ RENAME_EXCEPTIONS = {
     ("storages/disk_budget.py", "_evict"): "moves a whole decoded-episode directory out of "
     "readers' sight before removing it; nothing is written",
     ("envs/collect.py", "_run_job"): "not migrated yet (collector's failure marker)",
+    ("envs/lerobot_export.py", "export_lerobot"): "moves a whole export directory, built "
+    "beside its destination (its files written through open_atomic), into place",
+    ("format/staging.py", "_hold"): "publishes an empty writer-lock file only once it is "
+    "locked (no data: what matters is that no one sees it unlocked)",
     ("trainers/offline.py", "_write_json"): "not migrated yet (rewritten in parallel)",
 }
 

@@ -705,9 +705,9 @@ class KnonikStorage(WritePath, StepStorage):
         if self._cache_obj is not None:
             self._cache_obj.close()
             self._cache_obj = None
-        dataset = self.__dict__.get("_dataset")
-        if dataset is not None:  # its prefetch threads and the bytes they fetched
-            dataset.close()
+        close = getattr(self.__dict__.get("_dataset"), "close", None)
+        if close is not None:  # a Dataset's prefetch threads and the bytes they fetched
+            close()
         self.__dict__.pop("_buffers_obj", None)
 
     def __repr__(self) -> str:

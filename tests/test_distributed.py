@@ -17,6 +17,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -39,6 +40,8 @@ TINY = {
 }
 TASK0_EPISODES = 4  # and one episode of task 1, which no rank may sample
 ROLLOUTS = 5
+#: Longest the 2-rank job may run (it takes ~15 s on 2 cores).
+JOB_TIMEOUT_S = 300
 
 
 @pytest.fixture(scope="module")
@@ -155,8 +158,16 @@ def _rank_job(rank: int, port: int, data: str, root: str) -> None:
 @pytest.fixture(scope="module")
 def job(dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp_job")
-    torch.multiprocessing.spawn(_rank_job, args=(_free_port(), str(dataset), str(root)),
-                                nprocs=2, join=True)
+    context = torch.multiprocessing.spawn(
+        _rank_job, args=(_free_port(), str(dataset), str(root)), nprocs=2, join=False)
+    deadline = time.monotonic() + JOB_TIMEOUT_S  # a rank left waiting must not hang the suite
+    while not context.join(timeout=5):  # raises when a rank failed
+        if time.monotonic() > deadline:
+            alive = [r for r, p in enumerate(context.processes) if p.is_alive()]
+            for process in context.processes:
+                process.kill()
+            pytest.fail(f"the 2-rank job did not end within {JOB_TIMEOUT_S} s: ranks {alive} "
+                        "still running (waiting in a collective the other rank left)")
     reports = [json.loads((root / f"rank_{r}.json").read_text()) for r in range(2)]
     return root, reports
 

@@ -11,6 +11,7 @@ pyarrow and PyAV directly so the importer is not only checked against our export
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -601,6 +602,9 @@ def test_export_writes_nan_values_and_a_failed_overwrite_keeps_the_old_export(
         state[2, 1] = np.nan
         w.add_episode({"state": state})
     dst = export_lerobot(tmp_path / "nan", tmp_path / "le", fps=10, progress=False)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert dst.stat().st_mode & 0o777 == 0o777 & ~umask  # as mkdir makes it (built aside)
     stats = json.loads((dst / "meta/stats.json").read_text())  # NaN tokens, as LeRobot's
     assert stats["state"]["min"][0] == 0.0 and np.isnan(stats["state"]["min"][1])
     table = pq.read_table(next((dst / "data").rglob("*.parquet")))

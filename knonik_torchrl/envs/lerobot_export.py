@@ -479,6 +479,9 @@ def export_lerobot(
         _prepare_dst(dstp, overwrite)  # a dataset being replaced goes only now
         if dstp.exists():
             dstp.rmdir()  # empty
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(build, 0o777 & ~umask)  # mkdtemp's 0700 -> what mkdir would have made
         os.replace(build, dstp)
     except BaseException as exc:
         exporter.abort(exc)

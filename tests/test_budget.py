@@ -273,7 +273,7 @@ def test_pool_limits(b, reserve, expected):
 
 def test_invalid_caps_are_refused():
     with pytest.raises(ValueError, match=re.escape(
-        "max_active_episodes must be >= 1 or None, got 0."
+        "max_active_episodes must be an int >= 1 or None, got 0."
     )):
         ResidencyBudget(capacity=0)
     with pytest.raises(ValueError, match=re.escape(

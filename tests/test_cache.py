@@ -198,7 +198,7 @@ def test_errors_and_defaults(tmp_path, monkeypatch):
     ):
         make("disk", tmp_path)
     with pytest.raises(
-        ValueError, match=re.escape("max_active_episodes must be >= 1 or None, got 0.")
+        ValueError, match=re.escape("max_active_episodes must be an int >= 1 or None, got 0.")
     ):
         make("ram", tmp_path, capacity=0)
     monkeypatch.setenv("KNONIK_CACHE_DIR", str(tmp_path / "c"))

@@ -92,6 +92,25 @@ def test_index_errors_are_explicit(storage):
     assert storage.get(mask)["step"].tolist() == storage.get([2, 40])["step"].tolist()
     assert storage.contains(3) and not storage.contains(n)
     assert storage.contains(torch.tensor([0, n])).tolist() == [True, False]
+    for huge in (2**64 - 1, 2**64 - n):  # would wrap to -1 (the last step) as int64
+        with pytest.raises(IndexError, match=re.escape(f"step index {huge} is out of range")):
+            storage.get(np.array([huge], dtype=np.uint64))
+
+
+def test_constructor_refuses_masks_and_floats_where_ints_are_meant(dataset_path):  # noqa: F811
+    from knonik_torchrl.errors import InvalidArgumentError
+
+    mask = np.array([False, False, True, True, False, False])
+    for given in (mask, torch.from_numpy(mask), mask.tolist(), [1.0, 2]):
+        with pytest.raises(TypeError, match=re.escape(
+                "KnonikStorage: episodes= takes integer episode ids, got ")):
+            KnonikStorage(dataset_path, episodes=given)
+    assert KnonikStorage(dataset_path, episodes=np.flatnonzero(mask)).episode_ids.tolist() == [2, 3]
+    for bad in (2.5, True, "2"):
+        with pytest.raises(InvalidArgumentError, match=re.escape(
+                f"max_active_episodes must be an int >= 1 or None, got {bad!r}.")):
+            KnonikStorage(dataset_path, max_active_episodes=bad)
+    assert KnonikStorage(dataset_path, max_active_episodes=np.int64(2)).budget.capacity == 2
 
 
 def test_plain_replay_buffer_call_samples_windows(storage, decoded):  # noqa: F811

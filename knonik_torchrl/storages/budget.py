@@ -46,6 +46,17 @@ __all__ = ["ResidencyBudget", "Room", "Admission", "Plan", "PoolLimits"]
 Sizer = Callable[[int], int]
 
 
+def _check_capacity(capacity: object) -> None:
+    """``max_active_episodes``: an int >= 1 or None (a bool or float is refused)."""
+    if capacity is not None and (
+        isinstance(capacity, bool | np.bool_)
+        or not isinstance(capacity, int | np.integer) or capacity < 1
+    ):
+        raise InvalidArgumentError(
+            f"max_active_episodes must be an int >= 1 or None, got {capacity!r}."
+        )
+
+
 @dataclass(frozen=True)
 class Room:
     """What must fit once the victims of :meth:`ResidencyBudget.choose_victims` are gone.
@@ -130,10 +141,7 @@ class ResidencyBudget:
     mean_steps: float | None = None
 
     def __post_init__(self) -> None:
-        if self.capacity is not None and self.capacity < 1:
-            raise InvalidArgumentError(
-                f"max_active_episodes must be >= 1 or None, got {self.capacity}."
-            )
+        _check_capacity(self.capacity)
         if self.capacity_bytes is not None and (self.capacity_bytes < 1 or self.nbytes is None):
             raise InvalidArgumentError(
                 f"capacity_bytes={self.capacity_bytes} needs to be >= 1 and an nbytes(episode) "
@@ -162,6 +170,7 @@ class ResidencyBudget:
             >>> ResidencyBudget.mean_sized(None, [10, 20], 100).capacity_bytes is None
             True
         """
+        _check_capacity(capacity)
         lengths = np.asarray(episode_lengths, dtype=np.int64)
         mean_steps = float(lengths.mean()) if lengths.size else 0.0
         capacity_bytes = None

@@ -118,6 +118,12 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
             arr = np.flatnonzero(arr)
         if arr.size and arr.dtype.kind not in "iu":
             raise TypeError(_dtype_message(arr.dtype))
+        if arr.size and arr.dtype.kind == "u" and int(arr.max()) >= length:
+            # before the cast: 2**64 - 1 as int64 is -1, the last step
+            bad = int(arr.max())
+            raise IndexError(
+                f"step index {bad} is out of range for a KnonikStorage of {length} steps."
+            )
         arr = arr.astype(np.int64)
         shape = tuple(arr.shape)
         arr = arr.reshape(-1)

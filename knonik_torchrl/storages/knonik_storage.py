@@ -239,6 +239,25 @@ _UNPICKLED = ("_dataset", "_cache_obj", "_buffers_obj", "_deferred_obj", "_works
               "_budget")  # fmt: skip
 
 
+def _episode_ids(episodes: Any) -> list[int]:
+    """``episodes=`` as a list of ints: integer ids (a bool mask would select episodes 0
+    and 1: refused, as floats are).
+
+    Raises:
+        TypeError: an entry that is not an integer (names it and the fix).
+    """
+    values = episodes.tolist() if isinstance(episodes, np.ndarray | torch.Tensor) else episodes
+    out = []
+    for e in values:
+        if isinstance(e, bool | np.bool_) or not isinstance(e, int | np.integer):
+            raise TypeError(
+                f"KnonikStorage: episodes= takes integer episode ids, got {e!r} "
+                f"({type(e).__name__}); for a boolean mask pass np.flatnonzero(mask)"
+            )
+        out.append(int(e))
+    return out
+
+
 def _pickled_state(storage: KnonikStorage, state: dict[str, Any]) -> dict[str, Any]:
     """A storage's pickled state: a reader (a copy reads; only the original writes) of
     exactly this view, the same episodes, not the dataset's quarantine list or episode
@@ -381,7 +400,7 @@ class KnonikStorage(WritePath, StepStorage):
         )
         self.num_workers = num_workers
         self.device = torch.device(device)
-        self.episodes_requested = None if episodes is None else [int(e) for e in episodes]
+        self.episodes_requested = None if episodes is None else _episode_ids(episodes)
         self.exclude_quarantined = exclude_quarantined
         self.writable = writable
         self.float_dtype = _check_float_dtype(float_dtype)

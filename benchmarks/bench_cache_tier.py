@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -73,6 +74,9 @@ def run_one(path: str, cap: int | None, tier_limit: str | None, batches: int) ->
         rows.append((warm, fetch, time.perf_counter() - t))
         resident = max(resident, cache.snapshot().resident_nbytes)
     warm_rows = np.array([r[1:] for r in rows if r[0]])
+    if not len(warm_rows):
+        raise SystemExit(f"cap={cap}: none of the {batches} batches came after every episode "
+                         "was loaded once (no warm batch); raise --batches")
     frames = BATCH * SEQ * sum(1 for v in concat.values() if v.ndim == 4)
     out = {
         "cap": cap, "tier_limit": tier_limit, "batches": batches, "warm_batches": len(warm_rows),
@@ -115,7 +119,11 @@ def main(argv: list[str] | None = None) -> None:
     for name, config in configs.items():
         cmd = [sys.executable, __file__, args.dataset, "--batches", str(batches),
                "--one", json.dumps(config)]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode:
+            sys.stderr.write(done.stderr)
+            raise SystemExit(f"bench_cache_tier: the {name!r} run failed (exit "
+                             f"{done.returncode}; its output is above)")
         results[name] = json.loads(done.stdout.strip().splitlines()[-1])
     print(f"{'config':28s} {'warm x floor':>12s} {'all x floor':>11s} {'fetch ms':>9s} "
           f"{'floor ms':>9s} {'frames/s':>9s} {'decodes':>7s} {'tier MB/ep':>10s}")
@@ -127,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.json:
         from knonik_torchrl.machine import describe_machine
 
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump({"dataset": args.dataset, "machine": describe_machine(),
                        "results": results}, f, indent=1)

@@ -197,6 +197,7 @@ def main() -> None:
                           "python": platform.python_version()}
     _print(results, not args.lowdim_only)
     if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:
             json.dump(results, f, indent=1)
 

@@ -152,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tiny", action="store_true", help="N = 20, 50; a smoke test")
     p.add_argument("--out", type=Path, default=RESULTS, help="JSON output (%(default)s)")
     args = p.parse_args(argv)
-    points = [20, 50] if args.tiny else [int(x) for x in args.points.split(",")]
+    # ascending: one writer grows the dataset from point to point
+    points = [20, 50] if args.tiny else sorted({int(x) for x in args.points.split(",")})
     window = 5 if args.tiny else args.window
     with tempfile.TemporaryDirectory() as tmp:
         rows = bench_new(points, window, Path(tmp))

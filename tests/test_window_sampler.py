@@ -639,6 +639,25 @@ def test_each_pass_of_the_replay_buffer_is_one_epoch_with_any_batch_size(
             assert len(set(starts)) > 0.8 * len(starts)
 
 
+@pytest.mark.parametrize("cap", [None, 2], ids=["uncapped", "pool-cap2"])
+def test_prefetching_buffers_still_pass_one_epoch(dataset_path, cap):  # noqa: F811
+    """TorchRL's prefetch queues at most the sampler's ``_remaining_batches``: the epoch's."""
+    from torchrl.data import TensorDictReplayBuffer
+
+    from knonik_torchrl.storages import KnonikStorage
+
+    storage = KnonikStorage(dataset_path, cache="ram", keys=["actions"], max_active_episodes=cap)
+    sampler = KnonikWindowSampler(4, seed=0, without_replacement=True)
+    assert sampler._remaining_batches > 2**62  # nothing drawn yet: no known end
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=7, prefetch=3)
+    try:
+        passes = _passes(rb, 6)
+    finally:
+        storage.close()
+    assert [len(p) for p in passes] == [sum(STORED_LENGTHS)] * 6  # 81 windows, not 2-4 epochs
+    assert KnonikWindowSampler(4, seed=0)._remaining_batches > 2**62  # uniform: endless
+
+
 def test_batch_size_is_checked_and_zero_draws_nothing():
     storage = FakeStorage(LENGTHS)
     for bad in (-2, True, 2.0):

@@ -255,6 +255,7 @@ class KnonikWindowSampler(Sampler):
         self._shard: RankShard | None = None
         # the storage's lengths object and len() the shard was last checked against
         self._seen: tuple[Any, int] = (None, -1)
+        self._last_draw = (0, False)  # the last batch size, and whether the pool drew it
 
     def _ensure_geometry(self, storage: Any) -> RankShard:
         """The shard of ``storage`` (rebuilt when its episodes changed).
@@ -337,6 +338,7 @@ class KnonikWindowSampler(Sampler):
         capacity = pool_capacity(
             self.pool_size, self.prefetch_depth, getattr(storage, "budget", None)
         )
+        self._last_draw = (int(batch_size), capacity is not None)
         if capacity is not None:
             self._order.ran_out = False
             pool, windows = self._active_pool, len(shard.windows)
@@ -396,6 +398,26 @@ class KnonikWindowSampler(Sampler):
     def _sampleable_count(self, storage: Any, batch_size: int) -> int:
         """TorchRL's hook (``Sampler.can_sample`` calls it): :meth:`sampleable_count`."""
         return self.sampleable_count(storage)
+
+    @property
+    def _remaining_batches(self) -> int:
+        """Batches left in this epoch (pass) at the last batch size: TorchRL's prefetch
+        queues no more than that, so that ``for batch in rb`` stays one epoch with
+        ``prefetch``. Endless orders (uniform) have no end."""
+        endless = int(torch.iinfo(torch.int64).max)
+        size, pooled = self._last_draw
+        shard = self._shard
+        if shard is None or size <= 0 or not isinstance(self._order, EpochOrder):
+            return endless
+        n = len(shard.windows)
+        left = n - (self._active_pool.pass_drawn if pooled else self._order.yielded)
+        if self.drop_last and n >= size:
+            return max(0, left) // size
+        return -(-max(0, left) // size)
+
+    @_remaining_batches.setter
+    def _remaining_batches(self, value: int) -> None:
+        pass  # derived from the order's position (TorchRL's base class declares it)
 
     @property
     def ran_out(self) -> bool:

@@ -207,7 +207,7 @@ def test_metrics_json_is_strict_json(tmp_path):
     assert {"stall_threshold_s", "nvml_gpu_util_mean_pct"} <= set(METRIC_FIELDS) <= set(on_disk)
 
 
-def test_resume_refuses_changed_policy_overrides(tmp_path):
+def test_resume_refuses_changed_policy_overrides_and_another_config(tmp_path):
     batches = synthetic_batches()
     train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
     latest = str(tmp_path / "run" / "latest.pt")
@@ -217,12 +217,6 @@ def test_resume_refuses_changed_policy_overrides(tmp_path):
         train(config(tmp_path, epochs=2, resume=latest,
                      policy_overrides={**TINY, "embed_size": 32}),
               data=TrainData(loader=batches))
-
-
-def test_resume_refuses_another_config(tmp_path):
-    batches = synthetic_batches()
-    train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
-    latest = str(tmp_path / "run" / "latest.pt")
     with pytest.raises(KnonikError, match=re.escape(
             f"--resume {latest!r}: the checkpoint was trained with --config cpu-small, not "
             "paper; resume with --config cpu-small")):

@@ -333,7 +333,8 @@ def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
                                             stored(s.episode)) for s in scores}  # fmt: skip
 
     for _ in range(_SCORE_ATTEMPTS):
-        ds.refresh()
+        # from this object's view; a stale one fails the rule's check, and the retry
+        # sees the manifest update_metadata_many read again
         owned = owners(ds.quarantined, lambda i: _stored(ds, i))
 
         def rule(current: frozenset[int], episodes: Sequence[Any],

@@ -19,7 +19,7 @@ import numpy as np
 
 from knonik_torchrl.samplers.shard import RankShard
 
-__all__ = ["WindowOrder", "UniformOrder", "EpochOrder"]
+__all__ = ["WindowOrder", "UniformOrder", "EpochOrder", "epoch_done"]
 
 
 class WindowOrder(Protocol):
@@ -71,6 +71,17 @@ class UniformOrder:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
+
+
+def epoch_done(left: int, batch_size: int, drop_last: bool) -> bool:
+    """Whether an epoch (pass) with ``left`` windows still to draw has ended: none left,
+    or, with ``drop_last``, too few for a full batch.
+
+    Examples:
+        >>> epoch_done(0, 4, False), epoch_done(3, 4, False), epoch_done(3, 4, True)
+        (True, False, True)
+    """
+    return left <= 0 or (drop_last and left < batch_size)
 
 
 #: The epoch order's layout (kept in its state; a state without it is refused).
@@ -143,8 +154,7 @@ class EpochOrder:
                 ids = np.concatenate([ids, self._from_cursor(shard, batch_size - ids.size)])
         else:
             ids = self._from_cursor(shard, batch_size)  # the epoch's next ones: maybe fewer
-        left = n - self.yielded
-        if (left <= 0 or (self.drop_last and left < batch_size)
+        if (epoch_done(n - self.yielded, batch_size, self.drop_last)
                 or self.cursor >= shard.epoch_order(self.epoch).slots):  # fmt: skip
             self.epoch, self.cursor, self.yielded, self.ran_out = self.epoch + 1, 0, 0, True
             self.taken = np.empty(0, dtype=np.int64)

@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from knonik_torchrl.samplers.orders import epoch_done
 from knonik_torchrl.samplers.shard import RankShard
 from knonik_torchrl.samplers.warmup import WarmupSchedule
 
@@ -188,8 +189,7 @@ class ActivePoolOrder:
         """Count a batch of ``drawn`` windows (:meth:`pass_batch`'s); set :attr:`ran_out`
         when it ended the pass (``drop_last``: when the next would not be full)."""
         self.pass_drawn += drawn
-        left = windows - self.pass_drawn
-        self.ran_out = left <= 0 or (drop_last and left < batch_size)
+        self.ran_out = epoch_done(windows - self.pass_drawn, batch_size, drop_last)
         if self.ran_out:
             self.pass_drawn = 0
 

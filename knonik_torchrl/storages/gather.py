@@ -61,6 +61,10 @@ def _check_mask(shape: tuple[int, ...], length: int) -> None:
         )
 
 
+def _out_of_range(bad: int, length: int) -> IndexError:
+    return IndexError(f"step index {bad} is out of range for a KnonikStorage of {length} steps.")
+
+
 def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """Flat ``np.int64`` step indices and the output batch shape of ``index``.
 
@@ -119,11 +123,7 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
         if arr.size and arr.dtype.kind not in "iu":
             raise TypeError(_dtype_message(arr.dtype))
         if arr.size and arr.dtype.kind == "u" and int(arr.max()) >= length:
-            # before the cast: 2**64 - 1 as int64 is -1, the last step
-            bad = int(arr.max())
-            raise IndexError(
-                f"step index {bad} is out of range for a KnonikStorage of {length} steps."
-            )
+            raise _out_of_range(int(arr.max()), length)  # before the cast: 2**64-1 is -1
         arr = arr.astype(np.int64)
         shape = tuple(arr.shape)
         arr = arr.reshape(-1)
@@ -136,10 +136,7 @@ def normalize_index(index: Any, length: int) -> tuple[np.ndarray, tuple[int, ...
     if arr.size and int(arr.view(np.uint64).max()) >= length:
         low, high = int(arr.min()), int(arr.max())
         if low < -length or high >= length:
-            bad = low if low < -length else high
-            raise IndexError(
-                f"step index {bad} is out of range for a KnonikStorage of {length} steps."
-            )
+            raise _out_of_range(low if low < -length else high, length)
         if low < 0:
             arr = np.where(arr < 0, arr + length, arr)
     return arr, shape

@@ -115,6 +115,8 @@ class EpisodeIngest:
             todo += self.staging.close_open()
         for traj in todo:
             self._submit(traj)
+        if self._pool is None:  # encoded inline: a failure is known now
+            self.raise_error()
 
     # --------------------------------------------------------------- writes
     def extend(self, data: Any) -> None:
@@ -142,11 +144,11 @@ class EpisodeIngest:
         for _, arrays, _ in chunks:
             self.staging.check(arrays, where=self.where)
         for traj in self.staging.stage(chunks):
-            self._submit(traj, raise_now=False)
+            self._submit(traj)
         self.raise_error(staged=True)
 
-    def _submit(self, traj: StagedTrajectory, truncated: bool = False,
-                raise_now: bool = True) -> None:  # fmt: skip
+    def _submit(self, traj: StagedTrajectory, truncated: bool = False) -> None:
+        """Queue ``traj`` for encode + commit (a failure is kept for :meth:`raise_error`)."""
         truncated = truncated or not traj.ended
         future: Future[Any]
         if self._pool is None:
@@ -160,8 +162,6 @@ class EpisodeIngest:
         with self._lock:
             self._queue.append((traj, future))
         future.add_done_callback(lambda _: self._commit_ready())
-        if self._pool is None and raise_now:
-            self.raise_error()
 
     def _encode(self, traj: StagedTrajectory, truncated: bool) -> Any:
         arrays = self.staging.arrays_of(traj)
@@ -223,7 +223,7 @@ class EpisodeIngest:
         and commits the open ones (marked ``truncated_by_writer`` in their metadata)."""
         if commit_open:
             for traj in self.staging.close_open():
-                self._submit(traj, truncated=True, raise_now=False)
+                self._submit(traj, truncated=True)
         while True:
             with self._lock:
                 if not self._queue:

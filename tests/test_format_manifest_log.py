@@ -44,19 +44,30 @@ def _write(path, n: int, start: int = 0, **kwargs) -> None:
 
 # -- the bars -----------------------------------------------------------------------------
 def test_commit_cost_flat_and_open_fast(tmp_path, monkeypatch):
-    """The 3,000th tiny commit costs at most 1.5x the 150th; opening 3,000 takes <= 0.25 s."""
+    """The 3,000th tiny commit costs at most 1.5x the 150th; opening 3,000 takes <= 0.25 s.
+
+    The two costs are measured as interleaved pairs (one commit to a dataset of ~150
+    episodes, then one to a dataset of ~3,000), so a busy host slows both alike.
+    """
     monkeypatch.setattr(os, "fsync", lambda fd: None)  # a constant per commit: not measured
-    path = tmp_path / "ds"
+    path, small = tmp_path / "ds", tmp_path / "small"
     enc = _tiny()
-    times = []
     with DatasetWriter(path, preset=FAST) as w:
-        for i in range(3000):
-            t = time.perf_counter()
+        for i in range(2960):
             w.add_encoded(enc, metadata={"demo_id": i})
-            times.append(time.perf_counter() - t)
-    early = statistics.median(times[140:160])
-    late = statistics.median(times[2980:3000])
-    assert late <= 1.5 * early, (early, late)
+    _write(small, 140)
+    early, late = [], []
+    with (
+        DatasetWriter(path, preset=FAST, append=True) as big_w,
+        DatasetWriter(small, preset=FAST, append=True) as small_w,
+    ):
+        for i in range(40):
+            for w, times, n in ((small_w, early, 140), (big_w, late, 2960)):
+                t = time.perf_counter()
+                w.add_encoded(enc, metadata={"demo_id": n + i})
+                times.append(time.perf_counter() - t)
+    early_s, late_s = statistics.median(early), statistics.median(late)
+    assert late_s <= 1.5 * early_s, (early_s, late_s)
     opens = []
     for _ in range(3):
         t = time.perf_counter()

@@ -261,6 +261,7 @@ def test_knonik_loader_without_replacement_draws_each_window_once_per_pass(sourc
             counts[flag] = np.bincount(ids, minlength=n)
             batch = next(iter(loader))  # the loader itself samples in that order
             assert batch["actions"].shape[:2] == (4, 5)
+            assert loader.epoch_batches == (n // 4 if flag else None)  # full batches only
         finally:
             loader.close()
     assert n == 9 + 13 + 17  # one window per step (padded at episode ends)

@@ -394,6 +394,15 @@ def test_each_loader_trains_the_same_policy(kind, sources, tmp_path):
     assert metrics["dataset_bytes"] > 0 and metrics["compression_ratio"] > 0
 
 
+def test_an_epoch_without_replacement_is_the_samplers_epoch(sources, tmp_path):
+    """45 windows in batches of 4: 11 full batches an epoch (the sampler skips the last
+    1), not ceil(45 / 4) = 12, which took a batch of the next epoch."""
+    kwargs = {"cache_dir": str(sources / "cache"), "without_replacement": True}
+    metrics = train(config(tmp_path, data=str(sources / "knk"), loader="knonik", epochs=2,
+                           num_workers=0, loader_kwargs=kwargs))
+    assert metrics["loader"]["windows"] == 45 and metrics["steps"] == 2 * 11
+
+
 def test_knonik_loader_rejects_hdf5(sources, tmp_path):
     with pytest.raises(KnonikError, match=re.escape("convert it first")):
         train(config(tmp_path, data=str(sources / "task0.hdf5"), loader="knonik"))

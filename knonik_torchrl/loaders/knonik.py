@@ -166,6 +166,23 @@ class KnonikLoader(LoaderBase):
             obs_keys=self.obs_keys,
         )
 
+    @property
+    def epoch_batches(self) -> int | None:
+        """Full batches in one epoch without replacement, ``None`` with replacement.
+
+        The smallest rank's windows // ``batch_size`` (one rank: the dataset's), as
+        :func:`~knonik_torchrl.loaders.make_dataloader`'s pass: a trainer epoch of this
+        many batches stays within one sampler epoch on every rank, so no window is drawn
+        twice in it. With replacement an epoch is a nominal length the trainer chooses.
+        """
+        if not self.sampler.without_replacement:
+            return None
+        from knonik_torchrl.loaders.dataloader import rank_window_counts
+
+        counts = rank_window_counts(self.sampler, self.storage.episode_lengths,
+                                    where="make_loader('knonik')")  # fmt: skip
+        return min(counts) // self.batch_size
+
     def _position(self) -> dict[str, Any]:
         return {"sampler": self.sampler.state_dict()}
 

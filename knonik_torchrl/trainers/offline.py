@@ -77,7 +77,8 @@ class TrainConfig:
         loader_kwargs: extra loader options (cache mode, ``max_active_episodes``, ...).
         num_workers: loader worker processes.
         epochs / batch_size / seq_len: LIBERO: 50 / 32 / 10.
-        steps_per_epoch: batches per epoch (default: one pass of the loader).
+        steps_per_epoch: batches per epoch (default: one pass of the loader; without
+            replacement, the sampler's epoch of full batches: ``epoch_batches``).
         lr, betas, weight_decay, eta_min, grad_clip: LIBERO's optimizer and schedule.
         eval_every: evaluate every N epochs (0: never; the last epoch is evaluated when
             N > 0); ``eval_rollouts`` rollouts with ``eval_workers`` simulators,
@@ -533,6 +534,9 @@ class Trainer:
             return int(cfg.steps_per_epoch)
         if hasattr(data.loader, "__len__"):
             return len(data.loader)  # type: ignore[arg-type]
+        epoch = getattr(data.loader, "epoch_batches", None)
+        if epoch is not None:  # without replacement: the sampler's epoch, never past it
+            return int(epoch)
         if data.windows:  # one pass over the windows, shared by the ranks of a job
             ranks = 1 if self.dist is None else self.dist.world_size
             return math.ceil(data.windows / (cfg.batch_size * ranks))

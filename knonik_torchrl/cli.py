@@ -402,7 +402,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     from knonik_torchrl.errors import InvalidArgumentError
 
     if is_lerobot_dataset(args.src):  # SRC/meta/info.json: a LeRobot v3 dataset
-        if args.codec_plan != "auto" or args.plan_episodes != 3:
+        if args.codec_plan is not None or args.plan_episodes is not None:  # given at all
             raise InvalidArgumentError(
                 f"knonik convert: {args.src} is a LeRobot dataset, whose import encodes each "
                 "episode's streams with the preset's own search: --codec-plan and "
@@ -421,7 +421,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         )
     report = convert(args.src, args.dst, preset=args.preset, workers=args.workers,
                      engine=args.engine, ray_address=args.ray_address,
-                     codec_plan=args.codec_plan, plan_episodes=args.plan_episodes,
+                     codec_plan="auto" if args.codec_plan is None else args.codec_plan,
+                     plan_episodes=3 if args.plan_episodes is None else args.plan_episodes,
                      storage_options=_parse_storage_options(args.storage_options))
     print(report.summary())
     return 0
@@ -505,7 +506,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    help="Ray cluster to run on with --engine ray ('auto', 'ray://HEAD:10001', "
                    "'HEAD:6379'); its nodes must read SRC at the same path. Default: start a "
                    "local Ray instance")
-    c.add_argument("--codec-plan", default="auto", metavar="PLAN", type=_codec_plan_arg,
+    c.add_argument("--codec-plan", default=None, metavar="PLAN", type=_codec_plan_arg,
                    help="how each camera's codec is chosen. 'auto' (default): once per "
                    "dataset, the winner of a full search on --plan-episodes sample episodes "
                    "(recorded in DST's manifest and reused when resuming or appending), then "
@@ -513,7 +514,7 @@ def _register_libero(sub: argparse._SubParsersAction) -> None:
                    "(the smallest per episode, several times slower); or a JSON object or "
                    "file mapping keys to codec chains, e.g. "
                    "'{\"obs/eye_in_hand_rgb\": [\"ffv1\"]}'")
-    c.add_argument("--plan-episodes", type=_POSITIVE, default=3, metavar="N",
+    c.add_argument("--plan-episodes", type=_POSITIVE, default=None, metavar="N",
                    help="sample episodes --codec-plan auto searches (default 3)")
     c.add_argument("--rename", type=_rename_arg, default=None, metavar="NAME=KEY,...",
                    help="LeRobot sources: store features under other keys, e.g. "

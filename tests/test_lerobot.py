@@ -645,9 +645,11 @@ def test_cli_import_writes_to_a_url_and_refuses_options_it_would_ignore(document
     assert len(Dataset(url)) == 3 and not any(tmp_path.iterdir())  # nothing written locally
     assert main(["convert", str(root), url]) == 0  # resumes from the URL
     assert "converted 0 episodes (3 already present)" in capsys.readouterr().out
-    assert main(["convert", str(root), str(tmp_path / "k"), "--codec-plan", "search"]) == 2
-    assert "--codec-plan and --plan-episodes apply to HDF5 and Knonik sources only" in (
-        capsys.readouterr().err)
+    for given in (["--codec-plan", "search"], ["--codec-plan", "auto"],
+                  ["--plan-episodes", "3"]):  # the defaults, given, are refused too
+        assert main(["convert", str(root), str(tmp_path / "k"), *given]) == 2
+        assert "--codec-plan and --plan-episodes apply to HDF5 and Knonik sources only" in (
+            capsys.readouterr().err)
 
 
 def test_cli_rename_imports_lerobot_keys_where_the_trainer_reads_them(documented, tmp_path,

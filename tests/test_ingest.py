@@ -286,6 +286,108 @@ def test_torn_record_is_cut_and_damage_is_named(tmp_path):
         list(read_records(str(file)))
 
 
+def _staged_dataset(path):
+    """A dataset of one episode plus one open trajectory of 3 staged steps: its file."""
+    storage = KnonikStorage(path, writable=True, cache="ram")
+    storage.set(None, _stream(5, ends=(1,)))
+    storage.close()
+    (file,) = (path / STAGING_DIR).glob("traj-*")
+    return file
+
+
+def _rewrite_header(file, edit=None, raw=None) -> None:
+    """Re-seal ``file``'s one record with an edited header (valid CRC-32)."""
+    import json
+    import struct
+    import zlib
+
+    data = file.read_bytes()
+    (hlen,) = struct.unpack_from("<I", data, 4)
+    header = json.loads(data[12 : 12 + hlen])
+    if edit is not None:
+        edit(header)
+    text = json.dumps(header).encode() if raw is None else raw(json.dumps(header).encode())
+    file.write_bytes(struct.pack("<4sII", b"KNKS", len(text), zlib.crc32(text)) + text
+                     + data[12 + hlen :])  # fmt: skip
+
+
+HOSTILE_HEADERS = {
+    "crc32 a string": (lambda h: h["arrays"][0].update(crc32="abc"), None, "crc32 'abc'"),
+    "key a list": (lambda h: h["arrays"][0].update(key=["a"]), None, "key ['a']"),
+    "no traj": (lambda h: h.pop("traj"), None, "KeyError: 'traj'"),
+    "no uuid": (lambda h: h.pop("uuid"), None, "KeyError: 'uuid'"),
+    "traj an object": (lambda h: h.update(traj={"a": 1}), None, "trajectory key {'a': 1}"),
+    "shape of floats": (lambda h: h["arrays"][0].update(shape=[3, 2.5]), None, "shape entry 2.5"),
+    "nested 100,000 deep": (None, lambda b: b[:-1] + b',"x":' + b"[" * 100_000 + b"]" * 100_000
+                            + b"}", "bad header"),
+}
+
+
+@pytest.mark.parametrize("edit, raw, named", HOSTILE_HEADERS.values(), ids=HOSTILE_HEADERS)
+def test_a_damaged_staging_header_is_named_by_every_reader(tmp_path, edit, raw, named):
+    """Each field of a (re-sealed) header is checked: a writable storage, `knonik info`
+    and read_records name the file and record instead of a raw KeyError/TypeError."""
+    from knonik_torchrl.format.inspect import dataset_info
+
+    file = _staged_dataset(tmp_path / "ds")
+    _rewrite_header(file, edit, raw)
+    before = file.read_bytes()
+    expected = f"{file}: staging record 0: bad header ("
+    for read in (lambda: KnonikStorage(tmp_path / "ds", writable=True, cache="ram"),
+                 lambda: dataset_info(tmp_path / "ds"), lambda: list(read_records(str(file)))):
+        with pytest.raises(CorruptEpisodeError, match=re.escape(expected)) as info:
+            read()
+        assert named in str(info.value)
+    assert file.read_bytes() == before and len(Dataset(tmp_path / "ds")) == 1
+
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling symlink", "directory", "fifo"])
+def test_a_staging_entry_that_is_no_regular_file_is_refused_untouched(tmp_path, kind):
+    """A link named like a staging file was truncated through (a file outside the
+    dataset emptied); a FIFO hung the writer and `knonik info`."""
+    from knonik_torchrl.format.inspect import dataset_info
+
+    _staged_dataset(tmp_path / "ds")
+    victim = tmp_path / "outside.txt"
+    victim.write_text("precious\n")
+    entry = tmp_path / "ds" / STAGING_DIR / "traj-dead-beef.knks"
+    if kind == "symlink":
+        entry.symlink_to(victim)
+    elif kind == "dangling symlink":
+        entry.symlink_to(tmp_path / "missing")
+    elif kind == "directory":
+        entry.mkdir()
+    else:
+        os.mkfifo(entry)
+    message = f"{entry}: the staging file is "
+    for read in (lambda: KnonikStorage(tmp_path / "ds", writable=True, cache="ram"),
+                 lambda: dataset_info(tmp_path / "ds")):
+        with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+            read()
+    assert victim.read_text() == "precious\n" and os.path.lexists(entry)
+    assert not (tmp_path / "missing").exists()
+
+
+def test_a_staging_directory_that_is_a_symlink_is_refused(tmp_path):
+    """Trajectory and lock files were written through it, outside the dataset."""
+    from knonik_torchrl.format.inspect import dataset_info
+
+    path = tmp_path / "ds"
+    _staged_dataset(path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    for name in os.listdir(path / STAGING_DIR):
+        os.remove(path / STAGING_DIR / name)
+    os.rmdir(path / STAGING_DIR)
+    (path / STAGING_DIR).symlink_to(elsewhere)
+    message = f"{path / STAGING_DIR}: the staging directory is a symbolic link"
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        dataset_info(path)
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        KnonikStorage(path, writable=True, cache="ram")
+    assert os.listdir(elsewhere) == []
+
+
 def test_staging_records_round_trip_dtypes(tmp_path):
     area = StagingArea(str(tmp_path))
     arrays = {

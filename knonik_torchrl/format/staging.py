@@ -27,7 +27,9 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import operator
 import os
+import stat
 import struct
 import uuid as uuidlib
 import zlib
@@ -40,7 +42,14 @@ import numpy as np
 from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
 from knonik_torchrl.format.spec import SUPPORTED_DTYPES
 
-__all__ = ["STAGING_DIR", "StagedTrajectory", "StagingArea", "read_records", "staged_summary"]
+__all__ = [
+    "STAGING_DIR",
+    "StagedTrajectory",
+    "StagingArea",
+    "check_staging_dir",
+    "read_records",
+    "staged_summary",
+]
 
 #: Directory (inside the dataset) holding the staging files.
 STAGING_DIR = "staging"
@@ -92,27 +101,101 @@ def _record(traj: StagedTrajectory, arrays: Mapping[str, np.ndarray], end: bool)
     return _PREFIX.pack(_MAGIC, len(header), zlib.crc32(header)) + header + b"".join(payload)
 
 
+def _traj_key(value: Any) -> Any:
+    """A staged trajectory key as the writer used it: an int, a str, or (JSON lists) a
+    tuple of those, nested."""
+    if isinstance(value, list):
+        return tuple(_traj_key(v) for v in value)
+    if isinstance(value, bool) or not isinstance(value, (int, str)):
+        raise TypeError(f"trajectory key {value!r} is not an int, a str or a list of them")
+    return value
+
+
+def _count(value: Any, what: str) -> int:
+    """A JSON integer field (bools and floats refused)."""
+    if isinstance(value, bool):
+        raise TypeError(f"{what} {value!r} is not an integer")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise TypeError(f"{what} {value!r} is not an integer") from None
+
+
+def _check_entry(entry: Any) -> None:
+    if not isinstance(entry, dict):
+        raise TypeError(f"array entry {entry!r} is not an object")
+    key, dtype = entry["key"], entry["dtype"]
+    if not isinstance(key, str):
+        raise TypeError(f"key {key!r} is not a string")
+    if not isinstance(dtype, str) or dtype not in SUPPORTED_DTYPES:
+        raise ValueError(f"key {key!r}: dtype {dtype!r} is not supported")
+    if not isinstance(entry["shape"], list):
+        raise TypeError(f"key {key!r}: shape {entry['shape']!r} is not a list")
+    shape = [_count(v, f"key {key!r}: shape entry") for v in entry["shape"]]
+    if any(v < 0 for v in shape) or not shape:
+        raise ValueError(f"key {key!r}: shape {shape} is not a (steps, ...) shape")
+    want = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    if _count(entry["nbytes"], f"key {key!r}: nbytes") != want:
+        raise ValueError(f"key {key!r}: {entry['nbytes']} bytes for {shape}")
+    _count(entry["crc32"], f"key {key!r}: crc32")
+
+
 def _parse_header(file: str, raw: bytes, n: int) -> dict[str, Any]:
     try:
         header = json.loads(raw)
+        if not isinstance(header, dict):
+            raise TypeError("the header is not an object")
         arrays = header["arrays"]
         if not isinstance(arrays, list) or not isinstance(header["end"], bool):
             raise TypeError("'arrays' must be a list and 'end' a boolean")
+        header["traj"] = _traj_key(header["traj"])
+        if not isinstance(header["uuid"], str):
+            raise TypeError(f"uuid {header['uuid']!r} is not a string")
         for entry in arrays:
-            if entry["dtype"] not in SUPPORTED_DTYPES:
-                raise ValueError(f"dtype {entry['dtype']!r} is not supported")
-            shape = [int(s) for s in entry["shape"]]
-            if any(s < 0 for s in shape) or not shape:
-                raise ValueError(f"shape {shape} is not a (steps, ...) shape")
-            want = int(np.prod(shape, dtype=np.int64)) * np.dtype(entry["dtype"]).itemsize
-            if int(entry["nbytes"]) != want:
-                raise ValueError(f"key {entry['key']!r}: {entry['nbytes']} bytes for {shape}")
-    except (ValueError, TypeError, KeyError) as exc:
+            _check_entry(entry)
+        if len({e["key"] for e in arrays}) != len(arrays):
+            raise ValueError("a key is listed twice")
+    except (ValueError, TypeError, KeyError, RecursionError) as exc:
+        what = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else str(exc)
         raise CorruptEpisodeError(
-            f"{file}: staging record {n}: bad header ({exc}); the file is damaged: move it "
+            f"{file}: staging record {n}: bad header ({what}); the file is damaged: move it "
             "out of the staging directory to open the dataset without it."
         ) from None
     return header
+
+
+def _open_regular(file: str, flags: int = os.O_RDONLY) -> int:
+    """A descriptor of ``file``, a regular file that is no symbolic link (a FIFO or a
+    device would block or never end; a link may point outside the dataset)."""
+    try:
+        fd = os.open(file, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        kind = "a symbolic link" if os.path.islink(file) else f"unreadable ({exc})"
+        raise CorruptEpisodeError(
+            f"{file}: the staging file is {kind}; staging files are regular files inside "
+            "the dataset: move it out of the staging directory."
+        ) from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise CorruptEpisodeError(
+            f"{file}: the staging file is not a regular file (mode {stat.filemode(mode)}); "
+            "move it out of the staging directory."
+        )
+    return fd
+
+
+def check_staging_dir(root: str) -> str:
+    """``root/staging``, refused when it is a symbolic link or not a directory (its files
+    would be read, truncated and written outside the dataset)."""
+    folder = os.path.join(root, STAGING_DIR)
+    if os.path.islink(folder) or (os.path.lexists(folder) and not os.path.isdir(folder)):
+        raise CorruptEpisodeError(
+            f"{folder}: the staging directory is "
+            f"{'a symbolic link' if os.path.islink(folder) else 'not a directory'}; it must "
+            "be a directory inside the dataset: replace it with one."
+        )
+    return folder
 
 
 def read_records(file: str) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray], int]]:
@@ -121,7 +204,7 @@ def read_records(file: str) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarr
     Stops at a torn last record (fewer bytes than its header promises); a damaged
     record anywhere else raises :class:`CorruptEpisodeError`.
     """
-    with open(file, "rb") as f:
+    with os.fdopen(_open_regular(file), "rb") as f:
         data = f.read()
     pos = n = 0
     while pos < len(data):
@@ -165,16 +248,16 @@ def staged_summary(root: str) -> dict[str, int]:
     """Staging files of the dataset ``root``: trajectories, steps and bytes (from the
     record headers; payloads are skipped, not checked)."""
     out = {"trajectories": 0, "steps": 0, "nbytes": 0}
-    folder = os.path.join(root, STAGING_DIR)
+    folder = check_staging_dir(root)
     if not os.path.isdir(folder):
         return out
     for name in os.listdir(folder):
         if not (name.startswith("traj-") and name.endswith(_SUFFIX)):
             continue
         file = os.path.join(folder, name)
-        out["trajectories"] += 1
-        out["nbytes"] += os.path.getsize(file)
-        with open(file, "rb") as f:
+        with os.fdopen(_open_regular(file), "rb") as f:
+            out["trajectories"] += 1
+            out["nbytes"] += os.fstat(f.fileno()).st_size
             n = 0
             while len(prefix := f.read(_PREFIX.size)) == _PREFIX.size:
                 magic, hlen, _ = _PREFIX.unpack(prefix)
@@ -225,6 +308,7 @@ class StagingArea:
         another live writer holds it."""
         if writer in self._locks:
             return True
+        check_staging_dir(self.root)
         os.makedirs(self.dir, exist_ok=True)
         if writer == self.writer:  # created locked, then renamed: nobody sees it unlocked
             tmp = self._lock_file(writer) + ".tmp"
@@ -233,8 +317,8 @@ class StagingArea:
             os.replace(tmp, self._lock_file(writer))
         else:
             try:  # a missing lock (files copied without it): the first to create it owns it
-                fd = os.open(self._lock_file(writer), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC,
-                             0o666)  # fmt: skip
+                fd = os.open(self._lock_file(writer),
+                             os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o666)
             except OSError:
                 return False
             try:
@@ -322,7 +406,7 @@ class StagingArea:
                 fd = touched.get(traj.file)
                 if fd is None:
                     fd = touched[traj.file] = os.open(
-                        traj.file, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666
+                        traj.file, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o666
                     )
                 os.write(fd, _record(traj, arrays, end))
                 traj.steps += len(next(iter(arrays.values())))
@@ -395,18 +479,18 @@ class StagingArea:
         continue them); the ended ones are returned, oldest file first, for the caller
         to commit (or discard, if their episode was committed before the crash).
         """
-        if not os.path.isdir(self.dir):
+        if not os.path.isdir(check_staging_dir(self.root)):
             return []
         ended: list[StagedTrajectory] = []
         names = sorted(
             (n for n in os.listdir(self.dir) if n.startswith("traj-") and n.endswith(_SUFFIX)),
-            key=lambda n: os.stat(os.path.join(self.dir, n)).st_mtime_ns,
+            key=lambda n: os.lstat(os.path.join(self.dir, n)).st_mtime_ns,
         )
         for name in names:
             writer = _writer_of(name)
             if writer is not None and not self._hold(writer):
                 continue  # a live writer's trajectory
-            if not os.path.exists(os.path.join(self.dir, name)):
+            if not os.path.lexists(os.path.join(self.dir, name)):
                 continue  # committed and removed by its writer meanwhile
             traj = self._load(os.path.join(self.dir, name))
             if traj is None:
@@ -429,9 +513,7 @@ class StagingArea:
         good = 0
         for header, arrays, end in read_records(file):
             if traj is None:
-                key = header["traj"]
-                key = tuple(key) if isinstance(key, list) else key
-                traj = StagedTrajectory(key, str(header["uuid"]), file)
+                traj = StagedTrajectory(header["traj"], header["uuid"], file)
             self.check(arrays, where=file)
             assert traj.chunks is not None
             traj.chunks.append(arrays)
@@ -439,9 +521,12 @@ class StagingArea:
             traj.steps += len(next(iter(arrays.values())))
             traj.ended = bool(header["end"])
             good = end
-        if os.path.getsize(file) != good:
-            with open(file, "r+b") as f:  # cut the torn record the crashed writer left
-                f.truncate(good)
+        fd = _open_regular(file, os.O_RDWR)
+        try:
+            if os.fstat(fd).st_size != good:
+                os.ftruncate(fd, good)  # cut the torn record the crashed writer left
+        finally:
+            os.close(fd)
         if traj is None:
             os.remove(file)
         return traj

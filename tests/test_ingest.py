@@ -388,6 +388,65 @@ def test_a_staging_directory_that_is_a_symlink_is_refused(tmp_path):
     assert os.listdir(elsewhere) == []
 
 
+@pytest.mark.parametrize("resume, lengths, truncated", [
+    ("continue", [5, 5], [True, False]),  # the newest file's trajectory goes on
+    ("commit", [5, 3, 2], [True, True, False]),
+    ("drop", [2], [False]),
+])
+def test_gone_writers_sharing_an_open_trajectory_key_lose_nothing(tmp_path, resume, lengths,
+                                                                  truncated):
+    """Keys are unique per writer only: two writers side by side each left trajectory
+    ('stream', 0) open. Recovery raised for ever; now the newest file continues and the
+    older one is committed as truncated (all open ones with "commit", none with "drop")."""
+    path = tmp_path / "ds"
+    first = KnonikStorage(path, writable=True, cache="ram")
+    first.set(None, _stream(5))
+    second = KnonikStorage(path, writable=True, cache="ram")  # beside the first
+    second.set(None, _stream(3, start=100))
+    first.close()
+    second.close()  # both keep their open trajectory staged (on_close="keep")
+    third = KnonikStorage(path, writable=True, cache="ram", resume_staged=resume)
+    third.set(None, _stream(2, start=103, ends=(104,)))
+    third.flush()
+    assert third.episode_lengths.tolist() == lengths and third.staged_steps == 0
+    steps = third[torch.arange(sum(lengths))]["observation"][:, 0].tolist()
+    assert steps == [*([] if resume == "drop" else range(5)),
+                     *([] if resume == "drop" else range(100, 103)), 103, 104]
+    ds = Dataset(path)
+    assert [ds.episode(i).metadata.get("truncated_by_writer", False)
+            for i in range(len(ds))] == truncated  # fmt: skip
+    third.close()
+
+
+def test_lock_files_of_gone_writers_are_removed_and_a_live_writers_kept(tmp_path):
+    """A writer killed after its trajectories were committed left writer-<id>.lock for
+    ever (one more per crash)."""
+    path = tmp_path / "ds"
+    child = textwrap.dedent(f"""
+        import os, torch
+        from tensordict import TensorDict
+        from knonik_torchrl.storages import KnonikStorage
+        s = KnonikStorage({str(path)!r}, writable=True, cache="ram")
+        done = torch.tensor([[False], [True]])
+        s.set(None, TensorDict({{"observation": torch.zeros(2, 2), "action": torch.zeros(2, 1),
+                                "next": {{"done": done, "reward": torch.zeros(2, 1).double()}}}},
+                               [2]))
+        s.flush()
+        os._exit(0)  # killed: nothing staged, its lock file left
+    """)
+    subprocess.run([sys.executable, "-c", child], check=True, timeout=120)
+    (gone,) = os.listdir(path / STAGING_DIR)
+    live = KnonikStorage(path, writable=True, cache="ram")
+    live.set(None, _stream(2, ends=(1,)))
+    live.flush()  # committed: it holds its lock with no staging file
+    (held,) = set(os.listdir(path / STAGING_DIR)) - {gone}
+    again = KnonikStorage(path, writable=True, cache="ram")
+    assert os.listdir(path / STAGING_DIR) == [held]
+    live.close()
+    again.close()
+    assert len(Dataset(path)) == 2
+
+
 def test_staging_records_round_trip_dtypes(tmp_path):
     area = StagingArea(str(tmp_path))
     arrays = {

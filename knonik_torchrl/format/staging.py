@@ -31,6 +31,7 @@ import operator
 import os
 import stat
 import struct
+import time
 import uuid as uuidlib
 import zlib
 from collections.abc import Iterable, Iterator, Mapping
@@ -185,6 +186,21 @@ def _open_regular(file: str, flags: int = os.O_RDONLY) -> int:
     return fd
 
 
+def _free(path: str) -> bool:
+    """Whether nobody holds the flock on the (regular) file ``path``; the lock is taken
+    and released at once, so a live writer keeps its own."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    finally:
+        os.close(fd)
+    return True
+
+
 def check_staging_dir(root: str) -> str:
     """``root/staging``, refused when it is a symbolic link or not a directory (its files
     would be read, truncated and written outside the dataset)."""
@@ -298,6 +314,8 @@ class StagingArea:
         self._schema: dict[str, tuple[str, tuple[int, ...]]] | None = None
         self.writer = uuidlib.uuid4().hex
         self._locks: dict[str, int] = {}  # writer id -> descriptor holding its lock
+        #: open trajectories :meth:`recover` found continued by a newer file (same key)
+        self.superseded: list[StagedTrajectory] = []
 
     # ---------------------------------------------------------------- writer locks
     def _lock_file(self, writer: str) -> str:
@@ -478,7 +496,13 @@ class StagingArea:
         Open trajectories become :attr:`open` again (later chunks with the same key
         continue them); the ended ones are returned, oldest file first, for the caller
         to commit (or discard, if their episode was committed before the crash).
+
+        Keys are unique within one writer only, so files of writers that are gone may
+        hold open trajectories of the same key: the newest file's continues, and the
+        older ones go to :attr:`superseded` (the caller ends them, as truncated). Lock
+        files of writers that are gone and left no staging file are removed.
         """
+        self.superseded = []
         if not os.path.isdir(check_staging_dir(self.root)):
             return []
         ended: list[StagedTrajectory] = []
@@ -497,16 +521,34 @@ class StagingArea:
                 continue
             if traj.ended:
                 ended.append(traj)
-            elif traj.key in self.open:
-                raise CorruptEpisodeError(
-                    f"{traj.file}: stages trajectory {traj.key!r}, which "
-                    f"{self.open[traj.key].file} also stages; move one of them out of "
-                    f"{self.dir}."
-                )
             else:
+                older = self.open.get(traj.key)
+                if older is not None:  # files sorted oldest first: this one continues
+                    self.superseded.append(older)
                 self.open[traj.key] = traj
+        self._reap_locks({_writer_of(n) for n in names})
         self._spill()
         return ended
+
+    def _reap_locks(self, staging: set[str | None]) -> None:
+        """Remove the lock files of gone writers (their lock is free) that left no
+        staging file, and their ``.tmp`` files older than a minute (a writer killed
+        between creating its lock and renaming it into place)."""
+        for name in os.listdir(self.dir):
+            if not name.startswith("writer-"):
+                continue
+            path = os.path.join(self.dir, name)
+            if name.endswith(_LOCK_SUFFIX + ".tmp"):
+                with contextlib.suppress(OSError):
+                    if os.lstat(path).st_mtime < time.time() - 60 and _free(path):
+                        os.remove(path)
+                continue
+            writer = name[len("writer-") : -len(_LOCK_SUFFIX)]
+            if not name.endswith(_LOCK_SUFFIX) or writer in staging or writer in self._locks:
+                continue
+            with contextlib.suppress(OSError):
+                if _free(path):
+                    os.remove(path)
 
     def _load(self, file: str) -> StagedTrajectory | None:
         traj = None

@@ -99,20 +99,24 @@ class EpisodeIngest:
     # ------------------------------------------------------------- recovery
     def _recover(self, committed_ids: Callable[[], set[str]], resume: str) -> None:
         ended = self.staging.recover()
-        if not ended and not self.staging.open:
+        superseded = self.staging.superseded  # open, of a key a newer file continues
+        if not ended and not self.staging.open and not superseded:
             return
         done = committed_ids()
-        for traj in ended + list(self.staging.open.values()):
+        for traj in ended + superseded + list(self.staging.open.values()):
             if traj.uuid in done:  # committed before the crash; only the file was left
                 if self.staging.open.get(traj.key) is traj:
                     del self.staging.open[traj.key]
                 self.staging.discard(traj)
         todo = [t for t in ended if t.uuid not in done]
+        superseded = [t for t in superseded if t.uuid not in done]
         if resume == "drop":
-            for traj in self.staging.close_open():
+            for traj in superseded + self.staging.close_open():
                 self.staging.discard(traj)
-        elif resume == "commit":
-            todo += self.staging.close_open()
+        else:  # ended as truncated: they cannot be continued
+            todo += superseded
+            if resume == "commit":
+                todo += self.staging.close_open()
         for traj in todo:
             self._submit(traj)
         if self._pool is None:  # encoded inline: a failure is known now

@@ -1016,7 +1016,7 @@ def _register_quarantine(sub: argparse._SubParsersAction) -> None:
 def _cmd_quarantine(args: argparse.Namespace) -> int:
     import json
 
-    from knonik_torchrl.curation.scores import quarantined_by_score
+    from knonik_torchrl.curation.scores import quarantined_by_score, update_quarantine_by_hand
     from knonik_torchrl.errors import InvalidArgumentError
     from knonik_torchrl.format import Dataset
 
@@ -1034,7 +1034,7 @@ def _cmd_quarantine(args: argparse.Namespace) -> int:
         elif args.add or args.remove:
             # applied to the list as it is at the commit: a concurrent `score --write`
             # or another `quarantine --add` is never overwritten
-            ds.update_quarantine(add=args.add, remove=args.remove)
+            update_quarantine_by_hand(ds, add=args.add, remove=args.remove)
     except IndexError as exc:  # an id outside the dataset
         raise InvalidArgumentError(str(exc)) from None
     after = set(ds.quarantined)

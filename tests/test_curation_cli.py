@@ -171,3 +171,18 @@ def test_quarantine_by_hand_lists_adds_releases_and_survives_a_rescore(dataset, 
     assert main(["quarantine", dataset, "--clear", "--add", "1"]) == 2
     assert main(["quarantine", dataset, "--clear"]) == 0
     assert Dataset(dataset).quarantined == frozenset()
+
+
+def test_quarantine_add_makes_a_scorers_entry_the_hands(dataset, capsys):
+    """--add of an episode the scorer listed already changed nothing, so a re-score that
+    no longer flags it released it, against --add's word."""
+    assert main(["score", dataset, "--write"]) == 0
+    assert Dataset(dataset).quarantined == {3, 4}  # 3 failed, 4 jittered: the scorer's
+    assert main(["quarantine", dataset, "--add", "3"]) == 0
+    capsys.readouterr()
+    assert main(["quarantine", dataset, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["quarantined"]
+    assert [(r["episode"], r["by"]) for r in rows] == [(3, "hand"), (4, "score")]
+    assert Dataset(dataset).episode(3).metadata["curation"]["flags"] == ["task_failed"]
+    assert main(["score", dataset, "--write", "--allow-failed"]) == 0  # 3 is not flagged now
+    assert 3 in Dataset(dataset).quarantined

@@ -30,6 +30,7 @@ from knonik_torchrl.curation.scores import (
     read_scores,
     score_dataset,
     score_episodes,
+    update_quarantine_by_hand,
     write_scores,
 )
 from knonik_torchrl.curation.thresholds import ScoreThresholds, ScoreThresholdWarning
@@ -45,6 +46,7 @@ __all__ = [
     "analyze_episode",
     "score_episodes",
     "score_dataset",
+    "update_quarantine_by_hand",
     "write_scores",
     "read_scores",
     "check_writable",

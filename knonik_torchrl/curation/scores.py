@@ -30,7 +30,7 @@ from knonik_torchrl.curation.thresholds import (
 from knonik_torchrl.errors import CommitConflictError
 
 __all__ = ["analyze_episode", "score_episodes", "score_dataset", "write_scores", "read_scores",
-           "quarantined_by_score", "check_writable"]
+           "quarantined_by_score", "check_writable", "update_quarantine_by_hand"]
 
 METADATA_KEY = "curation"
 
@@ -312,9 +312,10 @@ def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
     not quarantine that the scorer did not put there. Each record says whether it did
     (``metadata["curation"]["listed_by_score"]``: True when the episode was not listed
     before the scorer quarantined it; an episode listed by hand, with
-    ``Dataset.update_quarantine`` or ``knonik quarantine --add``, stays the hand's even
-    when a score agrees). Only the scorer's own earlier verdicts are released; take a
-    manual entry out with ``Dataset.update_quarantine(remove=...)``.
+    :func:`update_quarantine_by_hand` or ``knonik quarantine --add``, stays the hand's
+    even when a score agrees, also one the scorer had listed first). Only the scorer's
+    own earlier verdicts are released; take a manual entry out with
+    ``Dataset.update_quarantine(remove=...)``.
 
     One commit, derived from the manifest as it is when the commit is made, so an entry
     another writer added meanwhile is kept; if another writer changed a scored episode's
@@ -357,6 +358,52 @@ def write_scores(ds: Any, scores: Sequence[EpisodeScore]) -> None:
         f"{ds.path}: other writers changed the quarantine entries of the scored episodes "
         f"during each of {_SCORE_ATTEMPTS} attempts to store the scores; nothing was "
         "stored: run the scoring again when they are done"
+    )
+
+
+def update_quarantine_by_hand(
+    ds: Any, add: Iterable[int] = (), remove: Iterable[int] = ()
+) -> frozenset[int]:
+    """:meth:`Dataset.update_quarantine <knonik_torchrl.format.Dataset.update_quarantine>`
+    by hand (``knonik quarantine --add/--remove``): an added episode the scorer had
+    listed already becomes the hand's entry (``listed_by_score`` False in its record), so
+    a later :func:`write_scores` keeps it even when the scores no longer flag it.
+
+    ``Dataset.update_quarantine`` alone leaves such an entry the scorer's (the format
+    layer knows no curation records). Returns the new list.
+
+    Raises:
+        TypeError / IndexError / InvalidArgumentError: as ``Dataset.update_quarantine``.
+        CommitConflictError: other writers changed those episodes' records at every one of
+            a few attempts (the list change itself is committed).
+    """
+    adding = list(add)
+    ds.update_quarantine(add=adding, remove=remove)  # checks the ids; commits a change
+    wanted = {int(i) for i in adding}
+    for _ in range(_SCORE_ATTEMPTS):
+        ds.refresh()
+        owned = {i: dict(_stored(ds, i)) for i in sorted(wanted)
+                 if i in ds.quarantined and quarantined_by_score(_stored(ds, i))}
+        if not owned:
+            return ds.quarantined
+
+        def rule(current: frozenset[int], episodes: Sequence[Any],
+                 owned: dict = owned) -> frozenset[int]:  # fmt: skip
+            if any(dict(_curation(episodes[i].metadata)) != c for i, c in owned.items()):
+                raise _StaleView  # a record changed since the read: read again
+            return current | set(owned)  # listed again if released meanwhile
+
+        records = {i: {METADATA_KEY: {**c, "listed_by_score": False}} for i, c in owned.items()}
+        try:
+            ds.update_metadata_many(records, quarantine=rule)
+            return ds.quarantined
+        except _StaleView:
+            continue
+    raise CommitConflictError(
+        f"{ds.path}: other writers changed the curation records of episodes "
+        f"{sorted(wanted)} during each of {_SCORE_ATTEMPTS} attempts to make them hand "
+        "entries; the quarantine list holds them, still marked as the scorer's: run the "
+        "command again"
     )
 
 

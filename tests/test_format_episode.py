@@ -250,8 +250,9 @@ def test_header_sanity(episode_bytes, mutate, message, compress):
         (lambda h: h.replace(b'"length": 6', b'"length": 6' + b"0" * 5000), "corrupt header JSON"),
         (lambda h: h.replace(b'"metadata": {', b'"metadata": {"x": ' + b"[" * 100_000), "corrupt header JSON"),  # noqa: E501
         (lambda h: b"\xff" + h, "corrupt header JSON"),
+        (lambda h: h.replace(b'"metadata": {', b'"metadata": {"x": NaN, '), "corrupt header JSON: NaN is not JSON"),  # noqa: E501
     ],
-    ids=["int-of-5000-digits", "nested-100000-deep", "not-utf8"],
+    ids=["int-of-5000-digits", "nested-100000-deep", "not-utf8", "nan"],
 )  # fmt: skip
 def test_header_json_that_python_chokes_on(episode_bytes, raw, message):
     header = header_text(episode_bytes).encode()

@@ -264,6 +264,26 @@ def test_damaged_segment_records_refused(segmented, text, message):
             opener(path)
 
 
+@pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_numbers_are_refused_on_read(segmented, token):
+    """No writer stores them (dumps_json refuses), yet a segment holding one opened and
+    passed verify, then failed every later commit (the fold re-wrote it)."""
+    path, index = segmented
+    seg = _segment(path, index, 0)
+    text = seg.read_text()
+    assert '"demo_id": 0' in text
+    _rewrite_segment(path, index, 0, text.replace('"demo_id": 0', f'"demo_id": {token}'))
+    message = f"{seg}: line 1: corrupt manifest segment JSON: {token} is not JSON"
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        Dataset(path)
+    raw = (path / "manifest.json").read_text()
+    edited = raw.replace('"generation": ', f'"x": {token}, "generation": ')
+    (path / "manifest.json").write_text(edited)
+    with pytest.raises(CorruptEpisodeError, match=re.escape(
+            f"{path}/manifest.json: corrupt manifest JSON: {token} is not JSON")):
+        Dataset(path)
+
+
 def test_bad_episode_entry_in_segment_names_the_segment(segmented):
     path, index = segmented
     record = json.loads(_segment(path, index, 1).read_text())

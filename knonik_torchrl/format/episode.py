@@ -170,6 +170,26 @@ def _non_finite(obj: Any, path: str) -> tuple[str, Any] | None:
     return None
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON (no writer stores NaN or infinity)")
+
+
+def loads_json(data: str | bytes) -> Any:
+    """Strict JSON: :func:`json.loads`, refusing the non-JSON tokens ``NaN``,
+    ``Infinity`` and ``-Infinity`` (which :func:`dumps_json` never writes) with a
+    ``ValueError``, as any other malformed input.
+
+    Examples:
+        >>> loads_json('{"score": 0.5}')
+        {'score': 0.5}
+        >>> loads_json('{"score": NaN}')
+        Traceback (most recent call last):
+        ...
+        ValueError: NaN is not JSON (no writer stores NaN or infinity)
+    """
+    return json.loads(data, parse_constant=_no_constant)
+
+
 def dumps_json(obj: Any, *, indent: int | None = None) -> str:
     """Strict JSON with numpy scalars/arrays converted (metadata often holds them).
 
@@ -582,7 +602,7 @@ def parse_header(
         )
     text = header_json(file, raw, int(_PREAMBLE.unpack_from(preamble_and_header)[1]))
     try:
-        obj = json.loads(text.decode("utf-8"))
+        obj = loads_json(text.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # JSONDecodeError, huge ints
         raise CorruptEpisodeError(f"{file}: corrupt header JSON: {exc}") from None
     if not isinstance(obj, dict):

@@ -45,7 +45,6 @@ Lock convention: the functions that write expect the dataset's lock held
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import posixpath
 import re
@@ -55,7 +54,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError
-from knonik_torchrl.format.episode import blob_checksum, dumps_json
+from knonik_torchrl.format.episode import blob_checksum, dumps_json, loads_json
 from knonik_torchrl.format.io import FileSystem, join
 from knonik_torchrl.format.manifest import (
     DATASET_FORMAT_VERSION,
@@ -147,7 +146,7 @@ def read_index(fs: FileSystem, path: str) -> dict[str, Any]:
     except FileNotFoundError:
         raise EpisodeNotFoundError(missing) from None
     try:
-        obj = json.loads(raw.decode("utf-8"))
+        obj = loads_json(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, integers too long
         raise CorruptEpisodeError(f"{file}: corrupt manifest JSON: {exc}") from None
     except RecursionError:
@@ -232,7 +231,7 @@ def _segment_records(
     if not lines[-1]:
         lines.pop()  # the last record's newline (or an empty segment)
     try:  # one parse of the whole segment; line by line only to name a bad line
-        records: list[Any] = json.loads(b"[" + b",".join(lines) + b"]")
+        records: list[Any] = loads_json(b"[" + b",".join(lines) + b"]")
     except (UnicodeDecodeError, ValueError, RecursionError):
         records = []
     else:
@@ -243,7 +242,7 @@ def _segment_records(
         records = []
     for n, line in enumerate(lines, 1):
         try:
-            records.append(json.loads(line.decode("utf-8")))
+            records.append(loads_json(line.decode("utf-8")))
         except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise CorruptEpisodeError(
                 f"{file}: line {n}: corrupt manifest segment JSON: {exc}"

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
+from knonik_torchrl.format.episode import loads_json
 from knonik_torchrl.format.spec import SUPPORTED_DTYPES
 
 __all__ = [
@@ -143,7 +144,7 @@ def _check_entry(entry: Any) -> None:
 
 def _parse_header(file: str, raw: bytes, n: int) -> dict[str, Any]:
     try:
-        header = json.loads(raw)
+        header = loads_json(raw)
         if not isinstance(header, dict):
             raise TypeError("the header is not an object")
         arrays = header["arrays"]

@@ -130,6 +130,22 @@ def test_knonik_to_knonik_and_parallel_workers(libero_dir, tmp_path):
     assert a.read_episode(3)["actions"].tobytes() == b.read_episode(3)["actions"].tobytes()
 
 
+def test_knonik_source_with_demo_ids_that_are_not_integers(tmp_path):
+    """LIBERO's own names ("demo_0"), or any JSON value, failed int(demo_id) with a raw
+    ValueError/TypeError; they convert, keep their value and resume."""
+    from knonik_torchrl.format import DatasetWriter
+
+    ids = ["demo_0", [3], 7, "7"]  # 7 and "7" are different demos
+    with DatasetWriter(tmp_path / "src", preset="lossless") as w:
+        for demo_id in ids:
+            w.add_episode({"actions": np.zeros((5, 3))}, metadata={"demo_id": demo_id})
+    assert convert(tmp_path / "src", tmp_path / "dst", progress=False).episodes == 4
+    dst = Dataset(tmp_path / "dst")
+    assert [dst.episode(i).metadata["demo_id"] for i in range(4)] == ids
+    again = convert(tmp_path / "src", tmp_path / "dst", progress=False)
+    assert again.episodes == 0 and len(Dataset(tmp_path / "dst")) == 4
+
+
 def test_errors(tmp_path):
     with pytest.raises(EpisodeNotFoundError, match=re.escape("does not exist")):
         convert(tmp_path / "missing", tmp_path / "out", progress=False)

@@ -61,6 +61,7 @@ from knonik_torchrl.envs.convert_sources import (
     check_demo,
     check_destination,
     check_schema,
+    demo_key,
     step_specs,
     with_context,
 )
@@ -217,7 +218,7 @@ class _Source:
     path: str  # HDF5 file or Knonik dataset directory
     item: str | int  # demo group name or episode index
     source_file: str
-    demo_id: int
+    demo_id: int | str  # convert_sources.demo_key of the source's demo_id
     length: int | None = None  # steps, as the source's metadata says
 
     @property
@@ -393,8 +394,8 @@ def _knonik_sources(
         meta.setdefault("source_file", src.name)
         meta.setdefault("demo_id", i)
         meta.setdefault(FINGERPRINT, f"knk:{info.checksum}")  # kept when it came from HDF5
-        source = _Source("knonik", str(src), i, str(meta["source_file"]), int(meta["demo_id"]),
-                         int(info.length))
+        source = _Source("knonik", str(src), i, str(meta["source_file"]),
+                         demo_key(meta["demo_id"]), int(info.length))
         yield source, meta, False
 
 

@@ -16,6 +16,7 @@ Errors raised while a demo is read or encoded keep their class and gain a
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ __all__ = [
     "Reference",
     "ResumeIndex",
     "check_demo",
+    "demo_key",
     "check_destination",
     "check_schema",
     "with_context",
@@ -195,6 +197,20 @@ def step_specs(demo: DemoScan) -> dict[str, ArraySpec]:
 
 
 # --- resume --------------------------------------------------------------------------
+def demo_key(value: Any) -> int | str:
+    """A ``demo_id`` as resume compares it: an int as it is (LIBERO's ``demo_<i>``
+    index), a str as it is (``"demo_0"``, a LeRobot or user id), any other JSON value as
+    its canonical JSON text (metadata is the user's: nothing here may fail on it).
+
+    Examples:
+        >>> demo_key(3), demo_key("demo_0"), demo_key([3]), demo_key(True)
+        (3, 'demo_0', '[3]', 'true')
+    """
+    if isinstance(value, str) or (isinstance(value, int) and not isinstance(value, bool)):
+        return value
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
 @dataclass
 class ResumeIndex:
     """The source demos a destination already holds.
@@ -215,8 +231,8 @@ class ResumeIndex:
         'new'
     """
 
-    fingerprints: dict[tuple[str, int], set[str]] = field(default_factory=dict)
-    lengths: dict[tuple[str, int], set[int]] = field(default_factory=dict)  # no fingerprint
+    fingerprints: dict[tuple[str, int | str], set[str]] = field(default_factory=dict)
+    lengths: dict[tuple[str, int | str], set[int]] = field(default_factory=dict)  # no print
 
     @classmethod
     def of(cls, ds: Any) -> ResumeIndex:
@@ -230,7 +246,7 @@ class ResumeIndex:
     def add(self, metadata: Mapping[str, Any], length: int) -> None:
         if "source_file" not in metadata or "demo_id" not in metadata:
             return
-        key = (str(metadata["source_file"]), int(metadata["demo_id"]))
+        key = (str(metadata["source_file"]), demo_key(metadata["demo_id"]))
         fingerprint = metadata.get(FINGERPRINT)
         if isinstance(fingerprint, str):
             self.fingerprints.setdefault(key, set()).add(fingerprint)
@@ -238,9 +254,9 @@ class ResumeIndex:
             self.lengths.setdefault(key, set()).add(length)
 
     def decide(
-        self, source_file: str, demo_id: int, fingerprint: str | None, length: int | None
+        self, source_file: str, demo_id: Any, fingerprint: str | None, length: int | None
     ) -> str:
-        key = (source_file, demo_id)
+        key = (source_file, demo_key(demo_id))
         if fingerprint is not None and fingerprint in self.fingerprints.get(key, ()):
             return "present"
         if length is not None and length in self.lengths.get(key, ()):

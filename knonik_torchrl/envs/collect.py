@@ -11,6 +11,18 @@ Resuming: every finished demonstration is first written atomically to
 attempts failed); a rerun skips those and only merges. Demonstration ``i`` of task
 ``t`` tries the seeds derived from ``(seed, t, i, attempt)``, so the output does not
 depend on the number of workers or on interruptions.
+
+The settings that decide a demonstration's content (:data:`CONTENT_SETTINGS`: ``seed``,
+``camera_size``, ``suite``, ``max_steps``, ``max_attempts``; the task is the
+``task_XX`` folder) are recorded in ``<out>/.parts/settings.json``. A rerun resumes
+only with the same values: with any other, while parts exist, it raises
+:class:`~knonik_torchrl.errors.InvalidArgumentError` naming each setting's recorded and
+new value, before anything is simulated or written. ``tasks``, ``demos`` and
+``workers`` may change (more demos extend each file, other tasks add files). Parts of
+an older collector, which wrote no record, are checked against what they show: image
+size (``camera_size``), ``collector_seed`` (``seed``), attempts (``max_attempts``) and
+length (at most ``max_steps``); they resume if all agree (the record is then written),
+``suite`` cannot be checked for them.
 """
 
 from __future__ import annotations
@@ -31,6 +43,11 @@ from knonik_torchrl.envs.libero import IMAGE_CONVENTION, robot_state_from_raw
 from knonik_torchrl.envs.scripted import PHASE_NAMES_JSON, PickPlacePolicy
 
 __all__ = ["CollectReport", "collect_libero", "demo_seed", "run_scripted_episode", "task_file"]
+
+#: the arguments of :func:`collect_libero` that change a demonstration's content
+CONTENT_SETTINGS = ("seed", "camera_size", "suite", "max_steps", "max_attempts")
+#: version of the ``.parts/settings.json`` record
+SETTINGS_RECORD_VERSION = 1
 
 
 def demo_seed(seed: int, task_id: int, demo: int, attempt: int) -> int:
@@ -56,6 +73,10 @@ def _part_path(out: Path, task_id: int, demo: int) -> Path:
 
 def _failed_path(out: Path, task_id: int, demo: int) -> Path:
     return out / ".parts" / f"task_{task_id:02d}" / f"demo_{demo:05d}.failed.json"
+
+
+def _settings_path(out: Path) -> Path:
+    return out / ".parts" / "settings.json"
 
 
 def run_scripted_episode(env: Any, *, max_steps: int = 400) -> tuple[bool, dict[str, np.ndarray]]:
@@ -268,6 +289,129 @@ def _merge_task(
     return path, len(demos), attempts
 
 
+def _out_dir(out: str | os.PathLike[str]) -> Path:
+    """Create ``out`` (and its parents); a file in the way is named, not a traceback."""
+    from knonik_torchrl.errors import InvalidArgumentError
+
+    outp = Path(out)
+    for path in (outp, *outp.parents):
+        if os.path.lexists(path):
+            if not path.is_dir():
+                what = ("is a file, expected a directory" if path.is_file() else
+                        "is not a directory (a dangling link or a special file)")
+                where = "" if path == outp else f"{str(path)!r} above it "
+                raise InvalidArgumentError(
+                    f"--out {str(outp)!r}: {where}{what}; pass "
+                    "a new directory or the --out of an earlier collect-libero run; "
+                    "nothing was collected"
+                )
+            break
+    outp.mkdir(parents=True, exist_ok=True)
+    return outp
+
+
+def _legacy_differences(out: Path, settings: dict[str, Any]) -> list[str]:
+    """How parts written without a settings record disagree with ``settings``.
+
+    Each part shows its image size, its ``collector_seed`` (from ``seed``, its task,
+    index and attempt), its attempts and length; each failed marker its attempts. One
+    entry per setting, for the first part that disagrees.
+    """
+    from knonik_torchrl.envs.hdf5 import open_file
+    from knonik_torchrl.errors import CorruptEpisodeError
+
+    found: dict[str, str] = {}
+    for part in sorted(out.glob(".parts/task_*/demo_*.hdf5")):
+        where = str(part.relative_to(out))
+        task_id = int(part.parent.name.removeprefix("task_"))
+        with open_file(part) as f:
+            try:
+                group = f["data/demo_0"]
+                attrs = {k: int(group.attrs[k]) for k in (
+                    "collector_seed", "collector_attempts", "collector_index", "num_samples")}
+                size = int(group["obs/agentview_rgb"].shape[1])
+            except (KeyError, IndexError) as exc:
+                raise CorruptEpisodeError(
+                    f"{str(part)!r} is not a part of the scripted collector (it lacks "
+                    f"{exc}); delete it to collect that demonstration again"
+                ) from None
+        expected_seed = demo_seed(settings["seed"], task_id, attrs["collector_index"],
+                                  attrs["collector_attempts"] - 1)
+        if size != settings["camera_size"]:
+            found.setdefault("camera_size", f"camera_size {size} there ({where}), "
+                             f"{settings['camera_size']} now")
+        if attrs["collector_seed"] != expected_seed:
+            found.setdefault("seed", f"seed: {where} has collector_seed "
+                             f"{attrs['collector_seed']}, which seed {settings['seed']} "
+                             "does not give")
+        if attrs["collector_attempts"] > settings["max_attempts"]:
+            found.setdefault("max_attempts", f"max_attempts: {where} took "
+                             f"{attrs['collector_attempts']} attempts, more than "
+                             f"{settings['max_attempts']} now")
+        if attrs["num_samples"] > settings["max_steps"]:
+            found.setdefault("max_steps", f"max_steps: {where} has {attrs['num_samples']} "
+                             f"steps, more than {settings['max_steps']} now")
+    for marker in sorted(out.glob(".parts/task_*/demo_*.failed.json")):
+        attempts = int(json.loads(marker.read_text())["attempts"])
+        if attempts != settings["max_attempts"]:
+            found.setdefault("max_attempts", f"max_attempts {attempts} there "
+                             f"({marker.relative_to(out)} failed), "
+                             f"{settings['max_attempts']} now")
+    return [found[k] for k in CONTENT_SETTINGS if k in found]
+
+
+def check_resume(out: Path, settings: dict[str, Any]) -> None:
+    """Refuse to resume ``out``'s parts under other content settings; record ``settings``.
+
+    Args:
+        out: the collector's output directory (it exists).
+        settings: the run's value of each name of :data:`CONTENT_SETTINGS`.
+
+    Raises:
+        InvalidArgumentError: ``out`` holds parts (or failed markers) made with other
+            settings: names ``out``, each differing setting's recorded and new value
+            and the fix. Nothing is written then.
+        CorruptEpisodeError: the record or an older part cannot be read.
+    """
+    from knonik_torchrl.errors import CorruptEpisodeError, InvalidArgumentError
+    from knonik_torchrl.format.io import write_atomic
+
+    record_path = _settings_path(out)
+    has_parts = any(out.glob(".parts/task_*/demo_*.hdf5")) or any(
+        out.glob(".parts/task_*/demo_*.failed.json"))
+    recorded: dict[str, Any] | None = None
+    if record_path.exists():
+        try:
+            recorded = json.loads(record_path.read_text())["settings"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise CorruptEpisodeError(
+                f"{str(record_path)!r} cannot be read as the collector's settings record "
+                f"({type(exc).__name__}: {exc}); delete {str(out / '.parts')!r} to collect "
+                "again from scratch, or pass another --out"
+            ) from None
+    if has_parts:
+        if recorded is not None:
+            head = (f"holds demonstrations collected with other settings (recorded in "
+                    f"{str(record_path)!r})")
+            diffs = [f"{k} {repr(recorded[k]) if k in recorded else '(not recorded)'} "
+                     f"there, {settings[k]!r} now"
+                     for k in CONTENT_SETTINGS if recorded.get(k) != settings[k]]
+        else:
+            head = ("holds demonstrations of an older collector that recorded no settings, "
+                    "and they show other settings")
+            diffs = _legacy_differences(out, settings)
+        if diffs:
+            raise InvalidArgumentError(
+                f"--out {str(out)!r} {head}: {'; '.join(diffs)}. Rerun with the same "
+                "settings to resume, or pass another or an empty --out; nothing was "
+                "collected"
+            )
+    if recorded != settings:
+        record_path.parent.mkdir(parents=True, exist_ok=True)
+        body = {"version": SETTINGS_RECORD_VERSION, "settings": settings}
+        write_atomic(record_path, (json.dumps(body, indent=1) + "\n").encode())
+
+
 def check_tasks(tasks: Sequence[int], suite: str) -> None:
     """Check every id of ``tasks`` against ``suite``'s task count, before any simulator starts.
 
@@ -318,6 +462,12 @@ def collect_libero(
 
     Returns:
         A :class:`CollectReport` (files, kept demos, attempts, steps/s).
+
+    Raises:
+        KnonikError: no task, a task id outside ``suite``, or ``demos`` below 1.
+        InvalidArgumentError: ``out`` (or a folder above it) is a file, or ``out``
+            holds parts of a run with other content settings (see the module's
+            docstring); nothing is simulated then.
     """
     from tqdm import tqdm
 
@@ -326,8 +476,9 @@ def collect_libero(
         from knonik_torchrl.errors import KnonikError
 
         raise KnonikError(f"collect_libero: demos must be an int >= 1, got {demos!r}")
-    outp = Path(out)
-    outp.mkdir(parents=True, exist_ok=True)
+    outp = _out_dir(out)
+    check_resume(outp, {"seed": int(seed), "camera_size": int(camera_size), "suite": suite,
+                        "max_steps": int(max_steps), "max_attempts": int(max_attempts)})
     jobs = [
         _Job(str(outp), suite, t, i, seed, camera_size, max_attempts, max_steps)
         for t in tasks
@@ -348,13 +499,12 @@ def collect_libero(
             finish(t)
     bar = tqdm(total=len(jobs), desc="collect-libero", unit="demo", disable=not progress)
     ok = 0
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
         results: Iterator[dict[str, Any]]
-        if workers <= 1:
+        if pool is None:
             results = map(_run_job, jobs)
-            pool = None
         else:
-            pool = mp.get_context("spawn").Pool(workers)
             results = pool.imap_unordered(_run_job, jobs, chunksize=1)
         for r in results:
             report.steps += r["steps"]
@@ -364,11 +514,15 @@ def collect_libero(
             remaining[r["task_id"]] -= 1
             if remaining[r["task_id"]] == 0:
                 finish(r["task_id"])
-        if pool is not None:
-            pool.close()
-            pool.join()
+    except BaseException:
+        if pool is not None:  # a worker's error, a merge error or Ctrl-C: stop the rest
+            pool.terminate()
+        raise
     finally:
         bar.close()
+        if pool is not None:  # after the last result (or terminate): workers exit
+            pool.close()
+            pool.join()
         if workers <= 1 and _WORKER_ENV.get("env") is not None:
             _WORKER_ENV["env"].close()
             _WORKER_ENV.clear()

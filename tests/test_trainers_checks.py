@@ -382,3 +382,150 @@ def test_convert_summary_says_larger_and_export_keeps_demo_names():
     assert "(2.0x smaller than raw)" in ConvertReport(raw_bytes=2000, encoded_bytes=1000).summary()
     names, notes = _demo_names([(0, {"demo_id": "demo_3"}), (1, {"demo_id": 5}), (2, {})])
     assert names == ["demo_3", "demo_5", "demo_2"] and notes == ["", "", ""]
+
+
+# -- unreadable checkpoints ------------------------------------------------------------
+def _tiny_checkpoint(path, **changes):
+    """A real checkpoint of a tiny policy (``changes``: PolicyConfig fields)."""
+    from knonik_torchrl.policies import BCTransformerPolicy
+    from knonik_torchrl.trainers import save_checkpoint
+
+    policy = BCTransformerPolicy(PolicyConfig().replace(**{**TINY, **changes}))
+    save_checkpoint(path, policy, train_config={"task": 0})
+    return path
+
+
+@pytest.mark.parametrize("content", [
+    b"hello world\n", b"abc", b"junk\n", b'{"a": 1}', b"",
+    bytes(np.random.default_rng(0).integers(0, 256, 200, dtype=np.uint8)), "truncated",
+], ids=["text", "abc", "junk", "json", "empty", "random-bytes", "truncated-checkpoint"])
+def test_every_unreadable_file_is_not_a_readable_checkpoint(content, tmp_path, capsys):
+    path = tmp_path / "junk.pt"
+    if content == "truncated":
+        whole = _tiny_checkpoint(tmp_path / "real.pt").read_bytes()
+        content = whole[: len(whole) // 2]
+    path.write_bytes(content)
+    message = f"{str(path)!r} is not a readable checkpoint ("
+    with pytest.raises(KnonikError, match=re.escape(message)):
+        load_checkpoint(path)
+    assert main(["eval", "--checkpoint", str(path), "--task", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("knonik eval: error: ") and message in err
+    assert "pass RUN_DIR/best.pt or RUN_DIR/latest.pt written by `knonik train`" in err
+
+
+@pytest.mark.parametrize("error", [MemoryError, KeyboardInterrupt])
+def test_loading_a_checkpoint_lets_memory_errors_and_interrupts_through(error, tmp_path,
+                                                                         monkeypatch):
+    import torch
+
+    def load(*args, **kwargs):
+        raise error()
+
+    path = tmp_path / "x.pt"
+    path.write_bytes(b"x")
+    monkeypatch.setattr(torch, "load", load)
+    with pytest.raises(error):
+        load_checkpoint(path)
+
+
+# -- evaluation checks before any simulator starts -------------------------------------
+@pytest.fixture
+def no_simulator(monkeypatch):
+    """Fail any attempt to build a LIBERO env: the checks must refuse before one starts."""
+    import knonik_torchrl.envs
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a simulator was started")
+
+    monkeypatch.setattr(knonik_torchrl.envs, "make_libero_env", refuse)
+
+
+PROVIDES = ("it provides cameras agentview_rgb, eye_in_hand_rgb (128x128x3 uint8) and low-dim "
+            "keys ee_pos (3), ee_ori (3), ee_states (6), gripper_states (2), joint_states (7). "
+            "LIBERO rollouts can only evaluate a policy trained on these observations: train "
+            "with --image-keys agentview_rgb,eye_in_hand_rgb and --proprio-keys from the "
+            "low-dim keys above, or with --eval-every 0 on your own keys")
+
+
+@pytest.mark.parametrize("changes, kwargs, error, message", [
+    ({"image_keys": ("front_rgb", "agentview_rgb")}, {}, SchemaMismatchError,
+     "the policy reads camera key(s) ['front_rgb'], which LIBERO's env does not provide; "
+     + PROVIDES),
+    ({"image_keys": ("joint_states",), "proprio_keys": (("eef_pos", 3),)}, {},
+     SchemaMismatchError, "the policy reads camera key(s) ['joint_states'] and low-dim key(s) "
+     "['eef_pos'], which LIBERO's env does not provide; " + PROVIDES),
+    ({"proprio_keys": (("joint_states", 6),)}, {}, SchemaMismatchError,
+     "the policy reads low-dim key 'joint_states' with dim 6, but LIBERO's env gives 7; "
+     + PROVIDES),
+    ({"image_size": None}, {"camera_size": 64}, InvalidArgumentError,
+     "the policy has no image_size, so its image encoders take 128x128 frames, but the "
+     "cameras would render 64x64; evaluate with --camera-size 128"),
+    ({}, {"policy_task": 10}, InvalidArgumentError,
+     "policy task 10 is not in the policy's task table, which holds tasks 0..9; pass "
+     "policy_task=0..9"),
+    ({"action_dim": 4}, {}, InvalidArgumentError,
+     "the policy's actions have 4 dims, but LIBERO's robot takes 7"),
+], ids=["camera", "camera-and-low-dim", "low-dim-dim", "camera-size", "policy-task",
+        "action-dim"])
+def test_evaluate_refuses_what_the_env_cannot_run_before_a_simulator(
+        changes, kwargs, error, message, no_simulator):
+    from knonik_torchrl.policies import BCTransformerPolicy
+    from knonik_torchrl.trainers import evaluate
+
+    policy = BCTransformerPolicy(PolicyConfig().replace(**{**TINY, **changes}))
+    with pytest.raises(error, match=re.escape(f"the policy: {message}")):
+        evaluate(policy, 0, rollouts=1, max_steps=1, progress=False, **kwargs)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "12"], "task_id 12 is out of range for suite 'libero_object': expected 0..9; "
+                       "LIBERO rollouts need a task of the suite: pass --task and --suite "
+                       "accordingly"),
+    (["--task", "0", "--suite", "libero_nope"], "unknown LIBERO suite 'libero_nope'; expected "
+                                                "one of ["),
+], ids=["task", "suite"])
+def test_cli_eval_refuses_a_task_libero_lacks_before_a_simulator(argv, message, tmp_path,
+                                                                 no_simulator, capsys):
+    pytest.importorskip("libero", reason="needs the LIBERO task list (no simulator starts)")
+    ckpt = str(_tiny_checkpoint(tmp_path / "best.pt"))
+    assert main(["eval", "--checkpoint", ckpt, *argv, "--rollouts", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"knonik eval: error: {ckpt}: ") and message in err, err
+
+
+def test_cli_eval_refuses_a_checkpoint_on_own_keys_before_a_simulator(tmp_path, no_simulator,
+                                                                      capsys):
+    ckpt = str(_tiny_checkpoint(tmp_path / "best.pt", image_keys=("front_rgb",)))
+    assert main(["eval", "--checkpoint", ckpt, "--task", "0", "--rollouts", "1",
+                 "--camera-size", "32", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert (f"knonik eval: error: {ckpt}: the policy reads camera key(s) ['front_rgb'], which "
+            "LIBERO's env does not provide; it provides cameras agentview_rgb, eye_in_hand_rgb "
+            "(32x32x3 uint8)") in err
+
+
+def test_train_refuses_to_evaluate_own_keys_before_training(tmp_path, no_simulator):
+    with pytest.raises(SchemaMismatchError, match=re.escape(
+            "--eval-every: the policy reads camera key(s) ['front_rgb'], which LIBERO's env "
+            "does not provide; " + PROVIDES)):
+        train(config(tmp_path, eval_every=1, eval_rollouts=1,
+                     policy_overrides={**TINY, "image_keys": ("front_rgb",)}),
+              data=TrainData(loader=synthetic_batches()))
+    assert not (tmp_path / "run" / "latest.pt").exists()
+    # without evaluation the same policy trains on its own keys
+    batches = synthetic_batches()
+    for batch in batches:
+        batch["obs", "front_rgb"] = batch["obs"].pop("agentview_rgb")
+    train(config(tmp_path, epochs=1, policy_overrides={**TINY, "image_keys": ("front_rgb",)}),
+          data=TrainData(loader=batches))
+    assert (tmp_path / "run" / "latest.pt").exists()
+
+
+def test_train_refuses_to_evaluate_a_suite_libero_lacks_before_training(tmp_path, no_simulator):
+    pytest.importorskip("libero", reason="needs the LIBERO task list (no simulator starts)")
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "--eval-every: unknown LIBERO suite 'libero_nope'; expected one of [")):
+        train(config(tmp_path, eval_every=1, eval_rollouts=1, suite="libero_nope"),
+              data=TrainData(loader=synthetic_batches()))
+    assert not (tmp_path / "run" / "latest.pt").exists()

@@ -28,6 +28,7 @@ __all__ = [
     "OBS_KEYS",
     "IMAGE_CONVENTION",
     "observation_from_raw",
+    "observation_template",
     "quat2axisangle",
     "make_libero_env",
     "task_info",
@@ -75,6 +76,25 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
     if math.isclose(den, 0.0):
         return np.zeros(3)
     return (q[:3] * 2.0 * math.acos(w)) / den
+
+
+def observation_template(camera_size: int) -> dict[str, np.ndarray]:
+    """One observation of :func:`make_libero_env` (zeros) at ``camera_size``, without a
+    simulator: :func:`observation_from_raw` of a zero robosuite observation of the Panda
+    robot (7 joints, 2 gripper fingers), so its keys, shapes and dtypes are the env's.
+
+    Examples:
+        >>> {k: (v.shape, str(v.dtype)) for k, v in observation_template(64).items()}  # doctest: +NORMALIZE_WHITESPACE
+        {'agentview_rgb': ((64, 64, 3), 'uint8'), 'eye_in_hand_rgb': ((64, 64, 3), 'uint8'),
+         'ee_pos': ((3,), 'float64'), 'ee_ori': ((3,), 'float64'), 'ee_states': ((6,), 'float64'),
+         'gripper_states': ((2,), 'float64'), 'joint_states': ((7,), 'float64')}
+    """  # noqa: E501
+    frame = np.zeros((camera_size, camera_size, 3), np.uint8)
+    return observation_from_raw({
+        f"{_AGENTVIEW}_image": frame, f"{_WRIST}_image": frame,
+        "robot0_eef_pos": np.zeros(3), "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+        "robot0_gripper_qpos": np.zeros(2), "robot0_joint_pos": np.zeros(7),
+    })
 
 
 def observation_from_raw(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

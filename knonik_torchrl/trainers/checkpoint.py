@@ -110,8 +110,10 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
 
     Raises:
         EpisodeNotFoundError: the file does not exist.
-        KnonikError: the file is not a knonik BC checkpoint, is corrupt, or holds
-            objects other than tensors and plain data.
+        KnonikError: the file is not a knonik BC checkpoint, is corrupt or not a checkpoint
+            at all (any file torch cannot decode: text, random bytes, an empty or truncated
+            file), or holds objects other than tensors and plain data. ``MemoryError`` and
+            ``KeyboardInterrupt`` pass through unchanged.
     """
     path = Path(path)
     if not path.is_file():
@@ -137,7 +139,12 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
             f"({FORMAT}) hold only tensors and plain data; re-create this one with `knonik "
             "train` if it came from an older knonik-torchrl"
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
+    except MemoryError:
+        raise
+    except Exception as exc:  # any decoding failure: not a checkpoint
+        # A file that is not a torch zip archive reaches the legacy pickle reader, which
+        # fails with whatever its garbage decodes to (KeyError, IndexError, TypeError,
+        # AttributeError, UnicodeDecodeError, RuntimeError, EOFError, OSError, ...).
         raise KnonikError(
             f"{str(path)!r} is not a readable checkpoint ({type(exc).__name__}: {exc}); "
             "pass RUN_DIR/best.pt or RUN_DIR/latest.pt written by `knonik train`"

@@ -22,9 +22,16 @@ import numpy as np
 import torch
 
 from knonik_torchrl.metrics.stats import wilson_interval
-from knonik_torchrl.policies import BCTransformerPolicy
+from knonik_torchrl.policies import BCTransformerPolicy, PolicyConfig
 
-__all__ = ["RolloutResult", "EvalResult", "evaluate", "write_video"]
+__all__ = ["RolloutResult", "EvalResult", "evaluate", "write_video", "check_action_dim",
+           "check_observation_keys", "check_task", "check_evaluable", "CAMERA_SIZE"]
+
+#: Side of the rendered cameras unless told otherwise (the data's: 128).
+CAMERA_SIZE = 128
+#: Side of the frames a policy without ``image_size`` takes: :class:`BCTransformerPolicy`
+#: then builds its encoders' spatial softmax for 128 px frames (``image_size or 128``).
+_UNRESIZED_SIDE = 128
 
 
 @dataclass
@@ -202,6 +209,120 @@ def check_action_dim(action_dim: int, *, where: str) -> None:
         )
 
 
+def check_observation_keys(
+    config: PolicyConfig, *, camera_size: int = CAMERA_SIZE, where: str
+) -> None:
+    """Refuse, before a simulator starts, a policy reading observations LIBERO's env lacks.
+
+    Every camera key of ``config`` must be one of the env's cameras, every proprio key one
+    of its low-dim entries with the policy's dim, and a policy without ``image_size``
+    (which takes 128 px frames only) needs ``camera_size`` 128.
+
+    Raises:
+        SchemaMismatchError: a key the env does not provide, or a dim other than the env's
+            (names the keys, what the env provides and the fix).
+        InvalidArgumentError: ``camera_size`` is not the side the policy's encoders take.
+
+    Examples:
+        >>> check_observation_keys(PolicyConfig(), where="ckpt.pt")
+        >>> check_observation_keys(PolicyConfig(image_keys=("front_rgb",)), where="ckpt.pt")
+        Traceback (most recent call last):
+            ...
+        knonik_torchrl.errors.SchemaMismatchError: ckpt.pt: the policy reads camera key(s) ['front_rgb'], which LIBERO's env does not provide; ...
+    """  # noqa: E501
+    from knonik_torchrl.envs.libero import observation_template
+    from knonik_torchrl.errors import InvalidArgumentError, SchemaMismatchError
+
+    env = observation_template(camera_size)
+    cameras = [k for k, v in env.items() if v.dtype == np.uint8 and v.ndim == 3]
+    lowdim = {k: int(v.size) for k, v in env.items() if k not in cameras}
+    provides = (
+        f"it provides cameras {', '.join(cameras)} ({camera_size}x{camera_size}x3 uint8) and "
+        f"low-dim keys {', '.join(f'{k} ({d})' for k, d in lowdim.items())}"
+    )
+    fix = (
+        "LIBERO rollouts can only evaluate a policy trained on these observations: train "
+        f"with --image-keys {','.join(cameras)} and --proprio-keys from the low-dim keys "
+        "above, or with --eval-every 0 on your own keys"
+    )
+    proprio = [(k, int(d)) for k, d in config.proprio_keys]
+    bad_cams = [k for k in config.image_keys if k not in cameras]
+    bad_low = [k for k, _ in proprio if k not in lowdim]
+    if bad_cams or bad_low:
+        parts = [f"{kind} key(s) {keys}" for kind, keys in
+                 (("camera", bad_cams), ("low-dim", bad_low)) if keys]
+        raise SchemaMismatchError(
+            f"{where}: the policy reads {' and '.join(parts)}, which LIBERO's env does not "
+            f"provide; {provides}. {fix}"
+        )
+    for key, dim in proprio:
+        if dim != lowdim[key]:
+            raise SchemaMismatchError(
+                f"{where}: the policy reads low-dim key {key!r} with dim {dim}, but LIBERO's "
+                f"env gives {lowdim[key]}; {provides}. {fix}"
+            )
+    if config.image_size is None and camera_size != _UNRESIZED_SIDE:
+        raise InvalidArgumentError(
+            f"{where}: the policy has no image_size, so its image encoders take "
+            f"{_UNRESIZED_SIDE}x{_UNRESIZED_SIDE} frames, but the cameras would render "
+            f"{camera_size}x{camera_size}; evaluate with --camera-size {_UNRESIZED_SIDE}"
+        )
+
+
+def check_task(task_id: int, *, suite: str, where: str) -> None:
+    """Refuse, before a simulator starts, a suite or task id LIBERO does not have.
+
+    Without LIBERO installed nothing is checked: starting the simulator says so itself.
+
+    Raises:
+        InvalidArgumentError: an unknown suite or a task id outside the suite's tasks
+            (names the suite's range or the known suites).
+    """
+    from knonik_torchrl.envs.libero import task_info
+    from knonik_torchrl.errors import InvalidArgumentError, SimulatorUnavailableError
+
+    try:
+        task_info(task_id, suite=suite)
+    except SimulatorUnavailableError:
+        return
+    except ValueError as exc:
+        raise InvalidArgumentError(
+            f"{where}: {exc}; LIBERO rollouts need a task of the suite: pass --task and "
+            "--suite accordingly"
+        ) from None
+
+
+def check_evaluable(
+    config: PolicyConfig,
+    task_id: int,
+    *,
+    suite: str,
+    where: str,
+    camera_size: int = CAMERA_SIZE,
+    policy_task: int | None = None,
+) -> None:
+    """Every check :func:`evaluate` makes before a simulator starts.
+
+    The action width (:func:`check_action_dim`), the observation keys and camera side
+    (:func:`check_observation_keys`), ``policy_task`` against the policy's task table,
+    then the suite and task id (:func:`check_task`).
+
+    Raises:
+        InvalidArgumentError: actions, camera side, policy task, suite or task id.
+        SchemaMismatchError: observation keys or dims the env does not provide.
+    """
+    from knonik_torchrl.errors import InvalidArgumentError
+
+    check_action_dim(config.action_dim, where=where)
+    check_observation_keys(config, camera_size=camera_size, where=where)
+    if policy_task is not None and not 0 <= policy_task < config.num_tasks:
+        raise InvalidArgumentError(
+            f"{where}: policy task {policy_task} is not in the policy's task table, which "
+            f"holds tasks 0..{config.num_tasks - 1}; pass policy_task=0..{config.num_tasks - 1}"
+        )
+    check_task(task_id, suite=suite, where=where)
+
+
 def evaluate(
     policy: BCTransformerPolicy | str | os.PathLike[str],
     task_id: int,
@@ -211,7 +332,7 @@ def evaluate(
     seed: int = 0,
     max_steps: int = 280,
     suite: str = "libero_object",
-    camera_size: int = 128,
+    camera_size: int = CAMERA_SIZE,
     policy_task: int | None = None,
     video_dir: str | os.PathLike[str] | None = None,
     videos: int = 0,
@@ -246,7 +367,11 @@ def evaluate(
     Raises:
         SimulatorUnavailableError: LIBERO is not installed.
         ValueError: an index outside ``range(rollouts)``.
-        InvalidArgumentError: the policy's action width is not LIBERO's.
+        InvalidArgumentError: the policy's action width is not LIBERO's, its encoders do
+            not take ``camera_size`` frames, ``policy_task`` is outside its task table, or
+            ``suite``/``task_id`` is not a LIBERO task (all before any simulator starts).
+        SchemaMismatchError: the policy reads observation keys (or dims) LIBERO's env does
+            not provide (:func:`check_observation_keys`).
     """
     from knonik_torchrl.trainers.checkpoint import load_checkpoint
 
@@ -255,12 +380,15 @@ def evaluate(
         ckpt = load_checkpoint(policy)
         if policy_task is None:
             policy_task = int(ckpt.get("train_config", {}).get("task", task_id))
-        action_dim = int(ckpt.get("policy_config", {}).get("action_dim", 7))
+        pcfg = PolicyConfig.from_dict(ckpt["policy_config"])
     else:
-        action_dim = policy.config.action_dim
-    check_action_dim(action_dim, where=str(policy) if ckpt is not None else "the policy")
+        pcfg = policy.config
     if policy_task is None:
         policy_task = task_id
+    check_evaluable(  # before any simulator starts
+        pcfg, task_id, suite=suite, camera_size=camera_size, policy_task=policy_task,
+        where=str(policy) if ckpt is not None else "the policy",
+    )
     kwargs: dict[str, Any] = {
         "seed": seed,
         "max_steps": max_steps,

@@ -199,10 +199,14 @@ def _refuse_changed(
 
 
 def _check_task(config: TrainConfig, pcfg: PolicyConfig) -> None:
-    """The task id indexes the policy's task table (and the suite, when evaluating).
+    """The task id indexes the policy's task table; when evaluating, the policy must be one
+    LIBERO's rollouts can run (:func:`~knonik_torchrl.trainers.evaluate.check_evaluable`).
 
     Raises:
-        KnonikError: ``task`` is outside ``0..num_tasks-1`` or the suite's tasks.
+        KnonikError: ``task`` is outside ``0..num_tasks-1``.
+        InvalidArgumentError: evaluating, the actions are not LIBERO's, or the suite or
+            task id is not LIBERO's.
+        SchemaMismatchError: evaluating, the policy reads observations LIBERO's env lacks.
     """
     task = config.task
     if not 0 <= task < pcfg.num_tasks:
@@ -211,20 +215,12 @@ def _check_task(config: TrainConfig, pcfg: PolicyConfig) -> None:
             f"0..{pcfg.num_tasks - 1}; pass --task 0..{pcfg.num_tasks - 1} (or a larger "
             f"--policy-set num_tasks=N)"
         )
-    if config.eval_every > 0 and config.eval_rollouts > 0:  # evaluation needs the suite's
-        from knonik_torchrl.errors import SimulatorUnavailableError
-        from knonik_torchrl.trainers.evaluate import check_action_dim
+    if config.eval_every > 0 and config.eval_rollouts > 0:  # before any training
+        from knonik_torchrl.trainers.evaluate import check_evaluable
 
-        check_action_dim(pcfg.action_dim, where="--eval-every")  # before any training
-
-        try:
-            from knonik_torchrl.envs import task_info
-
-            task_info(task, suite=config.suite)
-        except SimulatorUnavailableError:
-            return  # evaluation says so itself
-        except ValueError as exc:
-            raise KnonikError(f"--task {task}: {exc}; evaluation rolls the task out") from None
+        # what Trainer.evaluate's rollouts need: LIBERO's actions and observation keys, a
+        # task of the suite (without LIBERO installed, evaluation says so itself)
+        check_evaluable(pcfg, task, suite=config.suite, policy_task=task, where="--eval-every")
 
 
 def _seed_all(seed: int) -> None:

@@ -251,6 +251,16 @@ def test_errors_are_explicit():
         KnonikWindowSampler(0)
     with pytest.raises(ValueError, match=re.escape("rank must be in [0, world_size), got rank=2")):
         KnonikWindowSampler(10, rank=2, world_size=2)
+    for kwargs, named in (({"seq_len": 2.5}, "seq_len must be an int, got 2.5 (float)"),
+                          ({"seq_len": True}, "seq_len must be an int, got True"),
+                          ({"seq_len": 4, "frame_stack": 2.0}, "frame_stack must be an int"),
+                          ({"seq_len": 4, "seed": 1.5}, "seed must be an int, got 1.5"),
+                          ({"seq_len": 4, "pool_size": 3.5}, "pool_size must be an int")):
+        with pytest.raises(TypeError, match=re.escape(named)):  # 2.5 was truncated to 2
+            KnonikWindowSampler(**kwargs)
+    with pytest.raises(ValueError, match=re.escape("prefetch_depth must be >= 0, got -1")):
+        KnonikWindowSampler(4, prefetch_depth=-1)
+    assert KnonikWindowSampler(np.int64(4), seed=np.uint32(3)).seq_len == 4  # numpy ints
     with pytest.raises(ValueError, match=re.escape("no window of seq_len=50")):
         KnonikWindowSampler(50, pad=False).sample(FakeStorage(LENGTHS), 2)
     with pytest.raises(

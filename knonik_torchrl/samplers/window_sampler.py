@@ -88,6 +88,21 @@ def _prefetch_hint(storage: Any, shard: RankShard) -> Hint | None:
     return hint
 
 
+def _whole(value: Any, name: str) -> int:
+    """An integer argument (a float such as 2.5 was truncated; bools are refused too)."""
+    import operator
+
+    if isinstance(value, bool):
+        raise TypeError(f"KnonikWindowSampler: {name} must be an int, got {value!r}.")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise TypeError(
+            f"KnonikWindowSampler: {name} must be an int, got {value!r} "
+            f"({type(value).__name__})."
+        ) from None
+
+
 class KnonikWindowSampler(Sampler):
     """Samples windows of ``seq_len`` steps from whole episodes.
 
@@ -204,6 +219,12 @@ class KnonikWindowSampler(Sampler):
         warmup_episodes: int = 1,
     ) -> None:
         rank, world_size = distributed_rank(rank, world_size)
+        seq_len, frame_stack = _whole(seq_len, "seq_len"), _whole(frame_stack, "frame_stack")
+        pool_size = None if pool_size is None else _whole(pool_size, "pool_size")
+        prefetch_depth = None if prefetch_depth is None else _whole(prefetch_depth,
+                                                                    "prefetch_depth")
+        warmup_episodes = _whole(warmup_episodes, "warmup_episodes")
+        seed = None if seed is None else _whole(seed, "seed")
         if seq_len < 1 or frame_stack < 1:
             raise ValueError(
                 f"KnonikWindowSampler: seq_len and frame_stack must be >= 1, got "
@@ -216,6 +237,10 @@ class KnonikWindowSampler(Sampler):
             )
         if pool_size is not None and pool_size < 1:
             raise ValueError(f"KnonikWindowSampler: pool_size must be >= 1, got {pool_size}.")
+        if prefetch_depth is not None and prefetch_depth < 0:
+            raise ValueError(
+                f"KnonikWindowSampler: prefetch_depth must be >= 0, got {prefetch_depth}."
+            )
         if warmup_episodes < 1:
             raise ValueError(
                 f"KnonikWindowSampler: warmup_episodes must be >= 1, got {warmup_episodes}; "

@@ -380,6 +380,8 @@ def test_convert_summary_says_larger_and_export_keeps_demo_names():
     larger = ConvertReport(episodes=1, raw_bytes=900, encoded_bytes=1000).summary()
     assert "(1.11x larger than raw)" in larger and "smaller" not in larger
     assert "(2.0x smaller than raw)" in ConvertReport(raw_bytes=2000, encoded_bytes=1000).summary()
+    resumed = ConvertReport(episodes=0, skipped=4).summary()  # said "0.0x smaller than raw"
+    assert "(nothing encoded)" in resumed and "smaller" not in resumed
     names, notes = _demo_names([(0, {"demo_id": "demo_3"}), (1, {"demo_id": 5}), (2, {})])
     assert names == ["demo_3", "demo_5", "demo_2"] and notes == ["", "", ""]
 

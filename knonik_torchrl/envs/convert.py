@@ -463,7 +463,9 @@ class ConvertReport:
 
     def summary(self) -> str:
         ratio = self.raw_bytes / self.encoded_bytes if self.encoded_bytes else 0.0
-        if not self.encoded_bytes or ratio >= 1:
+        if not self.encoded_bytes:
+            size = "nothing encoded"
+        elif ratio >= 1:
             size = f"{ratio:.1f}x smaller than raw"
         else:
             size = f"{1 / ratio:.2f}x larger than raw"

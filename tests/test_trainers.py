@@ -406,6 +406,12 @@ def test_an_epoch_without_replacement_is_the_samplers_epoch(sources, tmp_path):
 def test_knonik_loader_rejects_hdf5(sources, tmp_path):
     with pytest.raises(KnonikError, match=re.escape("convert it first")):
         train(config(tmp_path, data=str(sources / "task0.hdf5"), loader="knonik"))
+    assert not (tmp_path / "run").exists()  # a refused run leaves no empty RUN_DIR
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "notes.txt").write_text("mine")
+    with pytest.raises(KnonikError, match=re.escape("convert it first")):
+        train(config(tmp_path, data=str(sources / "task0.hdf5"), loader="knonik"))
+    assert (tmp_path / "run" / "notes.txt").read_text() == "mine"  # one it did not make stays
 
 
 class Crash(Exception):

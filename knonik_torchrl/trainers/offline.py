@@ -11,6 +11,7 @@ run is one DDP job (:mod:`knonik_torchrl.trainers.distributed`): rank 0 writes t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -366,13 +367,20 @@ class Trainer:
             self.dist = init_distributed(self.config.device)
             if self.dist is not None:
                 self.device = self.dist.device
+        created = self.is_main and not self.out.exists()
         if self.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
         threads_before = torch.get_num_threads()
         if self.config.num_threads:
             torch.set_num_threads(self.config.num_threads)
         try:
-            self.setup()
+            try:
+                self.setup()
+            except BaseException:
+                if created:  # a refused run leaves no empty RUN_DIR behind
+                    with contextlib.suppress(OSError):
+                        self.out.rmdir()
+                raise
             completed = False
             try:
                 for epoch in range(self.state.next_epoch, self.config.epochs):

@@ -265,6 +265,12 @@ def test_knonik_loader_without_replacement_draws_each_window_once_per_pass(sourc
         finally:
             loader.close()
     assert n == 9 + 13 + 17  # one window per step (padded at episode ends)
+    big = make_loader("knonik", sources["knonik"], batch_size=64, seq_len=5, cache="ram",
+                      without_replacement=True)
+    try:  # fewer windows than a batch: one (short) batch an epoch, as make_dataloader's
+        assert big.epoch_batches == 1
+    finally:
+        big.close()
     assert len(counts[True]) == n and set(counts[True].tolist()) == {3}
     assert counts[False].max() > 3
 

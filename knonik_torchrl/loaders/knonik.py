@@ -173,7 +173,8 @@ class KnonikLoader(LoaderBase):
         The smallest rank's windows // ``batch_size`` (one rank: the dataset's), as
         :func:`~knonik_torchrl.loaders.make_dataloader`'s pass: a trainer epoch of this
         many batches stays within one sampler epoch on every rank, so no window is drawn
-        twice in it. With replacement an epoch is a nominal length the trainer chooses.
+        twice in it. At least 1: fewer windows than one batch give one short batch of
+        them all. With replacement an epoch is a nominal length the trainer chooses.
         """
         if not self.sampler.without_replacement:
             return None
@@ -181,7 +182,7 @@ class KnonikLoader(LoaderBase):
 
         counts = rank_window_counts(self.sampler, self.storage.episode_lengths,
                                     where="make_loader('knonik')")  # fmt: skip
-        return min(counts) // self.batch_size
+        return max(1, min(counts) // self.batch_size)
 
     def _position(self) -> dict[str, Any]:
         return {"sampler": self.sampler.state_dict()}

@@ -400,7 +400,9 @@ def test_epochs_with_warmup_yield_each_window_once_and_resume(lengths, batch, wo
     per_rank = []
     for rank in range(world_size):
         shard = shard_of(lengths, seed=3, rank=rank, world_size=world_size)
-        n = len(shard.windows)
+        n = shard.epoch_windows  # the smallest rank's windows: every rank's epoch as long
+        assert n == min(len(shard_of(lengths, seed=3, rank=r, world_size=world_size).windows)
+                        for r in range(world_size))
         order, schedule, drawn = EpochOrder(), WarmupSchedule(episodes=1), []
         resumed = None
         while len(drawn) < 3 * n:
@@ -413,11 +415,14 @@ def test_epochs_with_warmup_yield_each_window_once_and_resume(lengths, batch, wo
             if resumed is not None:
                 assert window_ids(shard, resumed.draw(shard, None, batch, prefix)) == ids
             drawn += ids
-        for k in range(3):  # each epoch: every window exactly once
-            assert sorted(drawn[k * n : (k + 1) * n]) == list(range(n))
+        for k in range(3):  # each epoch: every window once (a larger rank: n of them)
+            epoch = drawn[k * n : (k + 1) * n]
+            assert len(set(epoch)) == n and set(epoch) <= set(range(len(shard.windows)))
+            if n == len(shard.windows):
+                assert sorted(epoch) == list(range(n))
         k = -(-schedule.batches * batch // n)  # the first epoch begun after the warm-up
-        if k < 3:  # the plain permutation there
-            assert drawn[k * n : (k + 1) * n] == shard.epoch_permutation(k).tolist()
+        if k < 3:  # the plain permutation there (its first n windows)
+            assert drawn[k * n : (k + 1) * n] == shard.epoch_permutation(k)[:n].tolist()
         per_rank.append(set(shard.episodes.tolist()))
     assert sum(len(e) for e in per_rank) == len(set().union(*per_rank))  # disjoint ranks
 

@@ -684,3 +684,45 @@ def test_batch_size_is_checked_and_zero_draws_nothing():
         assert index.shape == (0, 4) and info["mask"].shape == (0, 4)
         assert sampler.sample_windows(storage, 0).shape == (0,)
         assert sampler.state_dict() == before
+
+
+@pytest.mark.parametrize("drop_last", [True, False])
+def test_capped_passes_without_replacement_stay_one_epoch_each(drop_last):
+    """A one-entry pool (max_active_episodes=2) cuts its stream into passes of an epoch's
+    windows. With drop_last the pass's remainder was left in the stream: it opened the
+    next pass, whose boundary slid into the queue's next epoch pass after pass
+    (unique windows per pass 56, 54, 52, 47, 44 of 56)."""
+    storage = FakeStorage(LENGTHS, max_active_episodes=2)
+    n, batch = sum(LENGTHS), 8  # 109 windows: 13 full batches, 5 windows skipped
+    sampler = KnonikWindowSampler(3, seed=1, without_replacement=True, drop_last=drop_last)
+    for _ in range(6):
+        drawn = []
+        while True:
+            drawn += sampler.sample_windows(storage, batch).tolist()
+            if sampler.ran_out:
+                break
+        assert len(set(drawn)) == len(drawn) == (n // batch * batch if drop_last else n)
+
+
+def test_a_larger_ranks_epoch_is_the_smallest_ranks_so_no_pass_repeats_a_window():
+    """Ranks split by episode hold different numbers of windows while a DDP pass is the
+    smallest rank's: a larger rank's pass took the end of its epoch and the start of the
+    next, drawing a window twice. Now every rank's epoch holds the smallest rank's count,
+    as DistributedSampler(drop_last=True) evens ranks out."""
+    from knonik_torchrl.loaders.dataloader import rank_window_counts
+
+    storage = FakeStorage(LENGTHS)
+    samplers = [KnonikWindowSampler(3, seed=4, rank=r, world_size=2, without_replacement=True,
+                                    drop_last=True) for r in range(2)]  # fmt: skip
+    counts = rank_window_counts(samplers[0], storage.episode_lengths)
+    assert len(set(counts)) == 2  # uneven
+    batches = min(counts) // 4
+    for sampler in samplers:
+        seen: list[int] = []
+        for _ in range(4):  # passes of the same length on every rank
+            drawn = np.concatenate([sampler.sample_windows(storage, 4) for _ in range(batches)])
+            assert len(set(drawn.tolist())) == drawn.size  # never a window twice in a pass
+            assert sampler.ran_out  # each pass ends its epoch
+            seen += drawn.tolist()
+        if counts[sampler.rank] > min(counts):  # the windows left out differ by epoch
+            assert min(counts) < len(set(seen)) <= counts[sampler.rank]

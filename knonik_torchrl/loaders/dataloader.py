@@ -209,8 +209,9 @@ class WindowBatchSampler(torch.utils.data.Sampler):
     rank (:func:`rank_window_counts`, computed locally: the split depends only on the
     lengths, the seed and the world size). Like ``DistributedSampler(drop_last=True)``
     this keeps a pass within one epoch on every rank (``without_replacement``: no rank
-    sees a window twice in a pass); a rank with more windows continues its epoch in
-    the next pass (the sampler state carries over), so its epochs span passes. The
+    sees a window twice in a pass): every rank's epoch holds the smallest rank's count
+    of windows (a larger rank leaves the rest of its shuffled windows out, others each
+    epoch). The
     window sampler decides where an epoch ends: :func:`make_dataloader` builds it with
     ``drop_last=True``, so every batch is full and the fewer than ``batch_size``
     windows an epoch has left are skipped (a dataset with fewer windows than one batch

@@ -139,11 +139,17 @@ class EpochOrder:
         return shard.windows.locate(self._next_ids(shard, batch_size, prefix))
 
     def _next_ids(self, shard: RankShard, batch_size: int, prefix: int | None) -> np.ndarray:
-        n = len(shard.windows)
-        if n == 0:
+        n = shard.epoch_windows  # this rank's windows, or fewer: the smallest rank's
+        if len(shard.windows) == 0:
             raise ValueError(
                 f"EpochOrder: the shard holds no window (lengths "
                 f"{shard.lengths[:8].tolist()}); use pad=True or a shorter seq_len."
+            )
+        if n == 0:
+            raise ValueError(
+                "EpochOrder: another rank of the job holds no window, so an epoch, which "
+                "every rank draws alike, holds none: use fewer ranks than episodes with "
+                "windows"
             )
         self.ran_out = False
         if prefix is not None and batch_size < n - self.yielded:
@@ -171,8 +177,8 @@ class EpochOrder:
     def _from_cursor(self, shard: RankShard, count: int) -> np.ndarray:
         """Up to ``count`` windows of this epoch from the cursor on, skipping taken ones."""
         order = shard.epoch_order(self.epoch)
-        n = len(shard.windows)
-        need = min(count, n - self.yielded)
+        n = len(shard.windows)  # the order's density; the epoch ends at epoch_windows
+        need = min(count, shard.epoch_windows - self.yielded)
         parts = []
         while need > 0 and self.cursor < order.slots:
             # about ``n / slots`` of the slots hold a window: scan a little more than that

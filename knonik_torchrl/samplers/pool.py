@@ -185,13 +185,22 @@ class ActivePoolOrder:
         left = windows - self.pass_drawn
         return batch_size if drop_last and windows >= batch_size else min(batch_size, left)
 
-    def end_pass(self, drawn: int, windows: int, batch_size: int, drop_last: bool) -> None:
+    def end_pass(self, drawn: int, windows: int, batch_size: int, drop_last: bool) -> int:
         """Count a batch of ``drawn`` windows (:meth:`pass_batch`'s); set :attr:`ran_out`
-        when it ended the pass (``drop_last``: when the next would not be full)."""
+        when it ended the pass (``drop_last``: when the next would not be full).
+
+        Returns the windows the pass has left that ``drop_last`` skips: the caller draws
+        and drops them, so that every pass consumes an epoch's worth of the stream (left
+        in it, they opened the next pass, which then slid further into the queue's next
+        epoch pass after pass, repeating windows within a pass).
+        """
         self.pass_drawn += drawn
-        self.ran_out = epoch_done(windows - self.pass_drawn, batch_size, drop_last)
-        if self.ran_out:
-            self.pass_drawn = 0
+        left = windows - self.pass_drawn
+        self.ran_out = epoch_done(left, batch_size, drop_last)
+        if not self.ran_out:
+            return 0
+        self.pass_drawn = 0
+        return max(left, 0) if drop_last else 0
 
     def restart(self) -> None:
         """Empty the pool (the storage changed); the queue goes on where it was."""

@@ -84,6 +84,14 @@ class RankShard:
         self.mean_length = float(lengths.mean()) if lengths.size else 0.0
         #: windows over this rank's episodes (flat window ids the orders draw).
         self.windows = WindowIndex(self.lengths, seq_len, frame_stack=frame_stack, pad=pad)
+        #: windows an epoch yields on every rank: the smallest rank's count, as
+        #: ``DistributedSampler(drop_last=True)`` evens ranks out (a larger rank's epoch
+        #: leaves the rest of its shuffled windows out, others each epoch); one rank: all.
+        self.epoch_windows = len(self.windows)
+        if world_size > 1:
+            per_episode = self.index.counts
+            self.epoch_windows = int(min(
+                per_episode[split[r::world_size]].sum() for r in range(world_size)))
         self._queues: dict[int, np.ndarray] = {}
         self._visits: dict[tuple[int, int], np.ndarray] = {}
         self._epoch: tuple[int, SeededBijection] | None = None

@@ -366,13 +366,15 @@ class KnonikWindowSampler(Sampler):
         self._last_draw = (int(batch_size), capacity is not None)
         if capacity is not None:
             self._order.ran_out = False
-            pool, windows = self._active_pool, len(shard.windows)
+            pool, windows = self._active_pool, shard.epoch_windows
             passes = isinstance(self._order, EpochOrder)  # an epoch's worth per pass
             count = pool.pass_batch(windows, batch_size, self.drop_last) if passes else batch_size
             sub_eps, anchors = pool.draw(shard, self._np_rng, count, capacity, self._schedule,
                                          hint)  # fmt: skip
             if passes:
-                pool.end_pass(count, windows, batch_size, self.drop_last)
+                skipped = pool.end_pass(count, windows, batch_size, self.drop_last)
+                if skipped:  # drop_last: the pass's remainder is drawn and dropped
+                    pool.draw(shard, self._np_rng, skipped, capacity, self._schedule, hint)
             return shard, sub_eps, anchors
         self._active_pool.ran_out = False
         if self._schedule.warming and not self.shuffle:
@@ -400,7 +402,8 @@ class KnonikWindowSampler(Sampler):
         return shard.index.window_id(shard.episodes[sub_eps], anchors)
 
     def sampleable_count(self, storage: Any) -> int:
-        """Windows this rank draws from in ``storage``: one epoch's worth.
+        """Windows this rank draws from in ``storage`` (its share; an epoch without
+        replacement draws the smallest rank's count of them on every rank).
 
         0 for an empty storage. What ``make_dataloader`` divides by the batch size for
         the batches of a pass.
@@ -434,7 +437,7 @@ class KnonikWindowSampler(Sampler):
         shard = self._shard
         if shard is None or size <= 0 or not isinstance(self._order, EpochOrder):
             return endless
-        n = len(shard.windows)
+        n = shard.epoch_windows
         left = n - (self._active_pool.pass_drawn if pooled else self._order.yielded)
         if self.drop_last and n >= size:
             return max(0, left) // size

@@ -131,3 +131,18 @@ def test_episode_with_ffv1_reads_back_from_its_header(tmp_path):
     assert np.array_equal(ds.read_episode(0)["cam"], frames)
     _, arrays = read_episode_file(tmp_path / "ds" / ds.episode(0).file)
     assert np.array_equal(arrays["cam"], frames)
+
+
+@pytest.mark.parametrize("dtype, channels", [("uint16", None), ("uint8", None), ("uint8", 3)],
+                         ids=["depth16", "gray8", "rgb"])
+def test_ffv1_codes_frames_larger_than_352x288(dtype, channels):
+    """FFmpeg's FFV1 encoder refuses one slice above 352x288 (ENOSYS): a 640x480 depth
+    camera failed the -fast presets and fell back to zstd in lossless; the refused count
+    now becomes the encoder's choice."""
+    rng = np.random.default_rng(0)
+    shape = (2, 480, 640) if channels is None else (2, 480, 640, channels)
+    high = 4096 if dtype == "uint16" else 256
+    frames = rng.integers(0, high, shape).astype(dtype)
+    frames[:, :240] = frames[:, :1]  # some structure: the coder's contexts adapt
+    codec = FFV1()
+    assert np.array_equal(codec.decode(codec.encode(frames), ArraySpec.of(frames)), frames)

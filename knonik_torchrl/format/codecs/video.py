@@ -238,6 +238,35 @@ class _Video(Codec):
     def color_range(self) -> int | None:
         return None
 
+    def fallback_options(self, options: dict[str, str]) -> dict[str, str] | None:
+        """Options to retry with when the encoder refuses ``options`` for a frame size
+        (``None``: none; the error stands). The bitstream records what was used."""
+        return None
+
+    def _encode_frames(
+        self, padded: np.ndarray, pix_fmt: str, options: dict[str, str]
+    ) -> tuple[list[bytes], bytes]:
+        """``(packets, extradata)`` of ``padded`` encoded with ``options``."""
+        av = _av()
+        height, width = padded.shape[1], padded.shape[2]
+        cc = av.CodecContext.create(self.encoder, "w")
+        cc.width, cc.height, cc.pix_fmt = width, height, pix_fmt
+        cc.time_base = Fraction(1, 20)
+        cc.framerate = Fraction(20, 1)
+        cc.thread_count = 1
+        if self.color_range() is not None:
+            cc.color_range = self.color_range()
+        gop = self.gop_size(len(padded))
+        if gop is not None:
+            cc.gop_size = gop
+        cc.options = options
+        packets: list[bytes] = []
+        for i, frame in enumerate(self.to_frames(padded, pix_fmt)):
+            frame.pts = i
+            packets.extend(bytes(p) for p in cc.encode(frame))
+        packets.extend(bytes(p) for p in cc.encode(None))
+        return packets, bytes(cc.extradata or b"")
+
     # -- codec --------------------------------------------------------------
     def encode(self, data: np.ndarray) -> bytes:
         av = _av()
@@ -246,24 +275,15 @@ class _Video(Codec):
         padded = _pad_even(data)
         height, width = padded.shape[1], padded.shape[2]
         pix_fmt = self.pix_fmt(spec)
+        options = self.options()
         try:
-            cc = av.CodecContext.create(self.encoder, "w")
-            cc.width, cc.height, cc.pix_fmt = width, height, pix_fmt
-            cc.time_base = Fraction(1, 20)
-            cc.framerate = Fraction(20, 1)
-            cc.thread_count = 1
-            if self.color_range() is not None:
-                cc.color_range = self.color_range()
-            gop = self.gop_size(len(data))
-            if gop is not None:
-                cc.gop_size = gop
-            cc.options = self.options()
-            packets: list[bytes] = []
-            for i, frame in enumerate(self.to_frames(padded, pix_fmt)):
-                frame.pts = i
-                packets.extend(bytes(p) for p in cc.encode(frame))
-            packets.extend(bytes(p) for p in cc.encode(None))
-            extradata = bytes(cc.extradata or b"")
+            try:
+                packets, extradata = self._encode_frames(padded, pix_fmt, options)
+            except av.FFmpegError:
+                fallback = self.fallback_options(options)
+                if fallback is None:
+                    raise
+                packets, extradata = self._encode_frames(padded, pix_fmt, fallback)
         except (av.FFmpegError, ValueError) as exc:
             raise CodecError(
                 f"codec {self.name!r} ({self.encoder}): cannot encode {spec}: {exc}"
@@ -605,6 +625,13 @@ class FFV1(_Video):
     def options(self) -> dict[str, str]:
         opts = {"level": str(self.level), "coder": self.coder, "context": "1", "slicecrc": "0"}
         return {**opts, "slices": str(self.slices)} if self.slices else opts
+
+    def fallback_options(self, options: dict[str, str]) -> dict[str, str] | None:
+        """FFmpeg's FFV1 encoder takes only some slice counts per frame size (frames over
+        352x288 need 4 or more): a refused count becomes the encoder's choice."""
+        if "slices" not in options:
+            return None
+        return {k: v for k, v in options.items() if k != "slices"}
 
     def gop_size(self, frames: int) -> int:
         return self.gop or max(frames, 1)

@@ -625,3 +625,30 @@ def test_deferred_copies_fill_the_batches_when_run_and_only_in_that_thread(stora
     after = storage.get(index)  # copies inside get() again
     assert len(copies) == 1 and torch.equal(after["obs", "agentview_rgb"], want)
     pickle.loads(pickle.dumps(storage)).close()  # the per-thread state is not pickled
+
+
+@pytest.mark.parametrize("cache", ["ram", "mmap"])
+def test_every_format_dtype_comes_back_as_its_torch_dtype(tmp_path, cache):
+    """uint64 (a timestamp in ns, say) is a format dtype and a torch one: the storage
+    refused it at the first sample() ("cannot hold arrays of dtype uint64")."""
+    ts = np.arange(12, dtype=np.uint64) + np.uint64(2**63 + 5)
+    arrays = {
+        "u64": ts, "u32": ts.astype(np.uint32), "u16": ts.astype(np.uint16),
+        "i8": np.arange(12, dtype=np.int8), "b": np.arange(12) % 2 == 0,
+        "f16": np.linspace(0, 1, 12, dtype=np.float16),
+    }
+    with DatasetWriter(tmp_path / "ds") as w:
+        for part in (slice(0, 6), slice(6, 12)):
+            w.add_episode({k: v[part] for k, v in arrays.items()})
+    storage = KnonikStorage(tmp_path / "ds", cache=cache, cache_dir=tmp_path / "cache",
+                            float_dtype=None)
+    try:
+        got = storage[torch.tensor([0, 7, 11])]
+        for key, value in arrays.items():
+            assert got[key].numpy().tolist() == value[[0, 7, 11]].tolist(), key
+        batch = TensorDictReplayBuffer(storage=storage, batch_size=4,
+                                       sampler=KnonikWindowSampler(3, seed=0)).sample()
+        assert batch["u64"].dtype == torch.uint64 and batch["u64"].shape == (4, 3)
+        assert set(batch["u64"].numpy().ravel().tolist()) <= set(ts.tolist())
+    finally:
+        storage.close()

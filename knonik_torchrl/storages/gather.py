@@ -385,6 +385,7 @@ _DTYPES = {
     np.dtype("int32"): torch.int32,
     np.dtype("uint32"): torch.uint32,
     np.dtype("int64"): torch.int64,
+    np.dtype("uint64"): torch.uint64,
     np.dtype("float16"): torch.float16,
     np.dtype("float32"): torch.float32,
     np.dtype("float64"): torch.float64,

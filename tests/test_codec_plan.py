@@ -305,6 +305,15 @@ def test_user_plan_and_cli(sources, tmp_path, capsys):
         convert(sources / "one", tmp_path / "bad", codec_plan={"obs/agentview": ["ffv1"]},
                 progress=False)  # fmt: skip
     assert not (tmp_path / "bad").exists()
+    # a lossy preset still stores non-camera keys exactly: a lossy chain for one was
+    # refused only at encode, after the new destination had recorded the plan (so every
+    # later run, --codec-plan auto included, failed on it)
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "codec plan: key 'actions': the codec plan's chain x264(crf=18.0,")) as info:
+        convert(sources / "one", tmp_path / "bad", preset="lossy",
+                codec_plan={"actions": ["x264"]}, progress=False)  # fmt: skip
+    assert "every preset stores it bit-exact; nothing was written" in str(info.value)
+    assert not (tmp_path / "bad").exists()
     with pytest.raises(SystemExit):  # a usage error, before any work
         main(["convert", str(sources / "one"), str(tmp_path / "bad"), "--codec-plan", "fast"])
     assert "argument --codec-plan: --codec-plan 'fast': expected auto or search" in (

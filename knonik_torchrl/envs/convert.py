@@ -67,6 +67,7 @@ from knonik_torchrl.envs.convert_sources import (
 )
 from knonik_torchrl.envs.engines import check_engine
 from knonik_torchrl.errors import (
+    CodecError,
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
@@ -182,25 +183,38 @@ def _check_plan_keys(
     plan: CodecPlan | None,
     sources: Sequence[tuple[Any, dict[str, Any], bool]],
     schema: Mapping[str, Any] | None,
+    preset: Any = None,
 ) -> None:
-    """Refuse a given codec plan naming a key the sources lack, before anything is written.
+    """Refuse a given codec plan naming a key the sources lack, or planning a lossy chain
+    for a key ``preset`` stores bit-exact, before anything is written (the plan would be
+    recorded in a new destination, and every later run would fail on it).
 
     Raises:
-        InvalidArgumentError: names the unknown keys and the keys the sources have.
+        InvalidArgumentError: names the unknown keys and the keys the sources have, or
+            the key, its chain and the fix.
     """
     if plan is None or not plan.chains or not sources:
         return
     first = sources[0][0]
-    if schema:
-        keys, where = set(schema), "the destination dataset"
-    elif first.kind == "hdf5":
+    if first.kind == "hdf5":
         scan = hdf5.scan_file(first.path)
-        keys = set(next(d for d in scan.demos if d.name == first.item).specs)
+        specs = dict(next(d for d in scan.demos if d.name == first.item).specs)
         where = f"{first.path!r} {first.item}"
     else:
-        from knonik_torchrl.format import Dataset
+        from knonik_torchrl.format import ArraySpec, Dataset
 
-        keys, where = set(Dataset(first.path).schema), repr(first.path)
+        specs = {k: ArraySpec(s.dtype, (1, *s.shape))
+                 for k, s in Dataset(first.path).schema.items()}  # fmt: skip
+        where = repr(first.path)
+    keys = set(specs)
+    if schema:
+        keys, where = set(schema), "the destination dataset"
+    if preset is not None:
+        for key in sorted(set(plan.chains) & set(specs)):
+            try:
+                preset.policy_for(key, specs[key])
+            except CodecError as exc:
+                raise InvalidArgumentError(f"codec plan: {exc}; nothing was written") from None
     unknown = sorted(set(plan.chains) - keys)
     if unknown:
         raise InvalidArgumentError(
@@ -611,7 +625,7 @@ def convert(
         bar.close()
         raise
     if codec_plan != "auto":  # a given plan: its keys must be the sources' (typos)
-        _check_plan_keys(run.plan, sources, schema)
+        _check_plan_keys(run.plan, sources, schema, run.preset)
     report.codec_plan = None if run.plan is None else run.plan.to_json()
     if writer is None:  # a new dataset records the plan in its manifest (preset_config)
         writer = DatasetWriter(dstp, preset=run.preset, **remote)

@@ -127,8 +127,11 @@ class StreamPolicy:
         """Whether :meth:`encode` tries several candidates (what a codec plan saves)."""
         return self.select == "smallest" and len(self.candidates) > 1
 
-    def planned(self, key: str, chain: Sequence[Codec]) -> StreamPolicy:
+    def planned(self, key: str, chain: Sequence[Codec], *, camera: bool = True) -> StreamPolicy:
         """``chain`` first, then this policy's other candidates in order (``select="first"``).
+
+        ``camera``: the key is an RGB camera stream, which a lossy preset may code lossy
+        (the refusal then suggests one); other streams are bit-exact in every preset.
 
         Raises:
             CodecError: ``chain`` is lossy and this policy is lossless (a plan cannot
@@ -136,10 +139,11 @@ class StreamPolicy:
         """
         chain = tuple(chain)
         if self.lossless and not chain_is_lossless(chain):
+            fix = " or use a lossy preset" if camera else "; every preset stores it bit-exact"
             raise CodecError(
                 f"key {key!r}: the codec plan's chain {_name(chain)} is lossy, but the preset "
                 "stores this key bit-exact; plan a lossless chain for it (e.g. "
-                f"{_name(self.candidates[0])}) or use a lossy preset"
+                f"{_name(self.candidates[0])}){fix}"
             )
         rest = tuple(c for c in self.candidates if c != chain)
         return StreamPolicy((chain, *rest), select="first")
@@ -446,7 +450,8 @@ class Preset:
         """The policy for ``key``: :meth:`base_policy`, led by the plan's chain if planned."""
         policy = self.base_policy(key, spec)
         if self.plan is not None and key in self.plan.chains:
-            return policy.planned(key, self.plan.chains[key])
+            camera = key not in self.keys and stream_kind(spec) == "rgb"
+            return policy.planned(key, self.plan.chains[key], camera=camera)
         return policy
 
     def with_plan(self, plan: CodecPlan | None) -> Preset:

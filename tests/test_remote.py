@@ -383,3 +383,86 @@ def test_clear_errors_for_bad_urls_and_options(tmp_path):
         with pytest.raises(DependencyUnavailableError,
                            match=re.escape("pip install 'knonik-torchrl[gcs]'")):
             Dataset("gs://bucket/ds")
+
+
+# -- commits that race a fold, and index writes whose outcome the client misreports ----------
+def _tiny_writes(url: str, n: int) -> None:
+    enc = encode_episode({"x": np.zeros((1, 2), np.float32)}, preset=FAST)
+    with DatasetWriter(url, preset=FAST) as w:
+        for i in range(n):
+            w.add_encoded(enc, metadata={"i": i})
+
+
+def test_an_append_racing_a_fold_is_retried_not_lost(tmp_path):
+    """B read the index; A's 16th commit folded the segments and removed them (its own
+    claim among them), so B's claim of that generation succeeded and its fold read
+    removed segments: an internal _Vanished escaped and B's episode was lost."""
+    url = f"memory://knonik-tests/{tmp_path.name}-race"
+    _tiny_writes(url, 15)
+    enc = encode_episode({"x": np.ones((1, 2), np.float32)}, preset=FAST)
+    a = DatasetWriter(url, preset=FAST, append=True)
+    b = DatasetWriter(url, preset=FAST, append=True)
+    put, fired = b._fs.write_atomic, []
+
+    def slow_put(file, data):  # while B PUTs its episode object, A commits (and folds)
+        if "/episodes/" in file and not fired:
+            fired.append(a.add_encoded(enc, metadata={"who": "A"}))
+        return put(file, data)
+
+    b._fs.write_atomic = slow_put  # type: ignore[method-assign]
+    assert b.add_encoded(enc, metadata={"who": "B"}) == 16 and fired == [15]
+    ds = Dataset(url)
+    assert [ds.episode(i).metadata.get("who") for i in (15, 16)] == ["A", "B"]
+    for i in range(len(ds)):
+        ds.verify_episode(i)
+
+
+def test_an_index_write_that_landed_despite_an_error_keeps_the_dataset_whole(tmp_path):
+    """An upload can reach the store while the client reports an error (a read timeout
+    after the PUT): the commit removed the segment (and episode) the new index listed,
+    and no episode could be read any more."""
+    from knonik_torchrl.errors import ObjectStoreConnectionError
+
+    url = f"memory://knonik-tests/{tmp_path.name}-ambiguous"
+    _tiny_writes(url, 3)
+    enc = encode_episode({"x": np.ones((1, 2), np.float32)}, preset=FAST)
+    w = DatasetWriter(url, preset=FAST, append=True)
+    put = w._fs.write_atomic
+
+    def landed_then_failed(file, data):
+        put(file, data)
+        if file.endswith("/manifest.json"):
+            raise ObjectStoreConnectionError(f"{file}: read timeout after the upload")
+
+    w._fs.write_atomic = landed_then_failed  # type: ignore[method-assign]
+    assert w.add_encoded(enc, metadata={"i": 3}) == 3  # it landed: the commit stands
+    ds = Dataset(url)
+    assert len(ds) == 4 and ds.episode(3).metadata == {"i": 3}
+    for i in range(4):
+        ds.verify_episode(i)
+    # the index can be read back neither: nothing is removed, and the error says why
+    read = w._fs.read_bytes
+
+    def unreadable(file, *args):
+        if file.endswith("/manifest.json") and fired:
+            raise ObjectStoreConnectionError(f"{file}: connection reset")
+        return read(file, *args)
+
+    fired: list[int] = []
+
+    def landed_then_gone(file, data):
+        put(file, data)
+        if file.endswith("/manifest.json"):
+            fired.append(1)
+            raise ObjectStoreConnectionError(f"{file}: read timeout after the upload")
+
+    w._fs.write_atomic = landed_then_gone  # type: ignore[method-assign]
+    w._fs.read_bytes = unreadable  # type: ignore[method-assign]
+    with pytest.raises(ObjectStoreConnectionError) as info:
+        w.add_encoded(enc, metadata={"i": 4})
+    assert "whether this commit landed is unknown; nothing it wrote was removed" in "".join(
+        info.value.__notes__)
+    ds = Dataset(url)
+    assert len(ds) == 5 and ds.episode(4).metadata == {"i": 4}
+    for i in range(5):
+        ds.verify_episode(i)

@@ -96,6 +96,7 @@ from knonik_torchrl.format.manifest_log import (
     commit,
     document_at,
     load_document,
+    outcome_unknown,
     read_index,
     remove_unlisted_segments,
     upgrade,
@@ -1277,8 +1278,8 @@ class DatasetWriter:
             return _commit_unlocked(
                 self._fs, self.path, attempt, "cannot commit an episode (none was added)"
             )
-        except BaseException:
-            if written and not committed:
+        except BaseException as exc:
+            if written and not committed and not outcome_unknown(exc):
                 with contextlib.suppress(OSError):
                     self._fs.remove(join(self.path, written[0]))
             raise

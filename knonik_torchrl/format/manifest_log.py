@@ -438,6 +438,31 @@ def _compact(
     return {**index, "generation": generation, "segments": segments}, obsolete
 
 
+def _index_is(fs: FileSystem, path: str, new: Mapping[str, Any]) -> bool | None:
+    """Whether the index now on the store is ``new`` (``None``: it cannot be read)."""
+    try:
+        current = read_index(fs, path)
+    except Exception:  # noqa: BLE001 - any failure to read back: the outcome is unknown
+        return None
+    return current.get("generation") == new["generation"] and (
+        current.get("segments") == new["segments"])
+
+
+def _mark_unknown(exc: BaseException, path: str) -> None:
+    exc.knonik_commit_unknown = True  # type: ignore[attr-defined]
+    exc.add_note(
+        f"{path}: the manifest index write failed and the index cannot be read back, so "
+        "whether this commit landed is unknown; nothing it wrote was removed. Reopen the "
+        "dataset to see (files it does not list are removed by later writers)"
+    )
+
+
+def outcome_unknown(exc: BaseException) -> bool:
+    """Whether ``exc`` (raised by :func:`commit`) left the commit's outcome unknown: its
+    files were kept, since the index may list them."""
+    return bool(getattr(exc, "knonik_commit_unknown", False))
+
+
 def commit(
     fs: FileSystem,
     path: str,
@@ -477,8 +502,25 @@ def commit(
             "num_episodes": first + count,
             "segments": [*index["segments"], seg],
         }
-        new, obsolete = _compact(fs, path, new, fanout, written)
-        fs.write_atomic(join(path, MANIFEST), dumps_json(new).encode("utf-8"))
+        try:
+            new, obsolete = _compact(fs, path, new, fanout, written)
+        except _Vanished:
+            if not exclusive:
+                raise
+            # another writer folded (and removed) these segments after this one read the
+            # index, freeing the claim it had made: the claim is lost, read again
+            raise CommitConflict(seg["file"], generation) from None
+        try:
+            fs.write_atomic(join(path, MANIFEST), dumps_json(new).encode("utf-8"))
+        except BaseException as exc:
+            landed = _index_is(fs, path, new)
+            if landed is None:  # a store's error after the upload may have landed it
+                _mark_unknown(exc, path)
+                written.clear()  # they may be listed now: nothing is removed
+                raise
+            if not landed:
+                raise
+            # it landed although the client reported an error: the commit stands
     except BaseException:
         for rel in written:
             fs.remove(join(path, rel))

@@ -334,6 +334,14 @@ def test_cli_convert_to_s3_then_verify_deep(s3_bucket, tmp_path, episode_factory
     assert "converted 0 episodes (2 already present)" in capsys.readouterr().out
     assert main(["convert", url, str(tmp_path / "back"), *options]) == 2  # SRC is local
     assert f"{url!r}: convert reads its source from a local path" in capsys.readouterr().err
+    # a prefix holding other objects is refused, as a non-empty local directory is
+    fs = FsspecFileSystem("s3", s3_bucket.storage_options)
+    other = s3_bucket.url("other")
+    fs.write_atomic(f"{other}/important.txt", b"mine")
+    assert main(["convert", str(src), other, "--preset", FAST, *options]) == 2
+    assert (f"{other!r} is not a Knonik dataset (no manifest.json) and is not empty: it "
+            "holds ['important.txt']") in capsys.readouterr().err  # fmt: skip
+    assert fs.listdir(other) == ["important.txt"]
     assert main(["score", url, "--write", "--allow-failed", *options]) == 0
     assert main(["annotate", url, *options]) == 0
     scored = Dataset(url, storage_options=s3_bucket.storage_options).episode(1).metadata

@@ -60,6 +60,7 @@ from knonik_torchrl.envs.convert_sources import (
     ResumeIndex,
     check_demo,
     check_destination,
+    check_remote_destination,
     check_schema,
     demo_key,
     step_specs,
@@ -596,6 +597,8 @@ def convert(
         )
     if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
         check_destination(dstp)
+    else:
+        check_remote_destination(dstp, storage_options)
     existing, writer = None, None
     if is_dataset(dstp, **remote):
         existing = Dataset(dstp, **remote)

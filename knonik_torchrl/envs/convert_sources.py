@@ -41,6 +41,7 @@ __all__ = [
     "check_demo",
     "demo_key",
     "check_destination",
+    "check_remote_destination",
     "check_schema",
     "with_context",
 ]
@@ -120,6 +121,34 @@ def check_destination(dst: Path) -> None:
         raise DatasetExistsError(
             f"{str(dst)!r} cannot be created: {str(parent)!r} is a file, not a directory; "
             "choose a destination inside a directory"
+        )
+
+
+def check_remote_destination(url: str, storage_options: Mapping[str, Any] | None) -> None:
+    """:func:`check_destination` for a URL: a dataset, or a prefix holding nothing (an
+    object store has no empty directories) or only a crashed creation's leftovers.
+
+    Raises:
+        DatasetExistsError: the prefix holds objects and no manifest; names them.
+    """
+    from knonik_torchrl.errors import EpisodeNotFoundError
+    from knonik_torchrl.format import MANIFEST, is_dataset
+    from knonik_torchrl.format.io import get_filesystem
+
+    if is_dataset(url, storage_options=storage_options):
+        return
+    fs, path = get_filesystem(url, storage_options)
+    try:
+        names = fs.listdir(path)
+    except EpisodeNotFoundError:
+        return  # nothing there yet
+    held = sorted(n for n in names if not _dataset_leftover(n))
+    if held:
+        more = f" and {len(held) - 5} more" if len(held) > 5 else ""
+        raise DatasetExistsError(
+            f"{url!r} is not a Knonik dataset (no {MANIFEST}) and is not empty: it holds "
+            f"{held[:5]}{more}; convert into a new or empty prefix, or move those objects "
+            "away"
         )
 
 

@@ -463,3 +463,19 @@ def test_resumed_run_sees_the_batches_it_would_have_seen(kind, sources, tmp_path
     got = load_policy(tmp_path / "run" / "latest.pt")[0].state_dict()
     for key, value in got.items():
         torch.testing.assert_close(value, want[key], msg=key)
+
+
+def test_written_configs_hold_no_storage_credentials(tmp_path):
+    """`knonik train --storage-options` put the key and secret into metrics.json and
+    every checkpoint's train_config (TrainConfig.to_dict)."""
+    options = {"endpoint_url": "http://127.0.0.1:9000", "key": "AKIA-ID", "secret": "s3cr3t",
+               "client_kwargs": {"region_name": "eu-west-1", "aws_session_token": "sess10n-t0ken"}}
+    cfg = config(tmp_path, loader_kwargs={"storage_options": options, "cache": "ram"})
+    written = cfg.to_dict()
+    text = json.dumps(written)
+    assert "s3cr3t" not in text and "AKIA-ID" not in text and "sess10n-t0ken" not in text
+    assert written["loader_kwargs"]["storage_options"] == {
+        "endpoint_url": "http://127.0.0.1:9000", "key": "<redacted>", "secret": "<redacted>",
+        "client_kwargs": {"region_name": "eu-west-1", "aws_session_token": "<redacted>"}}
+    assert written["loader_kwargs"]["cache"] == "ram"
+    assert cfg.loader_kwargs["storage_options"]["secret"] == "s3cr3t"  # the run still has it

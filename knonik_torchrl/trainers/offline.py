@@ -125,9 +125,38 @@ class TrainConfig:
     progress: bool = True
 
     def to_dict(self) -> dict[str, Any]:
+        """The config as plain data (``metrics.json``, checkpoints): storage options keep
+        only values known not to be secrets (credentials are never written)."""
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
+        options = d["loader_kwargs"].get("storage_options")
+        if options is not None:
+            d["loader_kwargs"]["storage_options"] = redact_storage_options(options)
         return d
+
+
+#: storage option names whose values are kept in written configs (no credentials)
+_PUBLIC_OPTIONS = frozenset({"endpoint_url", "anon", "region", "region_name", "use_ssl",
+                             "requester_pays", "client_kwargs", "config_kwargs", "project",
+                             "account_name", "connect_timeout", "read_timeout", "retries",
+                             "max_attempts", "mode", "signature_version", "addressing_style",
+                             "s3"})
+
+
+def redact_storage_options(options: Any) -> Any:
+    """``options`` with every value not named in a known non-secret option replaced by
+    ``"<redacted>"`` (nested mappings: the same rule).
+
+    Examples:
+        >>> redact_storage_options({"endpoint_url": "http://s3", "key": "AK", "secret": "S",
+        ...                         "client_kwargs": {"region_name": "eu", "token": "T"}})
+        {'endpoint_url': 'http://s3', 'key': '<redacted>', 'secret': '<redacted>', 'client_kwargs': {'region_name': 'eu', 'token': '<redacted>'}}
+    """  # noqa: E501
+    if not isinstance(options, Mapping):
+        return "<redacted>"
+    return {k: (redact_storage_options(v) if isinstance(v, Mapping) and k in _PUBLIC_OPTIONS
+                else v if k in _PUBLIC_OPTIONS else "<redacted>")
+            for k, v in options.items()}  # fmt: skip
 
 
 def cosine_lr(epoch: int, epochs: int, base: float, eta_min: float) -> float:

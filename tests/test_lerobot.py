@@ -30,6 +30,7 @@ from knonik_torchrl.errors import (
     CorruptEpisodeError,
     DatasetExistsError,
     EpisodeNotFoundError,
+    InvalidArgumentError,
     InvalidEpisodeError,
     SchemaMismatchError,
     UnsupportedFormatVersionError,
@@ -702,3 +703,14 @@ def test_default_export_crf_is_lerobots_unless_the_frames_came_from_lerobot(
     export_lerobot(tmp_path / "back", tmp_path / "again", progress=False)
     export_lerobot(knonik_source, tmp_path / "fixed", crf=25, progress=False)
     assert seen == [30, lerobot_export.REENCODE_CRF, 25]
+
+
+def test_export_of_a_url_names_the_url_as_given(tmp_path, capsys):
+    """Path() turned s3://bucket/ds into s3:/bucket/ds, and the error said that path was
+    no Knonik dataset."""
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "'s3://bucket/ds': export-lerobot reads a dataset from a local path")):
+        export_lerobot("s3://bucket/ds", tmp_path / "out")
+    assert main(["export-lerobot", "s3://bucket/ds", str(tmp_path / "out")]) == 2
+    assert "'s3://bucket/ds': export-lerobot reads" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

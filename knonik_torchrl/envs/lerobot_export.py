@@ -438,8 +438,15 @@ def export_lerobot(
     """
     from tqdm import tqdm
 
+    from knonik_torchrl.errors import InvalidArgumentError
     from knonik_torchrl.format import MANIFEST, Dataset, is_dataset
+    from knonik_torchrl.format.io import is_url
 
+    if is_url(dataset):  # Path() would turn s3://b/ds into s3:/b/ds
+        raise InvalidArgumentError(
+            f"{os.fspath(dataset)!r}: export-lerobot reads a dataset from a local path; "
+            "copy the dataset to local disk first (or convert it there with knonik convert)"
+        )
     srcp, dstp = Path(dataset), Path(dst)
     if not is_dataset(srcp):
         raise EpisodeNotFoundError(f"{str(srcp)!r} is not a Knonik dataset (no {MANIFEST}); "

@@ -146,6 +146,22 @@ def test_knonik_source_with_demo_ids_that_are_not_integers(tmp_path):
     assert again.episodes == 0 and len(Dataset(tmp_path / "dst")) == 4
 
 
+def test_a_knonik_sources_quarantine_follows_its_episodes(libero_dir, tmp_path):
+    """Converting a curated dataset (lossless -> lossy for training) dropped its
+    quarantine list, so the episodes curated out were trained on again."""
+    convert(libero_dir, tmp_path / "a", preset="lossless", progress=False)
+    a = Dataset(tmp_path / "a")
+    a.update_quarantine(add=[1, 3])
+    convert(tmp_path / "a", tmp_path / "b", preset="lossless", progress=False)
+    b = Dataset(tmp_path / "b")
+    assert b.quarantined == {1, 3}
+    assert [b.episode(i).metadata["demo_id"] for i in sorted(b.quarantined)] == [
+        a.episode(i).metadata["demo_id"] for i in (1, 3)]
+    a.update_quarantine(add=[0], remove=[3])  # resumed: entries are added, none released
+    assert convert(tmp_path / "a", tmp_path / "b", preset="lossless", progress=False).episodes == 0
+    assert Dataset(tmp_path / "b").quarantined == {0, 1, 3}
+
+
 def test_errors(tmp_path):
     with pytest.raises(EpisodeNotFoundError, match=re.escape("does not exist")):
         convert(tmp_path / "missing", tmp_path / "out", progress=False)

@@ -635,8 +635,27 @@ def convert(
     results = run.results(_encode_job, jobs, engine=engine, workers=workers,
                           ray_address=ray_address)
     commit_in_order(results, writer, report, bar, labels=[job[0].label for job in jobs])
+    if is_dataset(srcp):
+        _carry_quarantine(srcp, dstp, remote)
     report.seconds = time.perf_counter() - started  # the sample's search included
     return report
+
+
+def _carry_quarantine(src: Path, dst: Path | str, remote: Mapping[str, Any]) -> None:
+    """A Knonik source's quarantine list follows its episodes into ``dst`` (matched by
+    source fingerprint, as resume matches them; entries are only added: a release in the
+    source is not undone in ``dst``), so curated-out episodes stay out of training."""
+    from knonik_torchrl.format import Dataset
+
+    source = Dataset(src)
+    prints = {str(source.episode(i).metadata.get(FINGERPRINT, f"knk:{source.episode(i).checksum}"))
+              for i in source.quarantined}  # fmt: skip
+    if not prints:
+        return
+    out = Dataset(dst, **remote)
+    add = [i for i in range(len(out)) if out.episode(i).metadata.get(FINGERPRINT) in prints]
+    if add:
+        out.update_quarantine(add=add)
 
 
 def _pending_jobs(

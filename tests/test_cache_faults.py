@@ -34,7 +34,8 @@ def open_storage(dataset_path, cache_dir):  # noqa: F811
 
 def entry(dataset_path, cache_dir, episode, key):  # noqa: F811
     token = Dataset(dataset_path).cache_token(episode)
-    return os.path.join(cache_dir, entry_name(token), entry_file(key, ".float32"))
+    # the cameras are uint8: their entries carry no float_dtype suffix
+    return os.path.join(cache_dir, entry_name(token), entry_file(key, ""))
 
 
 def data_offset(path):
@@ -90,7 +91,7 @@ def append_bytes(path, ctx):
 
 def other_dtype(path, ctx):  # a well-formed entry, CRC and all: only the schema knows
     entries_module.write_entry(
-        path, token=ctx["token"], key=KEY, variant=".float32",
+        path, token=ctx["token"], key=KEY, variant="",
         array=ctx["array"].astype(np.int16),
     )
 
@@ -98,13 +99,13 @@ def other_dtype(path, ctx):  # a well-formed entry, CRC and all: only the schema
 def other_shape(path, ctx):  # the very same bytes, read as (T, 16, 48)
     array = ctx["array"]
     entries_module.write_entry(
-        path, token=ctx["token"], key=KEY, variant=".float32",
+        path, token=ctx["token"], key=KEY, variant="",
         array=array.reshape(array.shape[0], 16, 48),
     )
 
 
 def swap_keys(path, ctx):
-    other = path.replace(entry_file(KEY, ".float32"), entry_file(OTHER, ".float32"))
+    other = path.replace(entry_file(KEY, ""), entry_file(OTHER, ""))
     os.replace(path, path + ".swap")
     os.replace(other, path)
     os.replace(path + ".swap", other)
@@ -112,7 +113,7 @@ def swap_keys(path, ctx):
 
 def stale_header(path, ctx):  # the header of the old content over other bytes of its size
     offset = data_offset(path)
-    other = path.replace(entry_file(KEY, ".float32"), entry_file(OTHER, ".float32"))
+    other = path.replace(entry_file(KEY, ""), entry_file(OTHER, ""))
     with open(other, "rb") as f:
         f.seek(data_offset(other))
         data = f.read()
@@ -141,13 +142,13 @@ TAMPERS = {
         "it holds dtype uint8 shape (12, 16, 48), expected dtype uint8 shape (12, 16, 16, 3)"
     )),
     "swap-keys": (swap_keys, re.escape(
-        "it holds key 'obs/eye_in_hand_rgb' of episode token '{token}' (variant '.float32'), "
-        "expected key 'obs/agentview_rgb' of token '{token}' (variant '.float32')"
+        "it holds key 'obs/eye_in_hand_rgb' of episode token '{token}' (variant ''), "
+        "expected key 'obs/agentview_rgb' of token '{token}' (variant '')"
     )),
     "stale-header": (stale_header, CRC),
     "other-episode": (other_episode, re.escape(
-        "it holds key 'obs/agentview_rgb' of episode token '{token2}' (variant '.float32'), "
-        "expected key 'obs/agentview_rgb' of token '{token}' (variant '.float32')"
+        "it holds key 'obs/agentview_rgb' of episode token '{token2}' (variant ''), "
+        "expected key 'obs/agentview_rgb' of token '{token}' (variant '')"
     )),
 }
 

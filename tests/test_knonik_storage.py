@@ -652,3 +652,26 @@ def test_every_format_dtype_comes_back_as_its_torch_dtype(tmp_path, cache):
         assert set(batch["u64"].numpy().ravel().tolist()) <= set(ts.tolist())
     finally:
         storage.close()
+
+
+def test_storages_of_other_float_dtypes_share_the_camera_entries(tmp_path):
+    """Every key's mmap entry was named after float_dtype, so a float16 and a float32
+    storage on one cache_dir each cached the (uint8) cameras: twice the disk."""
+    rng = np.random.default_rng(0)
+    with DatasetWriter(tmp_path / "ds") as w:
+        w.add_episode({"obs/cam": rng.integers(0, 256, (6, 8, 8, 3), dtype=np.uint8),
+                       "actions": rng.normal(size=(6, 2))})
+    cache = tmp_path / "cache"
+    seen = {}
+    for dtype in (torch.float32, torch.float16, None):
+        storage = KnonikStorage(tmp_path / "ds", cache="mmap", cache_dir=cache, float_dtype=dtype)
+        try:
+            got = storage[torch.arange(6)]
+            assert got["actions"].dtype == (dtype or torch.float64)
+            seen[dtype] = got["obs", "cam"].clone()
+        finally:
+            storage.close()
+    names = sorted(p.name for p in cache.rglob("*.knkc"))
+    assert sum("cam" in n for n in names) == 1, names  # one camera entry for all three
+    assert sum("actions" in n for n in names) == 3, names  # one per float dtype
+    assert all(torch.equal(seen[torch.float32], v) for v in seen.values())

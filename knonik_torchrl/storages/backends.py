@@ -226,7 +226,9 @@ class MmapBackend:
         transform: applied to each decoded array before it is written; its identity
             must be part of ``suffix``.
         suffix: appended to file names (dtype choices and such): ``""`` or dot-led
-            ``[A-Za-z0-9_-]`` parts (``".float32"``); recorded in each entry.
+            ``[A-Za-z0-9_-]`` parts (``".float32"``); recorded in each entry. A mapping
+            gives each key its own (missing keys: ``""``), so keys a transform leaves
+            alone share their entries with caches of other transforms.
         expect: ``expect(episode, key) -> (dtype, shape)``, what an entry must hold
             (after ``transform``); another dtype or shape is dropped and re-decoded.
             ``None``: the entry's own header is trusted for both.
@@ -247,7 +249,7 @@ class MmapBackend:
         *,
         cache_dir: str | None = None,
         transform: Transform | None = None,
-        suffix: str = "",
+        suffix: str | Mapping[str, str] = "",
         expect: Expectation | None = None,
         cache_limit: int | None = None,
     ) -> None:
@@ -256,7 +258,8 @@ class MmapBackend:
         self.keys = list(keys)
         self._transform = transform
         self.cache_dir = cache_dir or default_cache_dir()
-        self.suffix = check_suffix(suffix)
+        given = suffix if isinstance(suffix, Mapping) else dict.fromkeys(self.keys, suffix)
+        self.suffixes = {key: check_suffix(given.get(key, "")) for key in self.keys}
         self._expect = expect
         self.disk = DiskBudget(self.cache_dir, cache_limit)
         self._verified: dict[str, Identity] = {}  # path -> identity of the file checked
@@ -265,7 +268,8 @@ class MmapBackend:
     def load(self, episode: int) -> Loaded:
         token = self._token(episode)
         directory = os.path.join(self.cache_dir, entry_name(token))
-        paths = {key: os.path.join(directory, entry_file(key, self.suffix)) for key in self.keys}
+        paths = {key: os.path.join(directory, entry_file(key, self.suffixes[key]))
+                 for key in self.keys}  # fmt: skip
         arrays: dict[str, np.ndarray] = {}
         rejected = 0
         for key, path in paths.items():
@@ -295,7 +299,7 @@ class MmapBackend:
             known = self._verified.get(path)
         try:
             array, ident = open_entry(
-                path, token=token, key=key, variant=self.suffix, expect=expect, known=known
+                path, token=token, key=key, variant=self.suffixes[key], expect=expect, known=known
             )
         except FileNotFoundError:
             return None, False
@@ -330,7 +334,7 @@ class MmapBackend:
         out: dict[str, np.ndarray] = {}
         rejected = 0
         failure: tuple[str, OSError] | None = None
-        need = sum(entry_size(token, key, self.suffix, decoded[key]) for key in paths)
+        need = sum(entry_size(token, key, self.suffixes[key], decoded[key]) for key in paths)
         try:
             with self.disk.writing(os.path.basename(directory), need):
                 rejected, failure = self._write(episode, token, paths, decoded, out)
@@ -355,7 +359,7 @@ class MmapBackend:
         rejected = 0
         for key, path in paths.items():
             try:
-                ident = write_entry(path, token=token, key=key, variant=self.suffix,
+                ident = write_entry(path, token=token, key=key, variant=self.suffixes[key],
                                     array=decoded[key])
             except OSError as exc:
                 return rejected, (path, exc)
@@ -431,7 +435,7 @@ def make_backend(
     *,
     cache_dir: str | None = None,
     transform: Transform | None = None,
-    suffix: str = "",
+    suffix: str | Mapping[str, str] = "",
     expect: Expectation | None = None,
     cache_limit: int | str | None = None,
     tier_limit: int | str | None = None,

@@ -17,7 +17,7 @@ import concurrent.futures
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -89,7 +89,8 @@ class EpisodeCache:
         transform: applied to each decoded array before caching (e.g. cast to float32);
             its identity must be part of ``suffix``.
         suffix: appended to mmap file names (dtype choices and such): ``""`` or dot-led
-            ``[A-Za-z0-9_-]`` parts (``".float32"``); recorded in each entry.
+            ``[A-Za-z0-9_-]`` parts (``".float32"``), or a mapping key -> suffix;
+            recorded in each entry.
         expect: ``expect(episode, key) -> (dtype, shape)``, what a cached array must be
             (after ``transform``); an mmap entry of another dtype or shape is dropped and
             re-decoded. ``None``: the entry's own header is trusted for both.
@@ -142,7 +143,7 @@ class EpisodeCache:
         cache_dir: str | None = None,
         num_workers: int | None = None,
         transform: Callable[[str, np.ndarray], np.ndarray] | None = None,
-        suffix: str = "",
+        suffix: str | Mapping[str, str] = "",
         expect: Expectation | None = None,
         cache_limit: int | str | None = None,
         tier_limit: int | str | None = None,

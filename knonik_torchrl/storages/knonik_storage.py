@@ -502,7 +502,11 @@ class KnonikStorage(WritePath, StepStorage):
             warn_unbounded_mapping(self.cache_limit, self._budget.capped,
                                    self._num_steps * self._step_bytes, self.path)
             cast = self.float_dtype
-            suffix = "" if cast is None else "." + str(cast).replace("torch.", "")
+            name = "" if cast is None else "." + str(cast).replace("torch.", "")
+            # only float keys are cast: the others' entries are shared with storages of
+            # another float_dtype on the same cache_dir (a camera is cached once)
+            suffix = {key: name if self._specs[key][1].kind == "f" else ""
+                      for key in self._keys}  # fmt: skip
             cache = EpisodeCache(
                 self._decode,
                 self._token,

@@ -67,9 +67,12 @@ import tempfile
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+_RESULTS = Path(__file__).resolve().parent / "results"
 
 KEYS = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/gripper_states", "obs/joint_states", "actions"]
 BATCH, SEQ = 32, 10
@@ -371,9 +374,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--only", nargs="*", help="run only these configuration names (and convert only the presets they read)")
     parser.add_argument("--encode-workers", type=int, default=2, help="processes converting episodes")
     parser.add_argument("--prepare-only", action="store_true", help="only convert the HDF5 files (incrementally)")
-    parser.add_argument("--out", default="benchmarks/results/bench_loader.json")
+    parser.add_argument("--out", default=None, help="JSON output (default: benchmarks/results/bench_loader.json, bench_loader_quick.json with --quick, so a smoke run keeps the full run's file)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = str(_RESULTS / ("bench_loader_quick.json" if args.quick else "bench_loader.json"))
     if args.worker:
         print("RESULT " + json.dumps(run_config(json.loads(args.worker))), flush=True)
         return

@@ -187,8 +187,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3, help="runs per low-dim timing (the best counts)")
     parser.add_argument("--lowdim-only", action="store_true", help="skip the cameras (seconds, not minutes)")
     parser.add_argument("--quick", action="store_true", help="1 episode, lossy only")
-    parser.add_argument("--out", default="benchmarks/results/bench_lowdim.json", help="JSON output ('' for none)")
+    parser.add_argument("--out", default=None, help="JSON output ('' for none; default: benchmarks/results/"
+                        "bench_lowdim.json, bench_lowdim_quick.json with --quick)")
     args = parser.parse_args()
+    if args.out is None:  # a smoke run keeps the full run's file
+        name = "bench_lowdim_quick.json" if args.quick else "bench_lowdim.json"
+        args.out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", name)
     n, presets = (1, ["lossy"]) if args.quick else (args.episodes, args.presets.split(","))
     if args.lowdim_only:
         presets = presets[:1]  # every preset stores low-dim keys alike

@@ -36,6 +36,7 @@ from knonik_torchrl.format.io import LocalFileSystem
 from knonik_torchrl.format.manifest import MANIFEST
 
 RESULTS = Path(__file__).parent / "results" / "bench_manifest.json"
+TINY_RESULTS = RESULTS.with_name("bench_manifest_tiny.json")  # a smoke run keeps the full one
 
 
 class _Counting:
@@ -150,8 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=int, default=20, help="commits timed at each N")
     p.add_argument("--no-old", action="store_true", help="skip the version-1 layout")
     p.add_argument("--tiny", action="store_true", help="N = 20, 50; a smoke test")
-    p.add_argument("--out", type=Path, default=RESULTS, help="JSON output (%(default)s)")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"JSON output (default {RESULTS}; with --tiny {TINY_RESULTS.name})")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = TINY_RESULTS if args.tiny else RESULTS
     # ascending: one writer grows the dataset from point to point
     points = [20, 50] if args.tiny else sorted({int(x) for x in args.points.split(",")})
     window = 5 if args.tiny else args.window

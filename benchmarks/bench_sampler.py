@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+_RESULTS = Path(__file__).resolve().parent / "results"
+
 SIZES = (1_000, 10_000, 100_000, 1_000_000)
 QUICK_SIZES = (1_000, 10_000)
 MODES: dict[str, dict[str, Any]] = {
@@ -128,8 +130,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--first", type=int, default=40, help="first batches timed")
     parser.add_argument("--steady", type=int, default=200, help="batches timed afterwards")
-    parser.add_argument("--out", default="benchmarks/results/bench_sampler.json")
+    parser.add_argument("--out", default=None,
+                        help="JSON output (default: benchmarks/results/bench_sampler.json; "
+                        "bench_sampler_quick.json with --quick or --sizes)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        small = args.quick or args.sizes
+        args.out = str(_RESULTS / ("bench_sampler_quick.json" if small else "bench_sampler.json"))
     sizes = args.sizes or (QUICK_SIZES if args.quick else SIZES)
     modes = args.modes or list(MODES)
     rows = []

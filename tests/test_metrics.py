@@ -151,16 +151,17 @@ def test_step_timer_records_fetch_step_and_gap():
         with timer.step():
             clock.advance(1.0)
         if i == 1:
-            timer.exclude_next_gap()  # e.g. an evaluation between epochs
-            clock.advance(30.0)
+            clock.advance(30.0)  # e.g. an evaluation between epochs
+            timer.exclude_until_now()
     assert timer.fetch_times == pytest.approx([0.1] * 4)
     assert timer.step_times == pytest.approx([1.0] * 4)
-    # the first step has no gap, the one after the evaluation is excluded
-    assert timer.gaps == pytest.approx([0.15, 0.15])
+    # the first step has no gap; the one after the evaluation counts from its end, so
+    # the next epoch's first fetch is still data wait (the whole gap was dropped)
+    assert timer.gaps == pytest.approx([0.15, 0.15, 0.15])
     s = timer.summary()
     assert s["time_to_first_batch_s"] == pytest.approx(0.6)
-    assert s["compute_utilisation"] == pytest.approx(4.0 / 4.3)
-    assert s["data_wait_fraction"] == pytest.approx(0.3 / 4.3)
+    assert s["compute_utilisation"] == pytest.approx(4.0 / 4.45)
+    assert s["data_wait_fraction"] == pytest.approx(0.45 / 4.45)
     assert s["stall_count"] == 0 and s["batch_fetch_s"]["mean"] == pytest.approx(0.1)
     other = StepTimer()
     other.load_state_dict(timer.state_dict())

@@ -96,7 +96,9 @@ def test_two_epochs_write_every_metric(tmp_path):
     assert all(math.isfinite(d[k]) for d in (cold, warm) for k in ("mean", "p99", "max"))
     assert cold["min"] >= 0.05  # every first-pass batch slept
     assert warm["mean"] <= on_disk["batch_fetch_s"]["mean"] <= cold["mean"]
-    assert on_disk["inter_step_gap_s"]["count"] == 4  # the gap across the epoch end is excluded
+    # the gap across the epoch end counts from the end of the checkpoint (its fetch is
+    # data wait): every step but the first has one
+    assert on_disk["inter_step_gap_s"]["count"] == 5
     assert 0.0 < on_disk["compute_utilisation"] <= 1.0
     assert on_disk["compute_device"] == "cpu" and "CPU" in on_disk["utilisation_label"]
     assert on_disk["peak_rss_bytes"] > 0 and on_disk["time_to_first_batch_s"] >= 0

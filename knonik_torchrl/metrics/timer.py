@@ -5,8 +5,9 @@ For step ``i`` the timer records
 * ``fetch``: time inside ``next(loader)`` for the batch of step ``i``;
 * ``step``: forward + backward + optimizer step, synchronised with the device;
 * ``gap``: from the end of step ``i - 1`` to the start of step ``i`` -- the time the
-  compute device sat idle (fetch, host-to-device copy, bookkeeping). Gaps that span
-  an evaluation or checkpoint are excluded (:meth:`StepTimer.exclude_next_gap`).
+  compute device sat idle (fetch, host-to-device copy, bookkeeping). The time of an
+  evaluation or checkpoint is left out of the gap that spans it
+  (:meth:`StepTimer.exclude_until_now`); the next batch's fetch still counts.
 
 ``utilisation = sum(step) / (sum(step) + sum(gap))`` is the computed device
 utilisation of the study; on CPU it is computed the same way for the CPU.
@@ -63,9 +64,12 @@ class StepTimer:
         """Mark the start of training (time to first batch counts from here)."""
         self.t0 = self.clock()
 
-    def exclude_next_gap(self) -> None:
-        """Do not count the idle time until the next step (evaluation, checkpointing)."""
-        self._last_end = None
+    def exclude_until_now(self) -> None:
+        """Leave the idle time until now (evaluation, checkpointing) out of the next gap,
+        which then counts from here: the next batch's fetch (a new epoch's first, which a
+        loader may be slow to start) is still data wait. Dropping the whole gap hid it."""
+        if self._last_end is not None:
+            self._last_end = self.clock()
 
     @contextmanager
     def fetch(self) -> Iterator[None]:

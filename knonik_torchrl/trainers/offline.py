@@ -640,7 +640,7 @@ class Trainer:
         metrics = self.metrics(final=False)
         if self.is_main:
             _write_json(self.out / "metrics.json", metrics)
-        self.timer.exclude_next_gap()
+        self.timer.exclude_until_now()  # the next epoch's first fetch still counts
         return last
 
     def _train_steps(self, epoch: int) -> tuple[list[float], float]:

@@ -145,12 +145,19 @@ def test_loader_rng_use_does_not_change_training(tmp_path):
 
 def test_resume_continues_from_the_checkpoint(tmp_path):
     batches = synthetic_batches()
+    history = tmp_path / "run" / "history.jsonl"
     train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
     ckpt = load_checkpoint(tmp_path / "run" / "latest.pt")
     assert ckpt["trainer"]["epoch"] == 0
+    # a crash between epoch 2's history line and its checkpoint left that line behind
+    with open(history, "a") as f:
+        f.write(json.dumps({"epoch": 2, "loss": 0.0}) + "\n")
     resumed = train(config(tmp_path, epochs=3, resume=str(tmp_path / "run" / "latest.pt")),
                     data=TrainData(loader=batches))
     assert [p["epoch"] for p in resumed["loss_curve"]] == [1, 2, 3]
+    lines = [json.loads(line) for line in history.read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1, 2, 3]  # one line per epoch of the run
+    assert [r["loss"] for r in lines] == [p["loss"] for p in resumed["loss_curve"]]
     assert resumed["steps"] == 9
     # the fetch split stays at the end of the run's first epoch, across the resume
     assert resumed["batch_fetch_cold_s"]["count"] == 3
@@ -403,6 +410,15 @@ def test_an_epoch_without_replacement_is_the_samplers_epoch(sources, tmp_path):
     metrics = train(config(tmp_path, data=str(sources / "knk"), loader="knonik", epochs=2,
                            num_workers=0, loader_kwargs=kwargs))
     assert metrics["loader"]["windows"] == 45 and metrics["steps"] == 2 * 11
+
+
+def test_a_fresh_run_into_an_old_run_dir_starts_a_new_history(tmp_path):
+    train(config(tmp_path, epochs=2, steps_per_epoch=1),
+          data=TrainData(loader=synthetic_batches()))
+    train(config(tmp_path, epochs=1, steps_per_epoch=1),
+          data=TrainData(loader=synthetic_batches()))  # not a resume: a new run
+    lines = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1]  # was [1, 2, 1]
 
 
 def test_knonik_loader_rejects_hdf5(sources, tmp_path):

@@ -458,9 +458,16 @@ class Trainer:
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         self._batches = _Batches(self.data.loader)
-        self._history_file = (
-            open(self.out / "history.jsonl", "a") if self.is_main else None  # noqa: SIM115
-        )
+        self._history_file = None
+        if self.is_main:  # the run's epochs so far (a resume's checkpoint), then appended:
+            # a fresh run into an old RUN_DIR or a crash between an epoch's line and its
+            # checkpoint left other or repeated epochs in it
+            from knonik_torchrl.format.io import write_atomic
+
+            history = self.out / "history.jsonl"
+            write_atomic(str(history), "".join(json.dumps(r) + "\n"
+                                               for r in self.state.history).encode())
+            self._history_file = open(history, "a")  # noqa: SIM115
 
     def _load_resume(self) -> dict[str, Any] | None:
         """The ``resume`` checkpoint; in a job rank 0 reads it and hands it to every rank

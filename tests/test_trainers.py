@@ -146,7 +146,8 @@ def test_loader_rng_use_does_not_change_training(tmp_path):
 def test_resume_continues_from_the_checkpoint(tmp_path):
     batches = synthetic_batches()
     history = tmp_path / "run" / "history.jsonl"
-    train(config(tmp_path, epochs=1), data=TrainData(loader=batches))
+    # a slow first process (0.3 s a batch), so its wall time outweighs the resumed one's
+    train(config(tmp_path, epochs=1), data=TrainData(loader=ColdFirstPass(batches, 0.3)))
     ckpt = load_checkpoint(tmp_path / "run" / "latest.pt")
     assert ckpt["trainer"]["epoch"] == 0
     # a crash between epoch 2's history line and its checkpoint left that line behind
@@ -158,6 +159,10 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     lines = [json.loads(line) for line in history.read_text().splitlines()]
     assert [r["epoch"] for r in lines] == [1, 2, 3]  # one line per epoch of the run
     assert [r["loss"] for r in lines] == [p["loss"] for p in resumed["loss_curve"]]
+    # wall time (and cost) go on from the checkpoint's: they covered the last process only
+    walls = [r["wall_time_s"] for r in lines]
+    assert walls == sorted(walls) and resumed["total_wall_time_s"] >= walls[-1]
+    assert resumed["total_wall_time_s"] >= resumed["train_time_s"]
     assert resumed["steps"] == 9
     # the fetch split stays at the end of the run's first epoch, across the resume
     assert resumed["batch_fetch_cold_s"]["count"] == 3

@@ -384,6 +384,7 @@ class Trainer:
         self._instructions: list[str] = []
         self._known_instruction = False
         self._wall_t0 = 0.0
+        self._wall_before = 0.0  # wall time of the epochs a resumed checkpoint holds
 
     @property
     def is_main(self) -> bool:
@@ -597,6 +598,8 @@ class Trainer:
         self.policy.load_state_dict(ckpt["policy"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.timer.load_state_dict(self.state.timer)
+        if self.state.history:  # the run's wall time goes on from its last kept epoch
+            self._wall_before = float(self.state.history[-1].get("wall_time_s", 0.0))
         self.data.load_state_dict(self.state.loader_state)
         set_rng_state(self.state.rng)
 
@@ -627,7 +630,7 @@ class Trainer:
         rec: dict[str, Any] = {
             "epoch": epoch + 1, "loss": float(np.mean(losses)),
             "lr": self.optimizer.param_groups[0]["lr"], "epoch_time_s": epoch_time,
-            "train_time_s": st.train_time_s, "wall_time_s": time.perf_counter() - self._wall_t0,
+            "train_time_s": st.train_time_s, "wall_time_s": self._wall_time(),
             "steps": len(losses),
         }
         last = epoch + 1 == cfg.epochs or (
@@ -687,6 +690,11 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
             self.optimizer.step()
             return float(loss.detach())
+
+    def _wall_time(self) -> float:
+        """Wall time of the run: this process's, after the epochs a resume continues
+        (so wall time and cost add up over the run's processes)."""
+        return self._wall_before + time.perf_counter() - self._wall_t0
 
     def _log(self, rec: dict[str, Any], epoch_time: float) -> None:
         from tqdm.auto import tqdm
@@ -763,7 +771,7 @@ class Trainer:
             config=self.config, policy_config=self.policy_config, data=self.data,
             device=self.device, timer=self.timer, monitor=self.monitor, history=st.history,
             evals=st.evals, step_losses=st.step_losses, train_time_s=st.train_time_s,
-            wall_time_s=time.perf_counter() - self._wall_t0,
+            wall_time_s=self._wall_time(),
             time_to_first_batch_s=st.time_to_first_batch_s, final=final,
         )
         if self.dist is not None:

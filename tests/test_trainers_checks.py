@@ -246,6 +246,13 @@ def test_an_interrupted_run_is_not_recorded_complete(tmp_path):
         train(config(tmp_path, epochs=3), data=TrainData(loader=_Interrupted(synthetic_batches())))
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["complete"] is False and metrics["epochs"] == 1  # resumed, not skipped
+    # the record is the finished epoch's, which a resume continues from: the interrupted
+    # epoch's one step made the step arrays disagree with the losses and train time
+    assert metrics["steps"] == 3 and metrics["step_time_s"]["count"] == 3
+    assert metrics["batch_fetch_s"]["count"] == 3
+    arrays = np.load(tmp_path / "run" / "timings.npz")
+    assert {k: len(arrays[k]) for k in ("loss", "fetch_s", "step_s", "step_end_s")} == {
+        "loss": 3, "fetch_s": 3, "step_s": 3, "step_end_s": 3}
     train(config(tmp_path, epochs=3, resume=str(tmp_path / "run" / "latest.pt")),
           data=TrainData(loader=synthetic_batches()))
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["complete"] is True

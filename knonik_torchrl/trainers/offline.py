@@ -789,6 +789,13 @@ class Trainer:
         if self._history_file is not None:
             self._history_file.close()
         self.monitor.stop()
+        if not completed:  # the record of the epochs a resume continues from: the step
+            # arrays of an unfinished epoch would disagree with its losses and train time
+            kept = self.state.timer
+            self.timer.fetch_times = list(kept.get("fetch_times", []))
+            self.timer.step_times = list(kept.get("step_times", []))
+            self.timer.gaps = list(kept.get("gaps", []))
+            self.timer.step_ends = list(kept.get("step_ends", []))
         # ``complete`` only when every epoch ran: an interrupted run is resumed, not skipped
         result = self.metrics(final=completed, gather=completed)
         if self.is_main:

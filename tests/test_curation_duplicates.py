@@ -67,6 +67,25 @@ def test_same_trajectory_with_other_frames_is_not_exact():
     assert 1 not in m or not m[1].exact
 
 
+@pytest.mark.parametrize("shared", [["rewards"], ["rewards", "actions", "obs/ee_pos"]],
+                         ids=["cameras-only", "same-lowdim"])
+def test_a_copy_of_any_episode_sharing_its_arrays_is_exact(shared):
+    """Episodes whose non-image arrays agree share one digest: a copy was compared only
+    with the digest's first episode, so a copy of the second went unflagged (cameras
+    only) or came out a near duplicate (same low-dim arrays)."""
+    base = cached_episode(1)
+    rng = np.random.default_rng(0)
+    eps = []
+    for _ in range(3):
+        ep = {k: base[k] for k in shared}
+        ep["obs/agentview_rgb"] = rng.integers(0, 256, base["obs/agentview_rgb"].shape,
+                                               dtype=np.uint8)
+        eps.append(ep)
+    eps.append(exact_duplicate(eps[1]))
+    matches, _ = find_duplicates([fingerprint(e) for e in eps])
+    assert list(matches) == [3] and matches[3].of == 1 and matches[3].exact
+
+
 def test_thresholds_control_near_duplicates():
     ep = cached_episode(1)
     copy = near_duplicate(ep, action_noise=0.002)

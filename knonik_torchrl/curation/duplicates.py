@@ -16,6 +16,7 @@ import hashlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -196,6 +197,12 @@ def _compare(a: Fingerprint, b: Fingerprint, th: ScoreThresholds) -> DuplicateMa
     return DuplicateMatch(-1, -1, False, off, path, act, frame, dist)
 
 
+def _first_frames(fp: Fingerprint) -> tuple[Any, ...]:
+    """``(digest, first frame hash per camera)``: episodes that may be exact copies."""
+    return (fp.digest, *(int(fp.hashes[k][0]) if len(fp.hashes[k]) else -1
+                         for k in sorted(fp.hashes)))
+
+
 def find_duplicates(
     prints: Sequence[Fingerprint], thresholds: ScoreThresholds | None = None
 ) -> tuple[dict[int, DuplicateMatch], dict[int, float]]:
@@ -210,14 +217,24 @@ def find_duplicates(
     th = thresholds or ScoreThresholds()
     matches: dict[int, DuplicateMatch] = {}
     nearest: dict[int, float] = {}
+    # Same trajectory data (digest): exact when the frames agree up to codec noise. Many
+    # episodes may share a digest (cameras only, or identical low-dim arrays), so each is
+    # compared with the earlier ones whose first frames hash alike, then with the
+    # digest's first episode (frames that differ by codec noise only).
     first_by_digest: dict[str, int] = {}
+    by_frames: dict[tuple[Any, ...], list[int]] = {}
     for i, fp in enumerate(prints):
         j = first_by_digest.setdefault(fp.digest, i)
-        if j != i:  # same trajectory data: exact when the frames agree up to codec noise
-            m = _compare(prints[j], fp, th)
+        bucket = by_frames.setdefault(_first_frames(fp), [])
+        for k in dict.fromkeys([*bucket, j]):
+            if k == i:
+                continue
+            m = _compare(prints[k], fp, th)
             if m is not None and m.offset == 0 and m.frame_distance <= EXACT_FRAME_DISTANCE:
-                matches[i] = DuplicateMatch(i, j, True, frame_distance=m.frame_distance)
+                matches[i] = DuplicateMatch(i, k, True, frame_distance=m.frame_distance)
                 nearest[i] = 0.0
+                break
+        bucket.append(i)
     coarse = [fp.coarse for fp in prints]
     groups: dict[tuple[str, int], tuple[list[int], list[np.ndarray]]] = {}
     for i, c in enumerate(coarse):

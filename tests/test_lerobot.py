@@ -714,3 +714,62 @@ def test_export_of_a_url_names_the_url_as_given(tmp_path, capsys):
     assert main(["export-lerobot", "s3://bucket/ds", str(tmp_path / "out")]) == 2
     assert "'s3://bucket/ds': export-lerobot reads" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_second_dataset_of_the_same_directory_name_is_not_skipped(documented, tmp_path):
+    """Resume matched episodes by directory name and index only: appending b/koch_demo
+    after a/koch_demo skipped b's episodes 0-2 (lost, the result a mix of both)."""
+    root, _ = documented
+    other = tmp_path / "b" / root.name
+    write_documented_dataset(other, extra=True)  # other data, the same directory name
+    rename = {"observation.state.velocity": "observation/velocity"}
+    dst = tmp_path / "k"
+    first = tmp_path / "a" / root.name
+    write_documented_dataset(first, extra=True)
+    (first / "meta/stats.json").write_text("{}")
+    import_lerobot(first, dst, progress=False, rename=rename)
+    # the same directory name with other rows (lengths, timestamps): new episodes
+    rows = pq.read_table(other / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    rows[0]["stats/action/mean"] = [9.0, 9.0, 9.0]
+    pq.write_table(pa.Table.from_pylist(rows), other / "meta/episodes/chunk-000/file-000.parquet")
+    report = import_lerobot(other, dst, progress=False, rename=rename)
+    assert (report.episodes, report.skipped) == (0, 3)  # same rows and file sizes: present
+    # now really other content in b's data file (one more column makes it larger)
+    data = other / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    pq.write_table(table.append_column("extra", pa.array([0] * len(table))), data)
+    report = import_lerobot(other, dst, progress=False, rename=rename)
+    assert (report.episodes, report.skipped) == (2, 1) and len(Dataset(dst)) == 5
+
+
+def test_import_checks_the_destination_and_names_bad_image_columns(documented, tmp_path,
+                                                                   capsys):
+    root, _ = documented
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetExistsError, match=re.escape("and is not empty: it holds")):
+        import_lerobot(root, busy, progress=False)
+    assert sorted(os.listdir(busy)) == ["notes.txt"]
+    import_lerobot(root, tmp_path / "k", progress=False)
+    assert main(["convert", str(root), str(tmp_path / "k"), "--preset", "lossy"]) == 2
+    assert "holds a dataset written with preset 'lossless', not 'lossy'" in (
+        capsys.readouterr().err)
+    assert main(["convert", str(root), str(root)]) == 2
+    assert "source and destination are the same directory" in capsys.readouterr().err
+    extra = tmp_path / "extra"
+    write_documented_dataset(extra, extra=True)
+    rename = {"observation.state.velocity": "observation/velocity"}
+    info = json.loads((extra / "meta/info.json").read_text())
+    info["features"]["observation.images.wrist"]["shape"] = [8, 8, 3]  # frames are SIZE x SIZE
+    (extra / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(CorruptEpisodeError, match=re.escape(
+            f"column 'observation.images.wrist' frame 0: the image is {SIZE}x{SIZE}, the "
+            "dataset's info.json declares shape [8, 8, 3]")):
+        import_lerobot(extra, tmp_path / "k2", progress=False, rename=rename)
+    info["features"]["observation.images.wrist"]["shape"] = [SIZE, SIZE, 3]
+    info["features"]["ghost"] = {"dtype": "string", "shape": [1], "names": None}
+    (extra / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(CorruptEpisodeError, match=re.escape(
+            "no column 'ghost', which meta/info.json lists as a string feature")):
+        import_lerobot(extra, tmp_path / "k3", progress=False, rename=rename)

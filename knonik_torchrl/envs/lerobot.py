@@ -41,9 +41,20 @@ import numpy as np
 from knonik_torchrl.envs import lerobot_meta as meta
 from knonik_torchrl.envs import lerobot_video as video
 from knonik_torchrl.envs.convert import ConvertReport, commit_in_order
+from knonik_torchrl.envs.convert_sources import (
+    FINGERPRINT,
+    ResumeIndex,
+    check_destination,
+    check_remote_destination,
+)
 from knonik_torchrl.envs.engines import check_engine, run_in_order
 from knonik_torchrl.envs.lerobot_export import export_lerobot
-from knonik_torchrl.errors import CorruptEpisodeError, EpisodeNotFoundError, SchemaMismatchError
+from knonik_torchrl.errors import (
+    CorruptEpisodeError,
+    EpisodeNotFoundError,
+    InvalidArgumentError,
+    SchemaMismatchError,
+)
 
 __all__ = ["export_lerobot", "import_lerobot", "is_lerobot_dataset"]
 
@@ -226,6 +237,24 @@ def _check_fps(stamps: np.ndarray, fps: float, info: Path, where: str) -> None:
         )
 
 
+def _images(cells: Sequence[Any], shape: tuple[int, int, int], where: str) -> np.ndarray:
+    """The frames of an ``image`` column, each checked against the declared shape.
+
+    Raises:
+        CorruptEpisodeError: a frame of another size than meta/info.json declares.
+    """
+    out = np.empty((len(cells), *shape), dtype=np.uint8)
+    for k, cell in enumerate(cells):
+        image = video.decode_image((cell or {}).get("bytes") or b"", where=f"{where} frame {k}")
+        if image.shape != shape:
+            raise CorruptEpisodeError(
+                f"{where} frame {k}: the image is {image.shape[0]}x{image.shape[1]}, the "
+                f"dataset's info.json declares shape {list(shape)}; fix the feature's shape "
+                "in meta/info.json or re-create the images")
+        out[k] = image
+    return out
+
+
 def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     table = _read_rows(job)
     episode = job.row["episode_index"]
@@ -237,6 +266,10 @@ def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any
     if job.metadata.get("fps"):
         _check_fps(stamps, float(job.metadata["fps"]), Path(job.root) / meta.INFO, where)
     for name, ft in job.features.items():
+        if ft["dtype"] in ("string", "image") and name not in table.column_names:
+            raise CorruptEpisodeError(
+                f"{where}: no column {name!r}, which meta/info.json lists as a "
+                f"{ft['dtype']} feature; re-create the data file with LeRobot")
         if ft["dtype"] == "string":
             values = table[name].to_pylist()
             strings[name] = values[0] if len(set(values)) == 1 else values
@@ -247,10 +280,8 @@ def _read_episode(job: _ImportJob) -> tuple[dict[str, np.ndarray], dict[str, Any
                 job.videos[name], times, shape=_camera_shape(ft),
                 tolerance_s=job.tolerance_s, key=name)
         elif ft["dtype"] == "image":
-            images = [video.decode_image((cell or {}).get("bytes") or b"",
-                                         where=f"{where} column {name!r} frame {k}")
-                      for k, cell in enumerate(table[name].to_pylist())]
-            arrays[job.keys[name]] = np.stack(images)
+            arrays[job.keys[name]] = _images(table[name].to_pylist(), _camera_shape(ft),
+                                             f"{where} column {name!r}")
         elif name in job.keys:
             arrays[job.keys[name]] = _column_array(table, name, ft, where)
     tasks, positions = _episode_tasks(job, table, where)
@@ -318,7 +349,7 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
                                    file_index=row[f"videos/{name}/file_index"]))
             for name, ft in features.items() if ft["dtype"] == "video"
         }
-        extra = dict(base)
+        extra = {**base, FINGERPRINT: _fingerprint(row, data, videos)}
         if row["episode_index"] == 0:  # once, so the manifest stays small
             extra.update(lerobot_info=info, lerobot_keys=keys)
             if sorted(tasks) == list(range(len(tasks))):  # its task_index numbering, kept
@@ -328,26 +359,39 @@ def _import_jobs(src: Path, info: dict[str, Any], *, preset: str, rename: Mappin
     return jobs
 
 
+def _fingerprint(row: Mapping[str, Any], data: Path, videos: Mapping[str, str]) -> str:
+    """What a resumed import compares, with the directory name and episode index: the
+    episode's row in ``meta/episodes`` and the sizes of its data and video files (another
+    dataset of the same directory name differs there)."""
+    import hashlib
+    import json
+
+    sizes = {"data": data.stat().st_size,
+             **{k: os.stat(v).st_size for k, v in sorted(videos.items())}}  # fmt: skip
+    text = json.dumps({"row": dict(row), "sizes": sizes}, sort_keys=True, default=str)
+    return "lerobot1:" + hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
 def _done(dst: Path | str, preset: str, options: Mapping[str, Any] | None
-          ) -> tuple[set[tuple[str, int]], bool | None]:  # fmt: skip
-    """The ``(source_file, demo_id)`` the destination holds, and whether its schema has
-    a ``task_index`` key (``None``: no episode yet)."""
+          ) -> tuple[ResumeIndex, bool | None]:  # fmt: skip
+    """The source episodes the destination holds (:class:`ResumeIndex`: by directory
+    name, episode index and fingerprint, or length for imports before fingerprints), and
+    whether its schema has a ``task_index`` key (``None``: no episode yet).
+
+    Raises:
+        SchemaMismatchError: the destination was written with another preset.
+    """
     from knonik_torchrl.format import Dataset, is_dataset
 
     if not is_dataset(dst, storage_options=options):
-        return set(), None
+        return ResumeIndex(), None
     existing = Dataset(dst, storage_options=options)
     if existing.preset != preset:
-        raise ValueError(
+        raise SchemaMismatchError(
             f"{str(dst)!r} holds a dataset written with preset {existing.preset!r}, not "
             f"{preset!r}; convert into a new directory or pass --preset {existing.preset}"
         )
-    done = set()
-    for i in range(len(existing)):
-        m = existing.episode(i).metadata
-        if "source_file" in m and "demo_id" in m:
-            done.add((str(m["source_file"]), int(m["demo_id"])))
-    return done, ("task_index" in existing.schema if len(existing) else None)
+    return ResumeIndex.of(existing), ("task_index" in existing.schema if len(existing) else None)
 
 
 def _dir_bytes(path: Path) -> int:
@@ -394,7 +438,10 @@ def import_lerobot(
         UnsupportedFormatVersionError: not a v3 dataset.
         CorruptEpisodeError: malformed metadata, columns or videos (file, field, fix).
         InvalidEpisodeError: feature names that collide as keys (``rename`` fixes them).
-        ValueError: ``dst`` holds a dataset written with another preset, or a bad engine.
+        SchemaMismatchError: ``dst`` holds a dataset written with another preset.
+        InvalidArgumentError: ``src`` and ``dst`` are one directory.
+        DatasetExistsError: ``dst`` is a file or a non-empty directory that is no dataset.
+        ValueError: a bad engine.
     """
     from tqdm import tqdm
 
@@ -404,13 +451,20 @@ def import_lerobot(
     check_engine(engine, ray_address)  # before anything is read or written
     srcp = Path(src).absolute()
     dstp: Path | str = os.fspath(dst) if is_url(dst) else Path(dst)
-    info = meta.read_info(srcp)
     if isinstance(dstp, Path) and srcp.resolve() == dstp.resolve():
-        raise ValueError(f"source and destination are the same directory {str(srcp)!r}")
+        raise InvalidArgumentError(
+            f"source and destination are the same directory {str(srcp)!r}; convert into "
+            "another directory")
+    if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
+        check_destination(dstp)
+    else:
+        check_remote_destination(dstp, storage_options)
+    info = meta.read_info(srcp)
     done, task_key = _done(dstp, preset, storage_options)  # appending: follow its schema
     jobs = _import_jobs(srcp, info, preset=preset, rename=rename, tolerance_s=tolerance_s,
                         task_key=task_key)
-    todo = [j for j in jobs if (j.metadata["source_file"], j.row["episode_index"]) not in done]
+    todo = [j for j in jobs if done.decide(j.metadata["source_file"], j.row["episode_index"],
+                                           j.metadata[FINGERPRINT], j.row["length"]) != "present"]
     report = ConvertReport(skipped=len(jobs) - len(todo), engine=engine, source_bytes=sum(
         _dir_bytes(srcp / d) for d in ("data", "videos", "meta", "images") if (srcp / d).is_dir()))
     bar = tqdm(total=len(todo), desc=f"import-lerobot ({preset}, {engine})", unit="ep",

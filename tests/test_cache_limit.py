@@ -288,3 +288,24 @@ def test_train_cli_passes_without_replacement(tmp_path, monkeypatch):
     assert main([*base, "--without-replacement"]) == 2
     assert main(base) == 2
     assert seen == [{"without_replacement": True}, {}]
+
+
+def test_a_cache_left_over_the_limit_is_trimmed_when_opened(twelve, tmp_path):
+    """A process that found every episode on disk never wrote, so it never evicted: a
+    directory an earlier unlimited run filled stayed over the new limit for good."""
+    path, _ = twelve
+    cache = tmp_path / "cache"
+    full = KnonikStorage(path, cache="mmap", cache_dir=cache, keys=list(KEYS))
+    try:
+        full[torch.arange(len(full))]  # every episode decoded and cached, no limit
+    finally:
+        full.close()
+    before = DiskBudget(str(cache), None).usage()
+    limit = before // 4
+    capped = KnonikStorage(path, cache="mmap", cache_dir=cache, keys=list(KEYS),
+                           cache_limit=limit, max_active_episodes=2)
+    try:
+        capped[torch.arange(3)]  # one episode, found on disk: nothing is written
+        assert DiskBudget(str(cache), None).usage() <= limit
+    finally:
+        capped.close()

@@ -262,6 +262,7 @@ class MmapBackend:
         self.suffixes = {key: check_suffix(given.get(key, "")) for key in self.keys}
         self._expect = expect
         self.disk = DiskBudget(self.cache_dir, cache_limit)
+        self.disk.trim()  # an earlier run may have left more than this limit
         self._verified: dict[str, Identity] = {}  # path -> identity of the file checked
         self._verified_lock = threading.Lock()
 

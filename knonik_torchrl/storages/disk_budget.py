@@ -267,6 +267,15 @@ class DiskBudget:
                     entries = scan(self.cache_dir)
                     self._evict(choose_evictions(entries, self.limit, keep={name}))
 
+    def trim(self) -> None:
+        """Evict least recently used episodes down to the limit (none being written): a
+        cache an earlier run filled beyond this limit is brought within it at once, not
+        only when this process writes."""
+        if self.limit is None:
+            return
+        with contextlib.suppress(OSError), self._locked():
+            self._evict(choose_evictions(scan(self.cache_dir), self.limit, keep=set()))
+
     def touch(self, name: str) -> None:
         """Mark episode directory ``name`` accessed now (gone or unwritable: ignored)."""
         with contextlib.suppress(OSError):

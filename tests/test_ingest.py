@@ -581,3 +581,17 @@ def test_a_copy_of_a_writer_in_another_process_says_why_it_cannot_write(tmp_path
     storage.close()
     with pytest.raises(ReadOnlyDatasetError, match=re.escape("was closed, so it cannot store")):
         storage.set(None, _stream(2, ends=(1,)))
+
+
+def test_an_empty_batch_stores_nothing(tmp_path):
+    """A batch of size [0] or [2, 0] failed with a raw reshape error (TensorDict.numel()
+    of batch size [0] is 1, so the guard never fired)."""
+    storage = KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    storage.set(None, _stream(4, ends=(3,)))
+    for shape in ([0], [2, 0]):
+        empty = _stream(4)[:0] if shape == [0] else torch.stack([_stream(4)[:0]] * 2)
+        assert list(empty.batch_size) == shape
+        storage.set(None, empty)
+    storage.flush()
+    assert storage.episode_lengths.tolist() == [4] and storage.staged_steps == 0
+    storage.close()

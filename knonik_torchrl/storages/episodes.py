@@ -184,7 +184,9 @@ def trajectory_chunks(
     Raises:
         ValueError: ``data`` is not 1-D or 2-D, or has neither done flags nor ids.
     """
-    if data.ndim not in (1, 2) or data.numel() == 0:
+    if data.ndim in (1, 2) and 0 in tuple(data.batch_size):
+        return []  # an empty batch stores nothing (TensorDict.numel() of [0] is 1)
+    if data.ndim not in (1, 2):
         raise ValueError(
             f"{where}: extend() takes a TensorDict of steps with batch_size [T] or "
             f"[N, T] (N envs), got batch_size {list(data.batch_size)}."

@@ -280,6 +280,13 @@ def test_errors_are_explicit():
         ValueError, match=re.escape("saved for a storage of 8 episodes / 109 steps")
     ):
         restored.sample(FakeStorage(LENGTHS[:3]), 2)
+    with pytest.raises(ValueError, match=re.escape("saved for a storage of 8 episodes")):
+        restored.load_state_dict(sampler.state_dict())  # as many more episodes, other lengths
+        restored.sample(FakeStorage([*LENGTHS[:-1], 99, 5]), 2)
+    # grown by appends since the save (an online run resumed: loads, collect, sample)
+    restored.load_state_dict(sampler.state_dict())
+    grown = FakeStorage([*LENGTHS, 30])
+    assert restored.sample_windows(grown, 4).size == 4
 
 
 def test_picklable():

@@ -298,17 +298,22 @@ class KnonikWindowSampler(Sampler):
             self._seen = (raw, steps)
             return self._shard
         expected, self._expected_geometry = self._expected_geometry, None
-        if expected is not None and expected != sig:
+        # a storage grown by appends since the state was saved (an online run resumed:
+        # loads, collect, sample) is accepted as growth after a draw is
+        grown = expected is not None and sig[0] > expected[0] and int(
+            lengths[: expected[0]].sum()) == expected[1]
+        if expected is not None and expected != sig and not grown:
             raise ValueError(
                 f"KnonikWindowSampler: the loaded state was saved for a storage of "
                 f"{expected[0]} episodes / {expected[1]} steps, but this storage has "
-                f"{sig[0]} episodes / {sig[1]} steps; load it with the same storage."
+                f"{sig[0]} episodes / {sig[1]} steps; load it with the same storage (or "
+                "one grown from it by appends)."
             )
         shard = RankShard(
             lengths, seq_len=self.seq_len, frame_stack=self.frame_stack, pad=self.pad,
             seed=self.seed, shuffle=self.shuffle, rank=self.rank, world_size=self.world_size,
         )
-        if self._shard is not None:  # the storage grew: start the pool over
+        if self._shard is not None or grown:  # the storage grew: start the pool over
             self._active_pool.restart()
         self._shard = shard
         if len(shard.windows) == 0:

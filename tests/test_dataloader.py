@@ -240,3 +240,25 @@ def test_a_memory_storage_unpickled_where_its_dataset_is_not_says_so(episode_fac
             f"{url}: a memory:// dataset lives only in the memory of the process that wrote "
             "it, so a KnonikStorage unpickled in another process")):
         pickle.loads(blob)
+
+
+def test_a_stock_dataloader_batches_a_knonik_dataset_with_its_collate(dataset_path):  # noqa: F811
+    """torch's default collate cannot stack TensorDicts: DataLoader(ds, batch_size=4)
+    failed with a cryptic dispatch error; KnonikDataset.collate is the collate_fn."""
+    from torch.utils.data import DataLoader, Subset
+
+    from knonik_torchrl.samplers import KnonikWindowSampler
+
+    ds = KnonikDataset(dataset_path, seq_len=3, cache="ram", keys=["actions"])
+    try:
+        for data in (ds, Subset(ds, list(range(0, len(ds), 2)))):
+            batch = next(iter(DataLoader(data, batch_size=4, shuffle=True,
+                                         collate_fn=KnonikDataset.collate)))  # fmt: skip
+            assert tuple(batch.batch_size) == (4, 3) and batch["mask"].dtype == torch.bool
+        single = KnonikDataset.collate([ds[0], ds[1]])  # a wrapper without __getitems__
+        assert tuple(single.batch_size) == (2, 3)
+        assert torch.equal(single["actions"][1], ds[1]["actions"])
+    finally:
+        ds.storage.close()
+    with pytest.raises(ValueError, match=re.escape("seed must be an int >= 0 (or None")):
+        KnonikWindowSampler(3, seed=-1)

@@ -49,7 +49,11 @@ class KnonikDataset(torch.utils.data.Dataset):
 
     Item ``i`` is window ``i`` (episodes in order, then anchors): a TensorDict of batch
     ``[frame_stack - 1 + seq_len]`` with the stored keys, ``"episode"``, ``"step"`` and a
-    bool ``"mask"``. ``dataset.__getitems__(ids)`` returns the ``[B, T]`` batch at once.
+    bool ``"mask"``. ``dataset.__getitems__(ids)`` returns the ``[B, T]`` batch at once
+    (one gather), so a stock ``DataLoader`` needs ``collate_fn=KnonikDataset.collate``
+    (torch's default collate cannot stack TensorDicts): ``DataLoader(ds, batch_size=32,
+    shuffle=True, collate_fn=ds.collate)``, also over a ``Subset``. :func:`make_dataloader`
+    sets it, with the window sampler's order and prefetch hints.
 
     Args:
         storage: a :class:`KnonikStorage`, or a dataset path (then ``storage_kwargs``
@@ -110,10 +114,13 @@ class KnonikDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> TensorDict:
         return self.__getitems__([int(i)])[0]
 
-
-def _collate(batch: Any) -> Any:
-    """Batches arrive whole from ``__getitems__``; nothing to collate."""
-    return batch
+    @staticmethod
+    def collate(batch: Any) -> Any:
+        """A DataLoader's ``collate_fn``: the batch of :meth:`__getitems__` as it is (a list
+        of single windows, from a dataset wrapper without ``__getitems__``, is stacked)."""
+        if isinstance(batch, list):
+            return torch.stack(batch)
+        return batch
 
 
 class _Lengths:
@@ -484,7 +491,7 @@ def make_dataloader(
         dataset,
         batch_sampler=batch_sampler,
         num_workers=num_workers,
-        collate_fn=_collate,
+        collate_fn=KnonikDataset.collate,  # batches arrive whole from __getitems__
         pin_memory=pin_memory,
         multiprocessing_context=multiprocessing_context if num_workers else None,
         persistent_workers=num_workers > 0,

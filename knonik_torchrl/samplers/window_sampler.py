@@ -225,6 +225,11 @@ class KnonikWindowSampler(Sampler):
                                                                     "prefetch_depth")
         warmup_episodes = _whole(warmup_episodes, "warmup_episodes")
         seed = None if seed is None else _whole(seed, "seed")
+        if seed is not None and seed < 0:
+            raise ValueError(
+                f"KnonikWindowSampler: seed must be an int >= 0 (or None: a random one), "
+                f"got {seed}."
+            )
         if seq_len < 1 or frame_stack < 1:
             raise ValueError(
                 f"KnonikWindowSampler: seq_len and frame_stack must be >= 1, got "

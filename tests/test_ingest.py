@@ -200,7 +200,7 @@ def test_close_keeps_or_commits_open_trajectories(tmp_path):
     keep.set(None, _stream(5, ends=(1,)))
     keep.close()
     assert Dataset(tmp_path / "a").episode_lengths.tolist() == [2]
-    again = KnonikStorage(tmp_path / "a", writable=True, cache="ram")
+    again = KnonikStorage(tmp_path / "a", writable=True, cache="ram", resume_staged="continue")
     assert again.staged_steps == 3
     again.set(None, _stream(2, start=5, ends=(6,)))
     again.flush()
@@ -246,7 +246,7 @@ def test_restart_after_kill_loses_and_duplicates_nothing(tmp_path, mode):
     subprocess.run([sys.executable, "-c", script, mode], check=True, timeout=120)
     committed = Dataset(path).episode_lengths.tolist() if mode == "before_unlink" else None
     assert committed in (None, [4])
-    storage = KnonikStorage(path, writable=True, cache="ram")
+    storage = KnonikStorage(path, writable=True, cache="ram", resume_staged="continue")
     storage.flush()
     assert storage.episode_lengths.tolist() == [4] and storage.staged_steps == 6
     storage.set(None, _stream(2, start=10, ends=(11,)))
@@ -509,6 +509,25 @@ def test_staged_steps_do_not_share_the_callers_buffers(tmp_path, workers):
     storage.close()
 
 
+def test_by_default_a_restarted_writer_commits_what_was_left_open(tmp_path):
+    """A restarted TorchRL collector numbers its trajectories from 0 again over fresh
+    resets: continuing by default glued an old open trajectory onto a new one (a reset
+    inside an episode). The default commits it as truncated; "continue" is opt-in."""
+    path = tmp_path / "ds"
+    first = KnonikStorage(path, writable=True, cache="ram")
+    first.set(None, _stream(5, ends=(1,)))  # trajectory ('stream', 0): 3 steps left open
+    first.close()
+    again = KnonikStorage(path, writable=True, cache="ram")
+    again.set(None, _stream(3, start=100, ends=(102,)))  # a new run's ('stream', 0)
+    again.flush()
+    assert again.episode_lengths.tolist() == [2, 3, 3] and again.staged_steps == 0
+    ds = Dataset(path)
+    assert ds.read_episode(1)["observation"][:, 0].tolist() == [2, 3, 4]
+    assert ds.episode(1).metadata["truncated_by_writer"] is True
+    assert ds.read_episode(2)["observation"][:, 0].tolist() == [100, 101, 102]
+    again.close()
+
+
 def test_a_second_writer_leaves_a_running_writers_staged_steps_alone(tmp_path):
     path = tmp_path / "ds"
     first = KnonikStorage(path, writable=True, cache="ram")
@@ -524,7 +543,8 @@ def test_a_second_writer_leaves_a_running_writers_staged_steps_alone(tmp_path):
     assert episodes == [[0, 1, 2, 3, 4, 5], [100, 101, 102]]
     first.set(None, _stream(3, start=10))
     first.close()  # keeps its open trajectory staged, releases its lock
-    third, fourth = (KnonikStorage(path, writable=True, cache="ram") for _ in range(2))
+    third, fourth = (KnonikStorage(path, writable=True, cache="ram", resume_staged="continue")
+                     for _ in range(2))
     assert (third.staged_steps, fourth.staged_steps) == (3, 0)  # adopted once, by the first
     third.set(None, _stream(1, start=13, ends=(13,)))
     third.flush()

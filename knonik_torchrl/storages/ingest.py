@@ -10,7 +10,7 @@ trajectories ended, so ``extend`` never waits for a video encode.
 Crash safety: a trajectory's staging file is removed only after its episode is in the
 manifest, and the episode records the staging file's ``staging_id``, so a writer that
 restarts after a crash commits what ended but was not committed, drops the files of
-what was, and continues (or commits, or drops: ``resume_staged``) the open ones.
+what was, and commits (or drops, or continues: ``resume_staged``) the open ones.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ __all__ = ["CLOSE_POLICIES", "RESUME_POLICIES", "EpisodeIngest"]
 #: What ``close()`` does with open trajectories: keep them staged, or commit them.
 CLOSE_POLICIES = ("keep", "commit")
 #: What a restarted writer does with staged open trajectories.
-RESUME_POLICIES = ("continue", "commit", "drop")
+RESUME_POLICIES = ("commit", "drop", "continue")
 
 
 def _trajectory_json(key: Any) -> Any:
@@ -66,7 +66,7 @@ class EpisodeIngest:
         staging_bytes: int = 256 << 20,
         encode_workers: int = 1,
         on_close: str = "keep",
-        resume_staged: str = "continue",
+        resume_staged: str = "commit",
         where: str,
     ) -> None:
         for name, value, allowed in (

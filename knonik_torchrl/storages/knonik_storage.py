@@ -349,8 +349,12 @@ class KnonikStorage(WritePath, StepStorage):
         on_close: ``"keep"`` (default) leaves open trajectories staged for the next
             writer; ``"commit"`` commits them as episodes marked ``truncated_by_writer``.
         resume_staged: what a writable storage does on opening with trajectories a
-            previous writer left open: ``"continue"`` (later steps with the same
-            trajectory id, or the same row, continue them), ``"commit"`` or ``"drop"``.
+            previous writer left open: ``"commit"`` (default: commit them as episodes
+            marked ``truncated_by_writer``), ``"drop"``, or ``"continue"`` (later steps
+            with the same trajectory id, or the same row, continue them: only for a
+            source that resumes the same trajectories; a restarted TorchRL collector
+            numbers its trajectories from 0 again over fresh resets, which continuing
+            would glue onto the old steps).
         float_dtype: floating-point arrays are returned in this dtype (default
             ``torch.float32``; ``torch.float16``/``torch.float64`` too; ``None`` keeps
             the stored dtype; anything else is a ``ValueError``).
@@ -385,7 +389,7 @@ class KnonikStorage(WritePath, StepStorage):
         staging_bytes: int = 256 << 20,
         encode_workers: int = 1,
         on_close: str = "keep",
-        resume_staged: str = "continue",
+        resume_staged: str = "commit",
         storage_options: dict[str, Any] | None = None,
     ) -> None:
         Storage.__init__(self, _UNBOUNDED, checkpointer=checkpointer)

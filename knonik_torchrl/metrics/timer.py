@@ -136,6 +136,14 @@ class StepTimer:
             "time_to_first_batch": self.time_to_first_batch,
         }
 
+    def rewind(self, state: dict[str, Any]) -> None:
+        """Keep only the steps ``state`` (an earlier :meth:`state_dict`, or ``{}``: none)
+        holds; the time to first batch stays."""
+        self.fetch_times = list(state.get("fetch_times", []))
+        self.step_times = list(state.get("step_times", []))
+        self.gaps = list(state.get("gaps", []))
+        self.step_ends = list(state.get("step_ends", []))
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Continue after a resume (time to first batch keeps the first run's value)."""
         self.fetch_times = list(state["fetch_times"])

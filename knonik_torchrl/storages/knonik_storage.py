@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -291,6 +291,14 @@ def _open_unpickled(storage: KnonikStorage) -> None:
         ) from None
 
 
+def _cache_suffixes(specs: Mapping[str, Any], keys: Sequence[str], cast: Any) -> dict[str, str]:
+    """The mmap entry suffix of each key: ``".float32"`` and such for the float keys
+    ``cast`` converts, ``""`` for the others, so their entries (the cameras) are shared
+    with storages of another ``float_dtype`` on one ``cache_dir``."""
+    name = "" if cast is None else "." + str(cast).replace("torch.", "")
+    return {key: name if specs[key][1].kind == "f" else "" for key in keys}
+
+
 class KnonikStorage(WritePath, StepStorage):
     """TorchRL storage of compressed demonstrations with a capped decoded-episode cache.
 
@@ -505,12 +513,7 @@ class KnonikStorage(WritePath, StepStorage):
                 release_freed_memory_to_os()
             warn_unbounded_mapping(self.cache_limit, self._budget.capped,
                                    self._num_steps * self._step_bytes, self.path)
-            cast = self.float_dtype
-            name = "" if cast is None else "." + str(cast).replace("torch.", "")
-            # only float keys are cast: the others' entries are shared with storages of
-            # another float_dtype on the same cache_dir (a camera is cached once)
-            suffix = {key: name if self._specs[key][1].kind == "f" else ""
-                      for key in self._keys}  # fmt: skip
+            suffix = _cache_suffixes(self._specs, self._keys, self.float_dtype)
             cache = EpisodeCache(
                 self._decode,
                 self._token,

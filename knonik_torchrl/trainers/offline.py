@@ -334,6 +334,33 @@ def train(config: TrainConfig, *, data: TrainData | None = None) -> dict[str, An
     return Trainer(config, data=data).run()
 
 
+def epoch_length(cfg: TrainConfig, data: TrainData, dist: Any) -> int:
+    """Batches per epoch: ``steps_per_epoch``, else the loader's pass (its ``len``, or its
+    ``epoch_batches`` without replacement), else one pass over the windows."""
+    if cfg.steps_per_epoch is not None:
+        return int(cfg.steps_per_epoch)
+    if hasattr(data.loader, "__len__"):
+        return len(data.loader)  # type: ignore[arg-type]
+    epoch = getattr(data.loader, "epoch_batches", None)
+    if epoch is not None:  # without replacement: the sampler's epoch, never past it
+        return int(epoch)
+    if data.windows:  # one pass over the windows, shared by the ranks of a job
+        ranks = 1 if dist is None else dist.world_size
+        return math.ceil(data.windows / (cfg.batch_size * ranks))
+    raise ValueError("cannot tell the epoch length of this loader: set steps_per_epoch")
+
+
+def _open_history(out: Path, history: list[dict[str, Any]]) -> Any:
+    """``out/history.jsonl`` holding the run's epochs so far (a resume's checkpoint), open
+    to append: a fresh run into an old RUN_DIR, or a crash between an epoch's line and its
+    checkpoint, left other or repeated epochs in it."""
+    from knonik_torchrl.format.io import write_atomic
+
+    path = out / "history.jsonl"
+    write_atomic(str(path), "".join(json.dumps(r) + "\n" for r in history).encode())
+    return open(path, "a")  # noqa: SIM115
+
+
 class Trainer:
     """One training run of a :class:`TrainConfig`.
 
@@ -449,7 +476,7 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
         )
-        self.steps_per_epoch = self._epoch_length()
+        self.steps_per_epoch = epoch_length(cfg, self.data, self.dist)
         if ckpt is not None:
             self._restore(ckpt, str(cfg.resume))
         # DDP after the restore: building it broadcasts rank 0's (restored) weights.
@@ -459,16 +486,7 @@ class Trainer:
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         self._batches = _Batches(self.data.loader)
-        self._history_file = None
-        if self.is_main:  # the run's epochs so far (a resume's checkpoint), then appended:
-            # a fresh run into an old RUN_DIR or a crash between an epoch's line and its
-            # checkpoint left other or repeated epochs in it
-            from knonik_torchrl.format.io import write_atomic
-
-            history = self.out / "history.jsonl"
-            write_atomic(str(history), "".join(json.dumps(r) + "\n"
-                                               for r in self.state.history).encode())
-            self._history_file = open(history, "a")  # noqa: SIM115
+        self._history_file = _open_history(self.out, self.state.history) if self.is_main else None
 
     def _load_resume(self) -> dict[str, Any] | None:
         """The ``resume`` checkpoint; in a job rank 0 reads it and hands it to every rank
@@ -568,20 +586,6 @@ class Trainer:
         self._instructions[task] = found
         self.policy.instructions = self._instructions
         self.policy.task_embedding.set_instructions(self._instructions)
-
-    def _epoch_length(self) -> int:
-        cfg, data = self.config, self.data
-        if cfg.steps_per_epoch is not None:
-            return int(cfg.steps_per_epoch)
-        if hasattr(data.loader, "__len__"):
-            return len(data.loader)  # type: ignore[arg-type]
-        epoch = getattr(data.loader, "epoch_batches", None)
-        if epoch is not None:  # without replacement: the sampler's epoch, never past it
-            return int(epoch)
-        if data.windows:  # one pass over the windows, shared by the ranks of a job
-            ranks = 1 if self.dist is None else self.dist.world_size
-            return math.ceil(data.windows / (cfg.batch_size * ranks))
-        raise ValueError("cannot tell the epoch length of this loader: set steps_per_epoch")
 
     def _restore(self, ckpt: dict[str, Any], where: str) -> None:
         """Continue from ``ckpt``: weights, optimizer, records, timer, loader, RNGs last."""
@@ -789,13 +793,8 @@ class Trainer:
         if self._history_file is not None:
             self._history_file.close()
         self.monitor.stop()
-        if not completed:  # the record of the epochs a resume continues from: the step
-            # arrays of an unfinished epoch would disagree with its losses and train time
-            kept = self.state.timer
-            self.timer.fetch_times = list(kept.get("fetch_times", []))
-            self.timer.step_times = list(kept.get("step_times", []))
-            self.timer.gaps = list(kept.get("gaps", []))
-            self.timer.step_ends = list(kept.get("step_ends", []))
+        if not completed:  # the epochs a resume continues from (an unfinished epoch's
+            self.timer.rewind(self.state.timer)  # steps would disagree with its losses)
         # ``complete`` only when every epoch ran: an interrupted run is resumed, not skipped
         result = self.metrics(final=completed, gather=completed)
         if self.is_main:

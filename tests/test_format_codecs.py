@@ -114,7 +114,7 @@ def test_invalid_configuration():
     ):
         get_codec({"name": "zstd", "configuration": {"speed": 3}})
     with pytest.raises(
-        CodecError, match=re.escape("codec 'zstd': level must be in [-7, 22], got 40")
+        CodecError, match=re.escape("codec 'zstd': level must be an integer in [-7, 22], got 40")
     ):
         Zstd(40)
     with pytest.raises(
@@ -539,11 +539,12 @@ def test_zstd_after_an_expanding_codec_is_refused_on_encode():
 @pytest.mark.parametrize(
     ("config", "message"),
     [
-        ({"level": "high"}, "codec 'zstd': invalid configuration {'level': 'high'}"),
-        ({"level": [3]}, "codec 'zstd': invalid configuration {'level': [3]}"),
+        ({"level": "high"}, "codec 'zstd': level must be an integer in [-7, 22], got 'high'"),
+        ({"level": [3]}, "codec 'zstd': level must be an integer in [-7, 22], got [3]"),
+        ({"level": 3.5}, "codec 'zstd': level must be an integer in [-7, 22], got 3.5"),
         ([3], "codec 'zstd': configuration [3] is not a mapping"),
     ],
-    ids=["string", "list", "not-a-mapping"],
+    ids=["string", "list", "float", "not-a-mapping"],
 )
 def test_codec_configuration_of_the_wrong_type(config, message):
     with pytest.raises(CodecError, match=re.escape(message)):

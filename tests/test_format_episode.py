@@ -290,8 +290,8 @@ def test_header_codec_configuration_of_the_wrong_type(actions_only):
     with pytest.raises(
         CorruptEpisodeError,
         match=re.escape(
-            f"{FILE}: key 'actions': cannot decode: codec 'zstd': invalid configuration "
-            "{'level': 'high'}"
+            f"{FILE}: key 'actions': cannot decode: codec 'zstd': level must be an integer in "
+            "[-7, 22], got 'high'"
         ),
     ):
         verify_episode_bytes(FILE, build_file(obj, body), deep=True)

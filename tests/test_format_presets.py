@@ -179,3 +179,26 @@ def test_lossy_is_10bit_x264_and_earlier_8bit_lossy_chains_still_decode(episode_
     assert chain_to_json(old) == before
     back = decode_chain(old, encode_chain(old, frames), ArraySpec.of(frames))
     assert _psnr(frames, back) > 30
+
+
+def test_register_preset_keeps_the_built_ins_and_refuses_silent_replacement():
+    """register_preset replaced 'lossless' silently: a dataset of that name then held x264
+    episodes from one process and bit-exact ones from another."""
+    import dataclasses
+
+    from knonik_torchrl.errors import InvalidArgumentError
+    from knonik_torchrl.format import get_preset, register_preset
+    from knonik_torchrl.format.codecs import X264
+
+    lossless = get_preset("lossless")
+    assert register_preset(lossless) is lossless  # the same again: a no-op
+    lossy_cam = StreamPolicy(((X264(),),))
+    with pytest.raises(InvalidArgumentError, match=re.escape(
+            "register_preset: 'lossless' is a built-in preset; give yours another name")):
+        register_preset(dataclasses.replace(lossless, rgb=lossy_cam))
+    assert get_preset("lossless") is lossless
+    mine = register_preset(dataclasses.replace(lossless, name="test-register-mine"))
+    other = dataclasses.replace(mine, rgb=lossy_cam)
+    with pytest.raises(InvalidArgumentError, match=re.escape("pass replace=True")):
+        register_preset(other)
+    assert register_preset(other, replace=True) is other and get_preset(mine.name) is other

@@ -19,6 +19,10 @@ from knonik_torchrl.format import (
 )
 from knonik_torchrl.format.codecs import (
     FFV1,
+    SVTAV1,
+    X264,
+    X264RGB,
+    X265,
     chain_from_json,
     decode_chain,
     encode_chain,
@@ -146,3 +150,24 @@ def test_ffv1_codes_frames_larger_than_352x288(dtype, channels):
     frames[:, :240] = frames[:, :1]  # some structure: the coder's contexts adapt
     codec = FFV1()
     assert np.array_equal(codec.decode(codec.encode(frames), ArraySpec.of(frames)), frames)
+
+
+@pytest.mark.parametrize("make, named", [
+    (lambda: X264(preset="fastest"), "codec 'x264': preset must be one of ['ultrafast'"),
+    (lambda: X264(crf=100), "codec 'x264': crf must be a number in [0, 51], got 100"),
+    (lambda: X264(pix_fmt_name="gray"), "codec 'x264': pix_fmt_name must be one of"),
+    (lambda: X264(tune="fast"), "codec 'x264': tune must be one of"),
+    (lambda: X265(crf=-1), "codec 'x265': crf must be a number in [0, 51], got -1"),
+    (lambda: SVTAV1(crf=30.5), "codec 'svtav1': crf must be an integer in [1, 63], got 30.5"),
+    (lambda: SVTAV1(preset=20), "codec 'svtav1': preset must be an integer in [-2, 13]"),
+    (lambda: FFV1(level=7), "codec 'ffv1': level must be one of [0, 1, 3], got 7"),
+    (lambda: X264RGB(qp=100), "codec 'x264rgb': qp must be an integer in [0, 51], got 100"),
+    (lambda: get_codec({"name": "ycocg_x264", "configuration": {"preset": "x"}}),
+     "codec 'ycocg_x264': preset must be one of"),
+], ids=["x264-preset", "x264-crf", "x264-pix-fmt", "x264-tune", "x265-crf", "svt-crf",
+        "svt-preset", "ffv1-level", "x264rgb-qp", "ycocg-preset"])
+def test_video_settings_are_checked_when_the_codec_is_built(make, named):
+    """They failed at the first encode (after a dataset recording them was created) or
+    were clamped by the encoder while headers recorded the value asked for."""
+    with pytest.raises(CodecError, match=re.escape(named)):
+        make()

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from knonik_torchrl.errors import CodecError, UnknownCodecError
+from knonik_torchrl.errors import CodecError, InvalidArgumentError, UnknownCodecError
 from knonik_torchrl.format.codecs import (
     FFV1,
     SVTAV1,
@@ -526,8 +526,30 @@ class Preset:
 _PRESETS: dict[str, Preset] = {}
 
 
-def register_preset(preset: Preset) -> Preset:
-    """Make ``preset`` available by name to :class:`DatasetWriter` and ``encode_episode``."""
+_BUILTIN: frozenset[str] = frozenset()  # set after the built-ins are registered
+
+
+def register_preset(preset: Preset, *, replace: bool = False) -> Preset:
+    """Make ``preset`` available by name to :class:`DatasetWriter` and ``encode_episode``.
+
+    Registering the same preset again is a no-op.
+
+    Raises:
+        InvalidArgumentError: the name is a built-in preset's (``lossless`` and the others:
+            a dataset of that name would hold other codecs than another process writes
+            with), or another preset's of this process unless ``replace=True``.
+    """
+    known = _PRESETS.get(preset.name)
+    if known is not None and known != preset:
+        if preset.name in _BUILTIN:
+            raise InvalidArgumentError(
+                f"register_preset: {preset.name!r} is a built-in preset; give yours another "
+                "name (dataclasses.replace(preset, name=...)), so that datasets written "
+                "with the built-in keep meaning the same codecs")
+        if not replace:
+            raise InvalidArgumentError(
+                f"register_preset: a preset named {preset.name!r} with another configuration "
+                "is registered already; pass replace=True to replace it")
     _PRESETS[preset.name] = preset
     return preset
 
@@ -644,3 +666,6 @@ register_preset(
         description="4:4:4 H.264 crf 23 at x264's veryfast settings (online writers)",
     )
 )
+
+#: names :func:`register_preset` keeps for the presets above
+_BUILTIN = frozenset(_PRESETS)

@@ -245,8 +245,9 @@ class Zstd(Codec):
     level: int = 19
 
     def __post_init__(self) -> None:
-        if not -7 <= int(self.level) <= 22:
-            raise CodecError(f"codec 'zstd': level must be in [-7, 22], got {self.level}")
+        level = self.level
+        if isinstance(level, bool) or not isinstance(level, int) or not -7 <= level <= 22:
+            raise CodecError(f"codec 'zstd': level must be an integer in [-7, 22], got {level!r}")
 
     def encode(self, data: bytes) -> bytes:
         return zstandard.ZstdCompressor(level=self.level).compress(data)

@@ -503,6 +503,9 @@ class YCOCGX264(_Video):
     def options(self) -> dict[str, str]:
         return {"qp": "0", "preset": self.preset}
 
+    def __post_init__(self) -> None:
+        _check_settings(self, choices={"preset": _X26X_PRESETS})
+
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
         av = _av()
         planes = ycocg_r_forward(array)  # (3, T, H, W)
@@ -539,6 +542,10 @@ class X264RGB(_Video):
     def options(self) -> dict[str, str]:
         return {"qp": str(self.qp), "preset": self.preset}
 
+    def __post_init__(self) -> None:
+        _check_settings(self, choices={"preset": _X26X_PRESETS}, ranges={"qp": (0, 51)},
+                        integers=("qp",))
+
     def to_frames(self, array: np.ndarray, pix_fmt: str) -> list[Any]:
         av = _av()
         return [av.VideoFrame.from_ndarray(np.ascontiguousarray(a), format="rgb24") for a in array]
@@ -548,6 +555,38 @@ class X264RGB(_Video):
 
 
 _FFV1_CODERS = ("range_def", "range_tab")
+#: libx264/libx265 speed presets
+_X26X_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow",
+                 "slower", "veryslow", "placebo")
+_X264_TUNES = ("", "film", "animation", "grain", "stillimage", "psnr", "ssim", "fastdecode",
+               "zerolatency")
+_X265_TUNES = ("", "psnr", "ssim", "grain", "zerolatency", "fastdecode", "animation")
+_YUV_FORMATS = ("yuv444p", "yuv420p", "yuv444p10le", "yuv420p10le")
+
+
+def _check_settings(codec: Any, *, choices: dict[str, tuple[Any, ...]] = {},  # noqa: B006
+                    ranges: dict[str, tuple[float, float]] = {},  # noqa: B006
+                    integers: tuple[str, ...] = ()) -> None:
+    """Refuse a codec setting outside its choices or range, when the codec is built (it
+    failed at the first encode, after a dataset recording it had been created, or was
+    clamped by the encoder while the header recorded the value asked for)."""
+    for field_name, allowed in choices.items():
+        value = getattr(codec, field_name)
+        if value not in allowed:
+            raise CodecError(
+                f"codec {codec.name!r}: {field_name} must be one of {list(allowed)}, got "
+                f"{value!r}")
+    for field_name, (low, high) in ranges.items():
+        value = getattr(codec, field_name)
+        whole = field_name in integers
+        kinds = (int,) if whole else (int, float)
+        if isinstance(value, bool) or not isinstance(value, kinds) or not low <= value <= high:
+            kind = "an integer" if whole else "a number"
+            raise CodecError(
+                f"codec {codec.name!r}: {field_name} must be {kind} in [{low:g}, {high:g}], "
+                f"got {value!r}")
+
+
 
 
 @register_codec
@@ -585,6 +624,7 @@ class FFV1(_Video):
     coder: str = "range_tab"
 
     def __post_init__(self) -> None:
+        _check_settings(self, choices={"level": (0, 1, 3)})
         for field_name in ("gop", "slices"):
             value = getattr(self, field_name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -740,6 +780,10 @@ class X264(_LossyVideo):
     tune: str = ""
     params: str = ""
 
+    def __post_init__(self) -> None:
+        _check_settings(self, choices={"pix_fmt_name": _YUV_FORMATS, "preset": _X26X_PRESETS,
+                                       "tune": _X264_TUNES}, ranges={"crf": (0, 51)})
+
     def pix_fmt(self, spec: ArraySpec) -> str:
         return self.pix_fmt_name
 
@@ -776,6 +820,10 @@ class X265(_LossyVideo):
     full_range: bool = True
     tune: str = ""
 
+    def __post_init__(self) -> None:
+        _check_settings(self, choices={"pix_fmt_name": _YUV_FORMATS, "preset": _X26X_PRESETS,
+                                       "tune": _X265_TUNES}, ranges={"crf": (0, 51)})
+
     def pix_fmt(self, spec: ArraySpec) -> str:
         return self.pix_fmt_name
 
@@ -801,6 +849,10 @@ class SVTAV1(_LossyVideo):
     crf: int = 30
     preset: int = 6
     full_range: bool = True
+
+    def __post_init__(self) -> None:
+        _check_settings(self, ranges={"crf": (1, 63), "preset": (-2, 13)},
+                        integers=("crf", "preset"))
 
     def pix_fmt(self, spec: ArraySpec) -> str:
         return "yuv420p"

@@ -8,11 +8,12 @@ STAMP  := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup system-deps demo test typecheck lint clean
+.PHONY: setup system-deps demo test typecheck lint clean bench-lerobot
 
 $(STAMP): pyproject.toml
 	$(MAKE) system-deps
-	test -x $(PY) || python3 -m venv $(VENV)
+	# a venv that a missing python3-venv left without pip is made again
+	test -x $(PIP) || python3 -m venv --clear $(VENV)
 	$(PIP) install -q --upgrade pip
 	# torch==2.13.0 first: it is the CPU wheel on local disk; a bare torch would pull CUDA.
 	$(PIP) install -q torch==2.13.0
@@ -24,11 +25,20 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# Mesa for MuJoCo offscreen rendering on CPU (EGL through llvmpipe, OSMesa as fallback).
+# ldconfig lives in /sbin, which a non-root user's PATH on Debian lacks
+LDCONFIG := PATH="$$PATH:/sbin:/usr/sbin" ldconfig
+
+# Mesa for MuJoCo offscreen rendering on CPU (EGL through llvmpipe, OSMesa as fallback),
+# and venv support for python3. Installing needs root: others are told to run it with sudo.
 system-deps:
-	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL_mesa; then \
+	@if command -v apt-get >/dev/null 2>&1 && { ! $(LDCONFIG) -p | grep -q libEGL_mesa || \
+			! python3 -c 'import ensurepip' 2>/dev/null; }; then \
+		if [ "$$(id -u)" != 0 ]; then \
+			echo "Mesa (libEGL_mesa) or python3-venv is missing: run 'sudo make system-deps' once" >&2; \
+			exit 1; \
+		fi; \
 		apt-get update -q && apt-get install -y -q --no-install-recommends \
-			libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglfw3; \
+			libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglfw3 python3-venv; \
 	fi
 
 demo: $(STAMP)
@@ -48,7 +58,11 @@ lint: $(STAMP)
 # wheels on x86_64, ~8 GB, ~5 min here) and torchcodec 0.9.1 (the last built for torch
 # 2.9; it needs FFmpeg's shared libraries). BENCH_ARGS=--quick for a smoke run.
 bench-lerobot: $(STAMP)
-	@if ! ldconfig -p | grep -q 'libavcodec\.so\.'; then \
+	@if ! $(LDCONFIG) -p | grep -q 'libavcodec\.so\.'; then \
+		if [ "$$(id -u)" != 0 ]; then \
+			echo "FFmpeg's shared libraries are missing: run 'sudo apt-get install ffmpeg'" >&2; \
+			exit 1; \
+		fi; \
 		apt-get update -q && apt-get install -y -q --no-install-recommends ffmpeg; fi
 	test -x benchmarks/.venv-lerobot/bin/python || python3 -m venv benchmarks/.venv-lerobot
 	test -f benchmarks/.venv-lerobot/.installed || ( benchmarks/.venv-lerobot/bin/pip install -q \

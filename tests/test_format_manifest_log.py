@@ -195,6 +195,13 @@ def test_upgrade_dataset_and_cli(tmp_path, capsys):
     assert upgrade_dataset(path) is False
     assert main(["upgrade", str(path)]) == 0
     assert "already" in capsys.readouterr().out
+    typo = tmp_path / "typo" / "a" / "ds"  # created (with a lock file) before it failed
+    assert main(["upgrade", str(typo)]) == 2
+    assert "no manifest.json; expected a Knonik dataset directory" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    assert main(["upgrade", str(plain)]) == 2 and os.listdir(plain) == []
 
 
 # -- damaged segments -----------------------------------------------------------------------

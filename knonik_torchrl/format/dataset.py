@@ -429,6 +429,7 @@ def upgrade_dataset(
         False
     """
     fs, root = get_filesystem(path, storage_options)
+    read_index(fs, root)  # not a dataset: refused before the lock creates anything there
     with _manifest_lock(fs, root):
         index = read_index(fs, root)
         if index["format_version"] != LEGACY_FORMAT_VERSION:

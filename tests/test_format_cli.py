@@ -115,3 +115,17 @@ def test_verify_reports_unexpected_errors(dataset, monkeypatch, capsys):
         "[Errno 5] Input/output error"
     ) in out
     assert "2 episode(s) verified (checksums): 1 ok, 1 problem(s)" in out
+
+
+def test_verify_of_a_newer_formats_manifest_is_no_corruption(dataset, capsys):
+    """A manifest of a format this version cannot read was reported CORRUPT (exit 1); info
+    and upgrade said it is unsupported (exit 2)."""
+    import os
+
+    index = json.loads(open(os.path.join(dataset, "manifest.json")).read())
+    index["format_version"] = 99
+    with open(os.path.join(dataset, "manifest.json"), "w") as f:
+        f.write(json.dumps(index))
+    assert main(["verify", str(dataset)]) == 2
+    err = capsys.readouterr().err
+    assert "CORRUPT" not in err and "format" in err and "99" in err

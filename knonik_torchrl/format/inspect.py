@@ -13,6 +13,7 @@ from knonik_torchrl.errors import (
     KnonikError,
     ObjectStoreError,
     StorageURLError,
+    UnsupportedFormatVersionError,
 )
 from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
 from knonik_torchrl.format.io import FileSystem, get_filesystem, join
@@ -221,6 +222,7 @@ def verify_path(
 
     Raises:
         EpisodeNotFoundError: ``path`` is neither a dataset nor an episode file.
+        UnsupportedFormatVersionError: the manifest is of a format this version cannot read.
         ObjectStoreError, StorageURLError: the store cannot be reached, refuses access
             or the URL/options are wrong: not reported as corrupt data.
 
@@ -247,7 +249,8 @@ def verify_path(
     try:
         ds = Dataset(p, storage_options=storage_options)
     except Exception as exc:  # reported, see _problem
-        if isinstance(exc, (FileNotFoundError, *_STORE_ERRORS)):
+        # a newer format's manifest is not damage: this version cannot judge it (exit 2)
+        if isinstance(exc, (FileNotFoundError, UnsupportedFormatVersionError, *_STORE_ERRORS)):
             raise
         return VerifyReport(p, 0, [(None, _problem(join(p, MANIFEST), exc))])
     problems: list[tuple[int | None, str]] = []

@@ -474,3 +474,17 @@ def test_an_index_write_that_landed_despite_an_error_keeps_the_dataset_whole(tmp
     assert len(ds) == 5 and ds.episode(4).metadata == {"i": 4}
     for i in range(5):
         ds.verify_episode(i)
+    # Ctrl-C once the index landed: the interruption stands, the commit too
+    w._fs.read_bytes = read  # type: ignore[method-assign]
+
+    def landed_then_interrupted(file, data):
+        put(file, data)
+        if file.endswith("/manifest.json"):
+            raise KeyboardInterrupt
+
+    w._fs.write_atomic = landed_then_interrupted  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        w.add_encoded(enc, metadata={"i": 5})
+    ds = Dataset(url)
+    assert len(ds) == 6 and ds.episode(5).metadata == {"i": 5}
+    ds.verify_episode(5)

@@ -448,8 +448,12 @@ def _index_is(fs: FileSystem, path: str, new: Mapping[str, Any]) -> bool | None:
         current.get("segments") == new["segments"])
 
 
-def _mark_unknown(exc: BaseException, path: str) -> None:
+def _mark_unknown(exc: BaseException, path: str, landed: bool | None) -> None:
+    """Mark ``exc`` as raised with the commit's files kept (see :func:`outcome_unknown`)."""
     exc.knonik_commit_unknown = True  # type: ignore[attr-defined]
+    if landed:
+        exc.add_note(f"{path}: the commit landed before the interruption")
+        return
     exc.add_note(
         f"{path}: the manifest index write failed and the index cannot be read back, so "
         "whether this commit landed is unknown; nothing it wrote was removed. Reopen the "
@@ -514,11 +518,11 @@ def commit(
             fs.write_atomic(join(path, MANIFEST), dumps_json(new).encode("utf-8"))
         except BaseException as exc:
             landed = _index_is(fs, path, new)
-            if landed is None:  # a store's error after the upload may have landed it
-                _mark_unknown(exc, path)
-                written.clear()  # they may be listed now: nothing is removed
+            if landed is False:
                 raise
-            if not landed:
+            written.clear()  # listed now, or maybe: nothing is removed
+            if landed is None or not isinstance(exc, Exception):  # unknown, or Ctrl-C
+                _mark_unknown(exc, path, landed)
                 raise
             # it landed although the client reported an error: the commit stands
     except BaseException:

@@ -372,8 +372,11 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     for index, message in report.problems:
         where = "dataset" if index is None else f"episode {index}"
         print(f"CORRUPT {where}: {message}")
+    for message in report.staging:
+        print(f"CORRUPT staging: {message}")
     mode = "deep" if args.deep else "checksums"
-    status = "ok" if report.ok else f"{report.passed} ok, {len(report.problems)} problem(s)"
+    count = len(report.problems) + len(report.staging)
+    status = "ok" if report.ok else f"{report.passed} ok, {count} problem(s)"
     print(f"{report.path}: {report.checked} episode(s) verified ({mode}): {status}")
     return 0 if report.ok else 1
 

@@ -311,6 +311,19 @@ def _rewrite_header(file, edit=None, raw=None) -> None:
                      + data[12 + hlen :])  # fmt: skip
 
 
+def _reported_damaged(path, *parts: str) -> None:
+    """`knonik info` reports the damaged staging file and goes on (it failed outright);
+    `knonik verify` flags it (it said ok), exit 1, and the dataset's episodes still pass."""
+    from knonik_torchrl.format.inspect import dataset_info, format_info, verify_path
+
+    damaged = dataset_info(path)["staged"]["damaged"]
+    assert len(damaged) == 1 and all(p in damaged[0] for p in parts), damaged
+    assert "staged: DAMAGED " in format_info(dataset_info(path))
+    report = verify_path(path)
+    assert not report.ok and report.problems == [] and report.passed == report.checked
+    assert len(report.staging) == 1 and all(p in report.staging[0] for p in parts)
+
+
 HOSTILE_HEADERS = {
     "crc32 a string": (lambda h: h["arrays"][0].update(crc32="abc"), None, "crc32 'abc'"),
     "key a list": (lambda h: h["arrays"][0].update(key=["a"]), None, "key ['a']"),
@@ -327,17 +340,16 @@ HOSTILE_HEADERS = {
 def test_a_damaged_staging_header_is_named_by_every_reader(tmp_path, edit, raw, named):
     """Each field of a (re-sealed) header is checked: a writable storage, `knonik info`
     and read_records name the file and record instead of a raw KeyError/TypeError."""
-    from knonik_torchrl.format.inspect import dataset_info
-
     file = _staged_dataset(tmp_path / "ds")
     _rewrite_header(file, edit, raw)
     before = file.read_bytes()
     expected = f"{file}: staging record 0: bad header ("
     for read in (lambda: KnonikStorage(tmp_path / "ds", writable=True, cache="ram"),
-                 lambda: dataset_info(tmp_path / "ds"), lambda: list(read_records(str(file)))):
+                 lambda: list(read_records(str(file)))):
         with pytest.raises(CorruptEpisodeError, match=re.escape(expected)) as info:
             read()
         assert named in str(info.value)
+    _reported_damaged(tmp_path / "ds", expected, named)  # info and verify go on
     assert file.read_bytes() == before and len(Dataset(tmp_path / "ds")) == 1
 
 
@@ -345,8 +357,6 @@ def test_a_damaged_staging_header_is_named_by_every_reader(tmp_path, edit, raw, 
 def test_a_staging_entry_that_is_no_regular_file_is_refused_untouched(tmp_path, kind):
     """A link named like a staging file was truncated through (a file outside the
     dataset emptied); a FIFO hung the writer and `knonik info`."""
-    from knonik_torchrl.format.inspect import dataset_info
-
     _staged_dataset(tmp_path / "ds")
     victim = tmp_path / "outside.txt"
     victim.write_text("precious\n")
@@ -360,18 +370,15 @@ def test_a_staging_entry_that_is_no_regular_file_is_refused_untouched(tmp_path, 
     else:
         os.mkfifo(entry)
     message = f"{entry}: the staging file is "
-    for read in (lambda: KnonikStorage(tmp_path / "ds", writable=True, cache="ram"),
-                 lambda: dataset_info(tmp_path / "ds")):
-        with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
-            read()
+    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
+        KnonikStorage(tmp_path / "ds", writable=True, cache="ram")
+    _reported_damaged(tmp_path / "ds", message)
     assert victim.read_text() == "precious\n" and os.path.lexists(entry)
     assert not (tmp_path / "missing").exists()
 
 
 def test_a_staging_directory_that_is_a_symlink_is_refused(tmp_path):
     """Trajectory and lock files were written through it, outside the dataset."""
-    from knonik_torchrl.format.inspect import dataset_info
-
     path = tmp_path / "ds"
     _staged_dataset(path)
     elsewhere = tmp_path / "elsewhere"
@@ -381,8 +388,7 @@ def test_a_staging_directory_that_is_a_symlink_is_refused(tmp_path):
     os.rmdir(path / STAGING_DIR)
     (path / STAGING_DIR).symlink_to(elsewhere)
     message = f"{path / STAGING_DIR}: the staging directory is a symbolic link"
-    with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
-        dataset_info(path)
+    _reported_damaged(path, message)
     with pytest.raises(CorruptEpisodeError, match=re.escape(message)):
         KnonikStorage(path, writable=True, cache="ram")
     assert os.listdir(elsewhere) == []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from knonik_torchrl.errors import (
@@ -18,7 +18,7 @@ from knonik_torchrl.errors import (
 from knonik_torchrl.format.dataset import Dataset, verify_episode_bytes
 from knonik_torchrl.format.io import FileSystem, get_filesystem, join
 from knonik_torchrl.format.manifest import MANIFEST
-from knonik_torchrl.format.staging import staged_summary
+from knonik_torchrl.format.staging import staged_summary, staging_problems
 
 __all__ = ["dataset_info", "format_info", "verify_path", "VerifyReport"]
 
@@ -142,8 +142,10 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append(
             f"staged: {staged['trajectories']} unfinished trajectory file(s), "
             f"{staged['steps']} step(s), {_size(staged['nbytes'])} (not sampled; a writable "
-            "KnonikStorage continues or commits them)"
+            "KnonikStorage commits them, or continues them with resume_staged='continue')"
         )
+    for problem in (staged or {}).get("damaged", []):
+        lines.append(f"staged: DAMAGED {problem}")
     lines.append("")
     rows = [("key", "dtype", "step shape", "codecs", "on disk", "raw", "ratio")]
     for key, k in info["keys"].items():
@@ -175,16 +177,19 @@ class VerifyReport:
     """Result of :func:`verify_path`: how many episodes were checked and what failed.
 
     ``problems`` holds ``(episode index, message)``; the index is ``None`` for a problem
-    of the dataset as a whole (its manifest) or of a lone episode file.
+    of the dataset as a whole (its manifest) or of a lone episode file. ``staging``
+    holds the damaged staging files' messages.
     """
 
     path: str
     checked: int
     problems: list[tuple[int | None, str]]
+    #: damaged staging files (steps a writable storage would commit), each named
+    staging: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not self.problems
+        return not self.problems and not self.staging
 
     @property
     def passed(self) -> int:
@@ -265,4 +270,6 @@ def verify_path(
             except Exception:  # a manifest entry without a usable file name
                 file = f"{p}: episode {i}"
             problems.append((i, _problem(file, exc)))
-    return VerifyReport(p, len(ds), problems)
+    local = fs.local_path(p)  # staged steps a writable storage would commit
+    staging = staging_problems(local) if local is not None else []
+    return VerifyReport(p, len(ds), problems, staging)

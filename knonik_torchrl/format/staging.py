@@ -51,6 +51,7 @@ __all__ = [
     "check_staging_dir",
     "read_records",
     "staged_summary",
+    "staging_problems",
 ]
 
 #: Directory (inside the dataset) holding the staging files.
@@ -261,34 +262,71 @@ def read_records(file: str) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarr
         n += 1
 
 
-def staged_summary(root: str) -> dict[str, int]:
-    """Staging files of the dataset ``root``: trajectories, steps and bytes (from the
-    record headers; payloads are skipped, not checked)."""
-    out = {"trajectories": 0, "steps": 0, "nbytes": 0}
+def _staging_files(root: str) -> list[str]:
+    """The staging files of the dataset ``root`` (none without a staging directory).
+
+    Raises:
+        CorruptEpisodeError: ``staging/`` is a symbolic link or not a directory.
+    """
     folder = check_staging_dir(root)
     if not os.path.isdir(folder):
+        return []
+    return [os.path.join(folder, n) for n in sorted(os.listdir(folder))
+            if n.startswith("traj-") and n.endswith(_SUFFIX)]  # fmt: skip
+
+
+def _summarise_file(file: str, out: dict[str, Any]) -> None:
+    with os.fdopen(_open_regular(file), "rb") as f:
+        out["trajectories"] += 1
+        out["nbytes"] += os.fstat(f.fileno()).st_size
+        n = 0
+        while len(prefix := f.read(_PREFIX.size)) == _PREFIX.size:
+            magic, hlen, _ = _PREFIX.unpack(prefix)
+            if magic != _MAGIC or hlen > _MAX_HEADER:
+                break
+            raw = f.read(hlen)
+            if len(raw) < hlen:
+                break
+            header = _parse_header(file, raw, n)
+            f.seek(sum(int(e["nbytes"]) for e in header["arrays"]), os.SEEK_CUR)
+            arrays = header["arrays"]
+            out["steps"] += int(arrays[0]["shape"][0]) if arrays else 0
+            n += 1
+
+
+def staged_summary(root: str) -> dict[str, Any]:
+    """Staging files of the dataset ``root``: trajectories, steps and file bytes (from the
+    record headers; payloads are skipped, not checked), and ``damaged``: the errors of
+    the files (or the directory) that cannot be read, each naming its file."""
+    out: dict[str, Any] = {"trajectories": 0, "steps": 0, "nbytes": 0, "damaged": []}
+    try:
+        files = _staging_files(root)
+    except CorruptEpisodeError as exc:
+        out["damaged"].append(str(exc))
         return out
-    for name in os.listdir(folder):
-        if not (name.startswith("traj-") and name.endswith(_SUFFIX)):
-            continue
-        file = os.path.join(folder, name)
-        with os.fdopen(_open_regular(file), "rb") as f:
-            out["trajectories"] += 1
-            out["nbytes"] += os.fstat(f.fileno()).st_size
-            n = 0
-            while len(prefix := f.read(_PREFIX.size)) == _PREFIX.size:
-                magic, hlen, _ = _PREFIX.unpack(prefix)
-                if magic != _MAGIC or hlen > _MAX_HEADER:
-                    break
-                raw = f.read(hlen)
-                if len(raw) < hlen:
-                    break
-                header = _parse_header(file, raw, n)
-                f.seek(sum(int(e["nbytes"]) for e in header["arrays"]), os.SEEK_CUR)
-                arrays = header["arrays"]
-                out["steps"] += int(arrays[0]["shape"][0]) if arrays else 0
-                n += 1
+    for file in files:
+        try:
+            _summarise_file(file, out)
+        except CorruptEpisodeError as exc:
+            out["damaged"].append(str(exc))
     return out
+
+
+def staging_problems(root: str) -> list[str]:
+    """Every record of every staging file of ``root`` read and checked (payload CRC-32s
+    included; a torn last record is a crash's, not damage): the errors, naming files."""
+    try:
+        files = _staging_files(root)
+    except CorruptEpisodeError as exc:
+        return [str(exc)]
+    problems = []
+    for file in files:
+        try:
+            for _ in read_records(file):
+                pass
+        except CorruptEpisodeError as exc:
+            problems.append(str(exc))
+    return problems
 
 
 class StagingArea:

@@ -32,7 +32,7 @@ LDCONFIG := PATH="$$PATH:/sbin:/usr/sbin" ldconfig
 # and venv support for python3. Installing needs root: others are told to run it with sudo.
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1 && { ! $(LDCONFIG) -p | grep -q libEGL_mesa || \
-			! python3 -c 'import ensurepip' 2>/dev/null; }; then \
+			{ [ ! -x $(PIP) ] && ! python3 -c 'import ensurepip' 2>/dev/null; }; }; then \
 		if [ "$$(id -u)" != 0 ]; then \
 			echo "Mesa (libEGL_mesa) or python3-venv is missing: run 'sudo make system-deps' once" >&2; \
 			exit 1; \

@@ -37,7 +37,6 @@ import copy
 import errno
 import fcntl
 import json
-import operator
 import os
 import random
 import re
@@ -106,7 +105,7 @@ from knonik_torchrl.format.manifest_log import check_regular as _check_regular
 from knonik_torchrl.format.manifest_log import outside as _outside
 from knonik_torchrl.format.manifest_log import real_root as _real_root
 from knonik_torchrl.format.presets import Preset, get_preset
-from knonik_torchrl.format.spec import ArraySpec, validate_arrays
+from knonik_torchrl.format.spec import ArraySpec, as_index, validate_arrays
 
 __all__ = [
     "Dataset",
@@ -209,9 +208,7 @@ def _as_int(path: str, i: object, what: str = "episode") -> int:
     """``i`` as an int episode index: an ``int``, a numpy integer or anything with
     ``__index__`` (``bool``, floats and other types are a TypeError)."""
     try:
-        if isinstance(i, bool | np.bool_):
-            raise TypeError
-        return operator.index(i)  # type: ignore[arg-type]
+        return as_index(i)
     except TypeError:
         raise TypeError(
             f"{path}: {what} {i!r} is a {type(i).__name__}, not an int; pass integer episode "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 import reprlib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -39,6 +40,27 @@ MAX_ARRAY_NBYTES = 64 << 30
 
 #: most dimensions an array may declare (numpy's historical limit).
 MAX_NDIM = 32
+
+
+def as_index(value: object) -> int:
+    """``value`` as an int: an ``int``, a numpy integer or anything with ``__index__``;
+    bools (``True`` is an int) and floats (which ``int()`` would truncate) are a bare
+    ``TypeError`` for the caller to name.
+
+    Examples:
+        >>> as_index(np.int64(3))
+        3
+        >>> as_index(2.5)
+        Traceback (most recent call last):
+        ...
+        TypeError
+    """
+    if isinstance(value, bool | np.bool_):
+        raise TypeError
+    try:
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise TypeError from None
 
 
 def _is_int(value: object) -> bool:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
-import operator
 import os
 import stat
 import struct
@@ -42,7 +41,7 @@ import numpy as np
 
 from knonik_torchrl.errors import CorruptEpisodeError, SchemaMismatchError
 from knonik_torchrl.format.episode import loads_json
-from knonik_torchrl.format.spec import SUPPORTED_DTYPES
+from knonik_torchrl.format.spec import SUPPORTED_DTYPES, as_index
 
 __all__ = [
     "STAGING_DIR",
@@ -116,10 +115,8 @@ def _traj_key(value: Any) -> Any:
 
 def _count(value: Any, what: str) -> int:
     """A JSON integer field (bools and floats refused)."""
-    if isinstance(value, bool):
-        raise TypeError(f"{what} {value!r} is not an integer")
     try:
-        return operator.index(value)
+        return as_index(value)
     except TypeError:
         raise TypeError(f"{what} {value!r} is not an integer") from None
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from knonik_torchrl.format.spec import as_index
 from knonik_torchrl.samplers.orders import EpochOrder, UniformOrder, WindowOrder
 from knonik_torchrl.samplers.pool import ActivePoolOrder, Hint, pool_capacity
 from knonik_torchrl.samplers.shard import RankShard
@@ -90,12 +91,8 @@ def _prefetch_hint(storage: Any, shard: RankShard) -> Hint | None:
 
 def _whole(value: Any, name: str) -> int:
     """An integer argument (a float such as 2.5 was truncated; bools are refused too)."""
-    import operator
-
-    if isinstance(value, bool):
-        raise TypeError(f"KnonikWindowSampler: {name} must be an int, got {value!r}.")
     try:
-        return operator.index(value)
+        return as_index(value)
     except TypeError:
         raise TypeError(
             f"KnonikWindowSampler: {name} must be an int, got {value!r} "

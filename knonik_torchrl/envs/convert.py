@@ -60,7 +60,6 @@ from knonik_torchrl.envs.convert_sources import (
     ResumeIndex,
     check_demo,
     check_destination,
-    check_remote_destination,
     check_schema,
     demo_key,
     step_specs,
@@ -595,10 +594,7 @@ def convert(
             f"source and destination are the same directory {str(srcp)!r}; convert into "
             "another directory"
         )
-    if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
-        check_destination(dstp)
-    else:
-        check_remote_destination(dstp, storage_options)
+    check_destination(dstp, storage_options)  # a file, or holding something else: refuse now
     existing, writer = None, None
     if is_dataset(dstp, **remote):
         existing = Dataset(dstp, **remote)

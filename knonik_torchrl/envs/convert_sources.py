@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,6 @@ __all__ = [
     "check_demo",
     "demo_key",
     "check_destination",
-    "check_remote_destination",
     "check_schema",
     "with_context",
 ]
@@ -84,30 +83,43 @@ def _dataset_leftover(name: str) -> bool:
     return name in (LOCK_FILE, EPISODES_DIR, SEGMENTS_DIR) or TEMP_NAME.match(name) is not None
 
 
-def check_destination(dst: Path) -> None:
-    """Refuse a local ``dst`` that cannot become a dataset, before anything is read.
+def _refuse_held(where: str, names: Sequence[str], place: str, things: str) -> None:
+    """Refuse a destination holding ``names`` besides a crashed creation's leftovers."""
+    from knonik_torchrl.format import MANIFEST
+
+    held = sorted(n for n in names if not _dataset_leftover(n))
+    if held:
+        more = f" and {len(held) - 5} more" if len(held) > 5 else ""
+        raise DatasetExistsError(
+            f"{where} not a Knonik dataset (no {MANIFEST}) and is not empty: it holds "
+            f"{held[:5]}{more}; convert into a new or empty {place}, or move those {things} "
+            "away"
+        )
+
+
+def check_destination(dst: Path | str, storage_options: Mapping[str, Any] | None = None) -> None:
+    """Refuse a ``dst`` that cannot become a dataset, before anything is read.
 
     A Knonik dataset (resume/append), a missing path and an empty directory are fine
-    (so is one holding only what a crashed creation of a dataset leaves).
+    (so is one holding only what a crashed creation of a dataset leaves); a URL (``str``)
+    is a prefix of an object store, fine when it holds no object (``storage_options``:
+    its filesystem's).
 
     Raises:
         DatasetExistsError: ``dst`` is a file (or a link to one, or a dangling link),
-            lies under a file, or is a non-empty directory that is not a dataset; the
-            message names what is there.
+            lies under a file, or is a non-empty directory or prefix that is not a
+            dataset; the message names what is there.
     """
-    from knonik_torchrl.format import MANIFEST, is_dataset
+    from knonik_torchrl.format import is_dataset
 
+    if isinstance(dst, str):
+        _check_remote_destination(dst, storage_options)
+        return
     if is_dataset(dst):
         return
     if dst.is_dir():
-        held = sorted(n for n in os.listdir(dst) if not _dataset_leftover(n))
-        if held:
-            more = f" and {len(held) - 5} more" if len(held) > 5 else ""
-            raise DatasetExistsError(
-                f"{str(dst)!r} is a directory that is not a Knonik dataset (no {MANIFEST}) "
-                f"and is not empty: it holds {held[:5]}{more}; convert into a new or empty "
-                "directory, or move those files away"
-            )
+        _refuse_held(f"{str(dst)!r} is a directory that is", os.listdir(dst), "directory",
+                     "files")  # fmt: skip
         return
     if os.path.lexists(dst):
         raise DatasetExistsError(
@@ -124,15 +136,10 @@ def check_destination(dst: Path) -> None:
         )
 
 
-def check_remote_destination(url: str, storage_options: Mapping[str, Any] | None) -> None:
-    """:func:`check_destination` for a URL: a dataset, or a prefix holding nothing (an
-    object store has no empty directories) or only a crashed creation's leftovers.
-
-    Raises:
-        DatasetExistsError: the prefix holds objects and no manifest; names them.
-    """
+def _check_remote_destination(url: str, storage_options: Mapping[str, Any] | None) -> None:
+    """:func:`check_destination` for a URL (object stores have no empty directories)."""
     from knonik_torchrl.errors import EpisodeNotFoundError
-    from knonik_torchrl.format import MANIFEST, is_dataset
+    from knonik_torchrl.format import is_dataset
     from knonik_torchrl.format.io import get_filesystem
 
     if is_dataset(url, storage_options=storage_options):
@@ -142,14 +149,7 @@ def check_remote_destination(url: str, storage_options: Mapping[str, Any] | None
         names = fs.listdir(path)
     except EpisodeNotFoundError:
         return  # nothing there yet
-    held = sorted(n for n in names if not _dataset_leftover(n))
-    if held:
-        more = f" and {len(held) - 5} more" if len(held) > 5 else ""
-        raise DatasetExistsError(
-            f"{url!r} is not a Knonik dataset (no {MANIFEST}) and is not empty: it holds "
-            f"{held[:5]}{more}; convert into a new or empty prefix, or move those objects "
-            "away"
-        )
+    _refuse_held(f"{url!r} is", names, "prefix", "objects")
 
 
 # --- per-demo checks from h5py metadata ----------------------------------------------

@@ -45,7 +45,6 @@ from knonik_torchrl.envs.convert_sources import (
     FINGERPRINT,
     ResumeIndex,
     check_destination,
-    check_remote_destination,
 )
 from knonik_torchrl.envs.engines import check_engine, run_in_order
 from knonik_torchrl.envs.lerobot_export import export_lerobot
@@ -455,10 +454,7 @@ def import_lerobot(
         raise InvalidArgumentError(
             f"source and destination are the same directory {str(srcp)!r}; convert into "
             "another directory")
-    if isinstance(dstp, Path):  # a file, or a directory holding something else: refuse now
-        check_destination(dstp)
-    else:
-        check_remote_destination(dstp, storage_options)
+    check_destination(dstp, storage_options)  # a file, or holding something else: refuse now
     info = meta.read_info(srcp)
     done, task_key = _done(dstp, preset, storage_options)  # appending: follow its schema
     jobs = _import_jobs(srcp, info, preset=preset, rename=rename, tolerance_s=tolerance_s,

@@ -21,6 +21,7 @@ __all__ = [
     "check_lengths",
     "check_key",
     "stream_kind",
+    "as_index",
 ]
 
 #: dtypes an episode may hold (stored little-endian).

@@ -258,9 +258,11 @@ class WindowBatchSampler(torch.utils.data.Sampler):
         self.view = _Lengths(np.asarray(lengths, dtype=np.int64), budget)
         self.batch_size = int(batch_size)
         if num_batches is None:
-            windows = sampler.sampleable_count(self.view)  # checks this rank's own share
-            if sampler.world_size > 1:
-                windows = min(rank_window_counts(sampler, self.view.episode_lengths))
+            # the smallest rank's windows (this rank's own share checked first): a pass
+            # stays within every rank's epoch
+            windows = sampler.epoch_windows(self.view)
+            if sampler.world_size > 1:  # a rank without windows fails on every rank
+                rank_window_counts(sampler, self.view.episode_lengths)
             num_batches = max(1, windows // self.batch_size)
         self.num_batches = int(num_batches)
         self._tracking = False  # a WindowDataLoader reports the batches it hands out

@@ -178,11 +178,7 @@ class KnonikLoader(LoaderBase):
         """
         if not self.sampler.without_replacement:
             return None
-        from knonik_torchrl.loaders.dataloader import rank_window_counts
-
-        counts = rank_window_counts(self.sampler, self.storage.episode_lengths,
-                                    where="make_loader('knonik')")  # fmt: skip
-        return max(1, min(counts) // self.batch_size)
+        return max(1, self.sampler.epoch_windows(self.storage) // self.batch_size)
 
     def _position(self) -> dict[str, Any]:
         return {"sampler": self.sampler.state_dict()}

@@ -1244,8 +1244,10 @@ class DatasetWriter:
                         count=1,
                         schema=_schema_for(index, encoded),
                     )
-            except BaseException:
-                self._drop_unlisted(rel, n)
+            except BaseException as exc:
+                if not outcome_unknown(exc):  # the manifest does not list it: remove it
+                    with contextlib.suppress(OSError):
+                        self._fs.remove(join(self.path, rel))
                 raise
         return n
 
@@ -1281,16 +1283,6 @@ class DatasetWriter:
                 with contextlib.suppress(OSError):
                     self._fs.remove(join(self.path, written[0]))
             raise
-
-    def _drop_unlisted(self, rel: str, n: int) -> None:
-        """After a failed commit, remove the episode file the manifest would have listed."""
-        try:
-            listed = read_index(self._fs, self.path)["num_episodes"]
-        except (KnonikError, OSError, KeyError):
-            return  # unsure what the manifest says: keep the file (it is overwritten later)
-        if listed <= n:
-            with contextlib.suppress(OSError):
-                self._fs.remove(join(self.path, rel))
 
     def _check_schema_of(self, specs: Mapping[str, ArraySpec], *, where: str) -> None:
         schema = self._manifest["schema"]

@@ -462,9 +462,14 @@ def _mark_unknown(exc: BaseException, path: str, landed: bool | None) -> None:
 
 
 def outcome_unknown(exc: BaseException) -> bool:
-    """Whether ``exc`` (raised by :func:`commit`) left the commit's outcome unknown: its
-    files were kept, since the index may list them."""
-    return bool(getattr(exc, "knonik_commit_unknown", False))
+    """Whether ``exc`` (raised by :func:`commit`, or an error raised from it) left the
+    commit's outcome unknown: its files were kept, since the index may list them."""
+    cause: BaseException | None = exc
+    while cause is not None:
+        if getattr(cause, "knonik_commit_unknown", False):
+            return True
+        cause = cause.__cause__
+    return False
 
 
 def commit(

@@ -188,10 +188,11 @@ def _open_regular(file: str, flags: int = os.O_RDONLY) -> int:
 def _free(path: str) -> bool:
     """Whether nobody holds the flock on the (regular) file ``path``; the lock is taken
     and released at once, so a live writer keeps its own."""
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            return False
+        fd = _open_regular(path)
+    except CorruptEpisodeError:  # a link or no regular file: not a lock to take
+        return False
+    try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         return False

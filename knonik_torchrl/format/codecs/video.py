@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, ClassVar
@@ -564,19 +565,19 @@ _X265_TUNES = ("", "psnr", "ssim", "grain", "zerolatency", "fastdecode", "animat
 _YUV_FORMATS = ("yuv444p", "yuv420p", "yuv444p10le", "yuv420p10le")
 
 
-def _check_settings(codec: Any, *, choices: dict[str, tuple[Any, ...]] = {},  # noqa: B006
-                    ranges: dict[str, tuple[float, float]] = {},  # noqa: B006
+def _check_settings(codec: Any, *, choices: Mapping[str, tuple[Any, ...]] | None = None,
+                    ranges: Mapping[str, tuple[float, float]] | None = None,
                     integers: tuple[str, ...] = ()) -> None:
     """Refuse a codec setting outside its choices or range, when the codec is built (it
     failed at the first encode, after a dataset recording it had been created, or was
     clamped by the encoder while the header recorded the value asked for)."""
-    for field_name, allowed in choices.items():
+    for field_name, allowed in (choices or {}).items():
         value = getattr(codec, field_name)
         if value not in allowed:
             raise CodecError(
                 f"codec {codec.name!r}: {field_name} must be one of {list(allowed)}, got "
                 f"{value!r}")
-    for field_name, (low, high) in ranges.items():
+    for field_name, (low, high) in (ranges or {}).items():
         value = getattr(codec, field_name)
         whole = field_name in integers
         kinds = (int,) if whole else (int, float)

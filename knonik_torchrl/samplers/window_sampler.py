@@ -431,16 +431,9 @@ class KnonikWindowSampler(Sampler):
         return len(self._ensure_geometry(storage).windows)
 
     def epoch_windows(self, storage: Any) -> int:
-        """Windows one epoch without replacement draws on this rank: its share, or in a
-        job of several ranks the smallest rank's (every rank's epoch is as long; see
-        :class:`~knonik_torchrl.samplers.shard.RankShard`). 0 for an empty storage.
-
-        Raises:
-            ValueError: as :meth:`sampleable_count`.
-        """
-        if len(storage) == 0:
-            return 0
-        return self._ensure_geometry(storage).epoch_windows
+        """Windows an epoch without replacement draws on this rank: its share, or the
+        smallest rank's in a job (``RankShard.epoch_windows``); as :meth:`sampleable_count`."""
+        return self._ensure_geometry(storage).epoch_windows if len(storage) else 0
 
     def _sampleable_count(self, storage: Any, batch_size: int) -> int:
         """TorchRL's hook (``Sampler.can_sample`` calls it): :meth:`sampleable_count`."""
